@@ -1,0 +1,50 @@
+# udssc -- the two commands a newcomer needs:
+#   make test    install what is missing, build the firmware, check generated files, lint, run every test
+#   make bench   measure the stack against its physical limits (bench/results.json)
+SHELL := /bin/bash
+.DEFAULT_GOAL := test
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+APT_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev avrdude systemd
+SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
+
+.PHONY: test deps apt-deps venv firmware check-generated lint pytest bench clean
+
+test: deps firmware check-generated lint pytest
+
+deps: apt-deps venv
+
+# Idempotent: asks dpkg first and installs only what is missing.
+apt-deps:
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:" $$missing; \
+	  $(SUDO) apt-get update -q && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q $$missing; \
+	fi
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+firmware:
+
+check-generated: venv
+	$(PY) -m protocol.gen --check
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+pytest: venv firmware
+	$(VENV)/bin/pytest -q
+
+bench: deps firmware
+	$(PY) -m bench.run
+
+clean:
+	rm -rf $(VENV) .make firmware_zumo/build sim_harness/avr/build

@@ -1,0 +1,1 @@
+"""udssc: the command-line entry point that ties the components together."""

@@ -1,0 +1,45 @@
+"""``udssc <command> ...``: one console script, each command owned by its component package.
+
+The table maps a command to ``module:function``; the function takes the remaining argv and
+returns an exit code. Modules are imported lazily so ``udssc flash`` on a Pi does not import
+the simulator.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "car": ("pi_runtime.cli:main", "run the on-board program of one car"),
+    "flash": ("pi_runtime.flash:main", "flash a Zumo with avrdude (1200-baud touch, AVR109)"),
+    "mainframe": ("mainframe.cli:main", "run the mainframe: Zenoh router, poses, coordinator, fleet"),
+    "estop": ("mainframe.cli:estop_main", "emergency-stop every car (or one with --car)"),
+    "record": ("mainframe.cli:record_main", "record every udssc/v1/** sample to an MCAP file"),
+    "replay": ("mainframe.cli:replay_main", "play the poses of a recording back into a running system"),
+    "sim": ("sim_harness.cli:main", "simulation: `udssc sim merge` runs the seed's merging experiment"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: udssc <command> [options]", "", "commands:"]
+    lines += [f"  {name:<10} {help_text}" for name, (_, help_text) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"udssc: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module_name, func_name = COMMANDS[name][0].split(":")
+    func = getattr(importlib.import_module(module_name), func_name)
+    return int(func(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
