@@ -267,8 +267,10 @@ def render_python(spec: dict) -> str:
             w(f"    {f.name}: int = 0")
     w("")
     w("")
-    names = ", ".join(m.class_name for m in spec["messages"])
-    w(f"ALL_MESSAGES = ({names},)")
+    w("ALL_MESSAGES = (")
+    for m in spec["messages"]:
+        w(f"    {m.class_name},")
+    w(")")
     w("MESSAGES_BY_ID = {m.ID: m for m in ALL_MESSAGES}")
     w("MESSAGES_BY_NAME = {m.NAME: m for m in ALL_MESSAGES}")
     return "\n".join(out) + "\n"
@@ -276,6 +278,10 @@ def render_python(spec: dict) -> str:
 
 def outputs(spec: dict) -> dict[Path, str]:
     return {C_HEADER_PATH: render_c_header(spec), PY_MODULE_PATH: render_python(spec)}
+
+
+def _rel(path: Path) -> str:
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -292,9 +298,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(text)
-            print(f"wrote {path.relative_to(ROOT)}")
+            print(f"wrote {_rel(path)}")
     for path in stale:
-        print(f"stale generated file: {path.relative_to(ROOT)} (run: python -m protocol.gen)", file=sys.stderr)
+        print(f"stale generated file: {_rel(path)} (run: python -m protocol.gen)", file=sys.stderr)
     return 1 if stale else 0
 
 

@@ -47,8 +47,8 @@ __all__ = [
     "crc16_ccitt_false",
     "decode_frame",
     "encode_frame",
-    "message_to_dict",
     "message_from_dict",
+    "message_to_dict",
     "sm",
 ]
 

@@ -275,6 +275,18 @@ class Pong:
     fw_time_ms: int = 0
 
 
-ALL_MESSAGES = (SetWheelSpeeds, Stop, Configure, Ping, EnterBootloader, RequestHello, Hello, Telemetry, Ack, Nack, Pong,)
+ALL_MESSAGES = (
+    SetWheelSpeeds,
+    Stop,
+    Configure,
+    Ping,
+    EnterBootloader,
+    RequestHello,
+    Hello,
+    Telemetry,
+    Ack,
+    Nack,
+    Pong,
+)
 MESSAGES_BY_ID = {m.ID: m for m in ALL_MESSAGES}
 MESSAGES_BY_NAME = {m.NAME: m for m in ALL_MESSAGES}

@@ -1,0 +1,57 @@
+/*
+ * wheel_ctrl: one wheel's speed loop, run at WHEEL_CTRL_HZ (every 4th 2 kHz tick).
+ *
+ * Control law (two degrees of freedom: feed-forward + PI against a reference model):
+ *   r[k+1] = r[k] + (target - r[k]) * 13/256         first-order reference, tau = 2 ms*256/13
+ *                                                    = 39 ms (plant 35 ms + half the 12.5 ms
+ *                                                    averaging window)
+ *   e      = r - measured                            [mm/s]
+ *   I     += kp * e * dt / Ti                        Ti = 16 * 2 ms = 32 ms, |I| <= 200 duty,
+ *                                                    not updated when that would push a
+ *                                                    saturated output further (no wind-up)
+ *   duty   = clamp(ff * target + kp * e + I, -400, 400)
+ *   ff     = 400 / 720 mm/s * 7400 mV / battery_mv   (duty 400 = 0.72 m/s at 7.4 V)
+ * The feed-forward alone gives the plant's own first-order step (95 % after ~105 ms); since the
+ * reference model predicts that response, e stays near 0 for a nominal wheel and the PI term
+ * only corrects the mismatch (per-wheel gain, battery, stiction), so the step does not
+ * overshoot. With the integrator the steady-state error to a constant target is zero up to
+ * the 8.8 mm/s quantisation of the estimate, which the loop dithers around (mean error < 1 %).
+ * target == 0 means stop: duty 0 (coast), integrator and reference reset.
+ */
+#ifndef WHEEL_CTRL_H
+#define WHEEL_CTRL_H
+
+#include <stdint.h>
+
+#define WHEEL_CTRL_HZ 500u
+#define WHEEL_CTRL_TICKS (2000u / WHEEL_CTRL_HZ)
+#define WHEEL_CTRL_DUTY_MAX 400
+#define WHEEL_CTRL_REF_GAIN_Q8 13        /* dt / tau_ref = 2 ms / 39 ms = 13 / 256 */
+#define WHEEL_CTRL_TI_SHIFT 4            /* dt / Ti = 2 ms / 32 ms = 1 / 2^4 */
+#define WHEEL_CTRL_I_MAX_Q10 (200L * 1024L)
+#define WHEEL_CTRL_NOMINAL_MV 7400u
+/* feed-forward duty per mm/s in Q16 at battery_mv: (400 / 720) * 7400 * 65536 / battery_mv */
+#define WHEEL_CTRL_FF_NUM 269425778UL
+
+typedef struct {
+    int16_t kp_q10;   /* kp in duty per mm/s, Q10 (kp_milli * 1024 / 1000) */
+    uint16_t ff_q16;  /* feed-forward duty per mm/s, Q16 */
+} wheel_ctrl_params_t;
+
+typedef struct {
+    int32_t ref_q8;   /* reference-model speed, mm/s Q8 */
+    int32_t integ_q10;/* integrator, duty Q10 */
+    int16_t duty;
+} wheel_ctrl_t;
+
+void wheel_ctrl_params_init(wheel_ctrl_params_t *p, uint16_t kp_milli, uint16_t battery_mv);
+void wheel_ctrl_params_set_kp(wheel_ctrl_params_t *p, uint16_t kp_milli);
+/* battery outside 5500..9000 mV (not measured, USB power) uses the nominal 7400 mV */
+void wheel_ctrl_params_set_battery(wheel_ctrl_params_t *p, uint16_t battery_mv);
+
+void wheel_ctrl_init(wheel_ctrl_t *c);
+
+/* one control period: returns the new duty (-400..400) */
+int16_t wheel_ctrl_step(wheel_ctrl_t *c, const wheel_ctrl_params_t *p, int16_t target_mmps, int16_t measured_mmps);
+
+#endif /* WHEEL_CTRL_H */

@@ -1,0 +1,347 @@
+#include "zumo_core.h"
+
+#include "zumo_core_state.h"
+
+uint16_t zumo_core_state_size(void)
+{
+    return (uint16_t)sizeof(zumo_core_t);
+}
+
+/* ------------------------------------------------------------------ transmit ring */
+
+static uint8_t tx_used(const zumo_core_t *z)
+{
+    return (uint8_t)((z->tx_head - z->tx_tail) & (ZUMO_TX_RING - 1u));
+}
+
+/* queue a whole frame or nothing: a half-sent frame would only cost the host a CRC error */
+static void send(zumo_core_t *z, uint8_t type, uint8_t seq, const uint8_t *payload, uint8_t len)
+{
+    uint8_t out[UDSSC_MAX_ENCODED_FRAME_BYTES];
+    uint8_t n = frame_encode(type, seq, payload, len, out);
+    if ((uint16_t)tx_used(z) + n > ZUMO_TX_RING - 1u) {
+        return;
+    }
+    for (uint8_t i = 0; i < n; i++) {
+        z->tx[z->tx_head] = out[i];
+        z->tx_head = (uint8_t)((z->tx_head + 1u) & (ZUMO_TX_RING - 1u));
+    }
+}
+
+uint16_t zumo_core_tx_pop(zumo_core_t *z, uint8_t *out, uint16_t max)
+{
+    uint16_t n = 0;
+    while (n < max && z->tx_tail != z->tx_head) {
+        out[n++] = z->tx[z->tx_tail];
+        z->tx_tail = (uint8_t)((z->tx_tail + 1u) & (ZUMO_TX_RING - 1u));
+    }
+    return n;
+}
+
+/* ------------------------------------------------------------------ replies */
+
+static void send_hello(zumo_core_t *z)
+{
+    udssc_hello_t m = {
+        .protocol_version = UDSSC_PROTO_VERSION,
+        .fw_major = ZUMO_FW_MAJOR,
+        .fw_minor = ZUMO_FW_MINOR,
+        .fw_patch = ZUMO_FW_PATCH,
+        .build_id = z->build_id,
+        .reset_cause = z->reset_cause,
+    };
+    uint8_t p[UDSSC_LEN_HELLO];
+    send(z, UDSSC_MSG_HELLO, 0, p, udssc_hello_encode(&m, p));
+}
+
+static void send_ack(zumo_core_t *z, uint8_t seq, uint8_t type)
+{
+    udssc_ack_t m = {.acked_seq = seq, .acked_type = type};
+    uint8_t p[UDSSC_LEN_ACK];
+    send(z, UDSSC_MSG_ACK, seq, p, udssc_ack_encode(&m, p));
+}
+
+static void send_nack(zumo_core_t *z, uint8_t seq, uint8_t type, uint8_t reason, uint8_t field_index)
+{
+    udssc_nack_t m = {.nacked_seq = seq, .nacked_type = type, .reason = reason, .field_index = field_index};
+    uint8_t p[UDSSC_LEN_NACK];
+    send(z, UDSSC_MSG_NACK, seq, p, udssc_nack_encode(&m, p));
+}
+
+static uint16_t status_flags(const zumo_core_t *z)
+{
+    uint16_t f = 0;
+    if (z->wdt.tripped) {
+        f |= UDSSC_STATUS_WATCHDOG_TRIPPED;
+    }
+    if (z->wdt.armed) {
+        f |= UDSSC_STATUS_MOTORS_ENABLED;
+    }
+    if (z->ctrl_left.duty >= WHEEL_CTRL_DUTY_MAX || z->ctrl_left.duty <= -WHEEL_CTRL_DUTY_MAX) {
+        f |= UDSSC_STATUS_SATURATED_LEFT;
+    }
+    if (z->ctrl_right.duty >= WHEEL_CTRL_DUTY_MAX || z->ctrl_right.duty <= -WHEEL_CTRL_DUTY_MAX) {
+        f |= UDSSC_STATUS_SATURATED_RIGHT;
+    }
+    if (z->battery_mv < ZUMO_LOW_BATTERY_MV) {
+        f |= UDSSC_STATUS_LOW_BATTERY;
+    }
+    if (z->rx_overflow) {
+        f |= UDSSC_STATUS_RX_OVERFLOW;
+    }
+    if (z->time_ms < ZUMO_BOOTED_MS) {
+        f |= UDSSC_STATUS_BOOTED;
+    }
+    return f;
+}
+
+static void send_telemetry(zumo_core_t *z)
+{
+    udssc_telemetry_t m = {
+        .fw_time_ms = z->time_ms,
+        .enc_left = z->enc_left,
+        .enc_right = z->enc_right,
+        .speed_left_mmps = vel_avg_mmps(&z->vel_left),
+        .speed_right_mmps = vel_avg_mmps(&z->vel_right),
+        .target_left_mmps = z->target_left_mmps,
+        .target_right_mmps = z->target_right_mmps,
+        .pwm_left = z->ctrl_left.duty,
+        .pwm_right = z->ctrl_right.duty,
+        .battery_mv = z->battery_mv,
+        .status_flags = status_flags(z),
+        .last_cmd_seq = z->last_cmd_seq,
+        .err_crc = z->rx.err_crc,
+        .err_framing = z->rx.err_framing,
+        .err_length = z->err_length,
+        .err_version = z->rx.err_version,
+        .err_unknown_type = z->err_unknown_type,
+        .err_range = z->err_range,
+        .err_encoder = z->err_encoder,
+        .watchdog_trips = z->wdt.trips,
+    };
+    uint8_t p[UDSSC_LEN_TELEMETRY];
+    send(z, UDSSC_MSG_TELEMETRY, z->telem_seq++, p, udssc_telemetry_encode(&m, p));
+}
+
+/* ------------------------------------------------------------------ commands */
+
+static void stop_motors(zumo_core_t *z)
+{
+    z->target_left_mmps = 0;
+    z->target_right_mmps = 0;
+    wheel_ctrl_init(&z->ctrl_left);
+    wheel_ctrl_init(&z->ctrl_right);
+}
+
+/* expected payload length of a host->firmware type, or -1 when it is not one */
+static int8_t command_length(uint8_t type)
+{
+    switch (type) {
+    case UDSSC_MSG_SET_WHEEL_SPEEDS: return UDSSC_LEN_SET_WHEEL_SPEEDS;
+    case UDSSC_MSG_STOP: return UDSSC_LEN_STOP;
+    case UDSSC_MSG_CONFIGURE: return UDSSC_LEN_CONFIGURE;
+    case UDSSC_MSG_PING: return UDSSC_LEN_PING;
+    case UDSSC_MSG_ENTER_BOOTLOADER: return UDSSC_LEN_ENTER_BOOTLOADER;
+    case UDSSC_MSG_REQUEST_HELLO: return UDSSC_LEN_REQUEST_HELLO;
+    default: return -1;
+    }
+}
+
+/* returns 0 when accepted, else 1 + the offending field index (out of range) */
+static uint8_t apply_command(zumo_core_t *z, uint8_t type, uint8_t seq, const uint8_t *payload)
+{
+    uint8_t bad;
+    switch (type) {
+    case UDSSC_MSG_SET_WHEEL_SPEEDS: {
+        udssc_set_wheel_speeds_t m;
+        udssc_set_wheel_speeds_decode(payload, &m);
+        if ((bad = udssc_set_wheel_speeds_check_range(&m)) != 0) {
+            return bad;
+        }
+        cmd_wdt_feed(&z->wdt);
+        if (!z->bootloader) {
+            z->target_left_mmps = m.left_mmps;
+            z->target_right_mmps = m.right_mmps;
+        }
+        break;
+    }
+    case UDSSC_MSG_STOP:
+        stop_motors(z);
+        cmd_wdt_disarm(&z->wdt);
+        break;
+    case UDSSC_MSG_CONFIGURE: {
+        udssc_configure_t m;
+        udssc_configure_decode(payload, &m);
+        if ((bad = udssc_configure_check_range(&m)) != 0) {
+            return bad;
+        }
+        z->kp_milli = m.kp_milli;
+        z->watchdog_ms = m.watchdog_ms;
+        wheel_ctrl_params_set_kp(&z->ctrl_params, m.kp_milli);
+        cmd_wdt_set_timeout(&z->wdt, (uint16_t)(m.watchdog_ms * (ZUMO_TICK_HZ / 1000u)));
+        telem_sched_set_hz(&z->telem, m.telemetry_hz);
+        break;
+    }
+    case UDSSC_MSG_PING: {
+        udssc_ping_t m;
+        udssc_ping_decode(payload, &m);
+        udssc_pong_t r = {.token = m.token, .fw_time_ms = z->time_ms};
+        uint8_t p[UDSSC_LEN_PONG];
+        send(z, UDSSC_MSG_PONG, seq, p, udssc_pong_encode(&r, p));
+        break;
+    }
+    case UDSSC_MSG_ENTER_BOOTLOADER: {
+        udssc_enter_bootloader_t m;
+        udssc_enter_bootloader_decode(payload, &m);
+        if ((bad = udssc_enter_bootloader_check_range(&m)) != 0) {
+            return bad;
+        }
+        if (z->target_left_mmps != 0 || z->target_right_mmps != 0) {
+            send_nack(z, seq, type, UDSSC_NACK_INVALID_STATE, 0);
+            return 0xFFu;
+        }
+        z->bootloader = 1;
+        stop_motors(z);
+        break;
+    }
+    case UDSSC_MSG_REQUEST_HELLO:
+        send_hello(z);
+        break;
+    default:
+        break;
+    }
+    return 0;
+}
+
+static void handle_frame(zumo_core_t *z)
+{
+    const uint8_t *f = z->rx.buf;
+    uint8_t type = f[1];
+    uint8_t seq = f[2];
+    uint8_t len = (uint8_t)(z->rx.frame_len - UDSSC_HEADER_BYTES - UDSSC_CRC_BYTES);
+    int8_t want = command_length(type);
+    if (want < 0) {
+        /* unknown, or a firmware->host type: the CRC was good, so the host deserves an answer */
+        z->err_unknown_type++;
+        send_nack(z, seq, type, UDSSC_NACK_UNKNOWN_TYPE, 0);
+        return;
+    }
+    if (len != (uint8_t)want) {
+        z->err_length++;
+        send_nack(z, seq, type, UDSSC_NACK_BAD_LENGTH, 0);
+        return;
+    }
+    uint8_t bad = apply_command(z, type, seq, f + UDSSC_HEADER_BYTES);
+    if (bad == 0xFFu) {
+        return; /* refused for the state, nack already queued */
+    }
+    if (bad != 0) {
+        z->err_range++;
+        send_nack(z, seq, type, UDSSC_NACK_OUT_OF_RANGE, (uint8_t)(bad - 1u));
+        return;
+    }
+    z->last_cmd_seq = seq;
+    switch (type) {
+    case UDSSC_MSG_SET_WHEEL_SPEEDS:
+    case UDSSC_MSG_STOP:
+    case UDSSC_MSG_CONFIGURE:
+    case UDSSC_MSG_ENTER_BOOTLOADER:
+        send_ack(z, seq, type); /* the ack = true messages of the spec */
+        break;
+    default:
+        break;
+    }
+}
+
+/* ------------------------------------------------------------------ API */
+
+void zumo_core_init(zumo_core_t *z, uint8_t reset_cause, uint32_t build_id)
+{
+    frame_rx_init(&z->rx);
+    z->tx_head = 0;
+    z->tx_tail = 0;
+    vel_avg_init(&z->vel_left);
+    vel_avg_init(&z->vel_right);
+    wheel_ctrl_init(&z->ctrl_left);
+    wheel_ctrl_init(&z->ctrl_right);
+    wheel_ctrl_params_init(&z->ctrl_params, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
+    cmd_wdt_init(&z->wdt, (uint16_t)(UDSSC_DEFAULT_WATCHDOG_MS * (ZUMO_TICK_HZ / 1000u)));
+    telem_sched_init(&z->telem, UDSSC_DEFAULT_TELEMETRY_HZ);
+    z->ticks = 0;
+    z->time_ms = 0;
+    z->build_id = build_id;
+    z->enc_left = 0;
+    z->enc_right = 0;
+    z->target_left_mmps = 0;
+    z->target_right_mmps = 0;
+    z->battery_mv = 0;
+    z->kp_milli = UDSSC_DEFAULT_KP_MILLI;
+    z->watchdog_ms = UDSSC_DEFAULT_WATCHDOG_MS;
+    z->err_length = 0;
+    z->err_unknown_type = 0;
+    z->err_range = 0;
+    z->err_encoder = 0;
+    z->last_cmd_seq = 0;
+    z->telem_seq = 0;
+    z->reset_cause = reset_cause;
+    z->rx_overflow = 0;
+    z->bootloader = 0;
+    send_hello(z);
+}
+
+void zumo_core_rx_byte(zumo_core_t *z, uint8_t byte)
+{
+    if (frame_rx_step(&z->rx, byte) == FRAME_RX_FRAME) {
+        handle_frame(z);
+    }
+}
+
+void zumo_core_note_rx_overflow(zumo_core_t *z)
+{
+    z->rx_overflow = 1;
+}
+
+void zumo_core_tick(zumo_core_t *z, int32_t enc_left_total, int32_t enc_right_total, uint16_t battery_mv,
+                    uint16_t encoder_errors)
+{
+    z->ticks++;
+    if ((z->ticks & 1u) == 0) {
+        z->time_ms++;
+    }
+    z->enc_left = enc_left_total;
+    z->enc_right = enc_right_total;
+    vel_avg_step(&z->vel_left, enc_left_total);
+    vel_avg_step(&z->vel_right, enc_right_total);
+    z->battery_mv = battery_mv;
+    z->err_encoder = encoder_errors;
+    if ((z->ticks & ZUMO_BATTERY_UPDATE_MASK) == 0) {
+        wheel_ctrl_params_set_battery(&z->ctrl_params, battery_mv);
+    }
+
+    if (cmd_wdt_step(&z->wdt)) {
+        stop_motors(z);
+    }
+    if (z->ticks % WHEEL_CTRL_TICKS == 0) {
+        wheel_ctrl_step(&z->ctrl_left, &z->ctrl_params, z->target_left_mmps, vel_avg_mmps(&z->vel_left));
+        wheel_ctrl_step(&z->ctrl_right, &z->ctrl_params, z->target_right_mmps, vel_avg_mmps(&z->vel_right));
+    }
+    if (telem_sched_step(&z->telem)) {
+        send_telemetry(z);
+    }
+}
+
+void zumo_core_pwm(const zumo_core_t *z, int16_t *left, int16_t *right)
+{
+    *left = z->ctrl_left.duty;
+    *right = z->ctrl_right.duty;
+}
+
+uint8_t zumo_core_bootloader_requested(const zumo_core_t *z)
+{
+    return z->bootloader;
+}
+
+uint32_t zumo_core_time_ms(const zumo_core_t *z)
+{
+    return z->time_ms;
+}

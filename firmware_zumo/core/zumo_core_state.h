@@ -1,0 +1,65 @@
+/*
+ * The definition of zumo_core_t. Only the core and its host tests look inside; the AVR app
+ * allocates one statically, the emulator allocates zumo_core_state_size() bytes.
+ */
+#ifndef ZUMO_CORE_STATE_H
+#define ZUMO_CORE_STATE_H
+
+#include <stdint.h>
+
+#include "cmd_wdt.h"
+#include "frame_codec.h"
+#include "telem_sched.h"
+#include "vel_avg.h"
+#include "wheel_ctrl.h"
+#include "zumo_core.h"
+
+#define ZUMO_FW_MAJOR 0u
+#define ZUMO_FW_MINOR 1u
+#define ZUMO_FW_PATCH 0u
+
+/* outgoing bytes waiting for the transport: two telemetry frames and a few replies */
+#define ZUMO_TX_RING 128u
+#define ZUMO_LOW_BATTERY_MV 6400u
+#define ZUMO_BOOTED_MS 1000u
+/* recompute the battery feed-forward every 64 ticks (32 ms): one division, not 2000 per s */
+#define ZUMO_BATTERY_UPDATE_MASK 63u
+
+struct zumo_core {
+    frame_rx_t rx;
+    uint8_t tx[ZUMO_TX_RING];
+    uint8_t tx_head;  /* next byte to write */
+    uint8_t tx_tail;  /* next byte to pop */
+
+    vel_avg_t vel_left;
+    vel_avg_t vel_right;
+    wheel_ctrl_t ctrl_left;
+    wheel_ctrl_t ctrl_right;
+    wheel_ctrl_params_t ctrl_params;
+    cmd_wdt_t wdt;
+    telem_sched_t telem;
+
+    uint32_t ticks;
+    uint32_t time_ms;
+    uint32_t build_id;
+    int32_t enc_left;
+    int32_t enc_right;
+    int16_t target_left_mmps;
+    int16_t target_right_mmps;
+    uint16_t battery_mv;
+    uint16_t kp_milli;
+    uint16_t watchdog_ms;
+
+    uint16_t err_length;
+    uint16_t err_unknown_type;
+    uint16_t err_range;
+    uint16_t err_encoder;
+
+    uint8_t last_cmd_seq;
+    uint8_t telem_seq;  /* telemetry frames carry their own sequence: gaps show lost frames */
+    uint8_t reset_cause;
+    uint8_t rx_overflow;
+    uint8_t bootloader;
+};
+
+#endif /* ZUMO_CORE_STATE_H */

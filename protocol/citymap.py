@@ -1,0 +1,301 @@
+"""The city map: roads as sequences of straight segments and tangent arcs (seed §II.C).
+
+One JSON format (``schema: udssc.map/1``), loaded by every component. Each segment stores
+its absolute start pose, so a map that was drawn or edited by hand is checked for continuity:
+a gap over 1 mm or a heading jump over 0.1° between consecutive segments is rejected,
+naming the segment. Stations ``s`` run along a road from its first segment; a closed road
+wraps at its length.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+MAX_GAP_M = 1e-3
+MAX_HEADING_JUMP_RAD = math.radians(0.1)
+
+
+class MapError(ValueError):
+    """The map file is malformed or geometrically inconsistent."""
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap to (-pi, pi]."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@dataclass(frozen=True)
+class LanePoint:
+    x_m: float
+    y_m: float
+    heading_rad: float
+    curvature_1pm: float
+
+
+@dataclass(frozen=True)
+class Projection:
+    """A pose expressed in lane coordinates."""
+
+    station_m: float
+    lateral_m: float  # left of the lane centre is positive
+    heading_error_rad: float  # pose heading minus lane heading, wrapped
+    segment_index: int
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A line (curvature 0) or an arc of signed curvature (left turn positive)."""
+
+    kind: str  # "line" | "arc"
+    x0_m: float
+    y0_m: float
+    heading0_rad: float
+    length_m: float
+    curvature_1pm: float
+
+    def point_at(self, ds: float) -> LanePoint:
+        k = self.curvature_1pm
+        h = self.heading0_rad + k * ds
+        if k == 0.0:
+            x = self.x0_m + ds * math.cos(self.heading0_rad)
+            y = self.y0_m + ds * math.sin(self.heading0_rad)
+        else:
+            x = self.x0_m + (math.sin(h) - math.sin(self.heading0_rad)) / k
+            y = self.y0_m - (math.cos(h) - math.cos(self.heading0_rad)) / k
+        return LanePoint(x, y, h, k)
+
+    def end(self) -> LanePoint:
+        return self.point_at(self.length_m)
+
+    def closest(self, x: float, y: float) -> tuple[float, float, float]:
+        """(ds along this segment, signed lateral offset, distance) of the closest point, ds clamped."""
+        k = self.curvature_1pm
+        c, s = math.cos(self.heading0_rad), math.sin(self.heading0_rad)
+        if k == 0.0:
+            ds = (x - self.x0_m) * c + (y - self.y0_m) * s
+            ds = min(max(ds, 0.0), self.length_m)
+        else:
+            r = 1.0 / k  # signed: centre lies to the left for k > 0
+            cx, cy = self.x0_m - r * s, self.y0_m + r * c
+            # angle swept from the start radius vector to the point's radius vector
+            a0 = math.atan2(self.y0_m - cy, self.x0_m - cx)
+            ap = math.atan2(y - cy, x - cx)
+            sweep = ((ap - a0) if k > 0 else (a0 - ap)) % (2 * math.pi)
+            total = self.length_m * abs(k)
+            if sweep > total:
+                # beyond the arc's end or before its start: the nearer end (in angle)
+                sweep = total if sweep - total <= 2 * math.pi - sweep else 0.0
+            ds = sweep / abs(k)
+        p = self.point_at(ds)
+        lateral = -(x - p.x_m) * math.sin(p.heading_rad) + (y - p.y_m) * math.cos(p.heading_rad)
+        return ds, lateral, math.hypot(x - p.x_m, y - p.y_m)
+
+
+@dataclass(frozen=True)
+class Road:
+    id: str
+    closed: bool
+    segments: tuple[Segment, ...]
+    lanes: tuple[float, ...] = (0.0,)  # lateral offsets of lane centres, m
+
+    @property
+    def length_m(self) -> float:
+        return sum(seg.length_m for seg in self.segments)
+
+    def _starts(self) -> list[float]:
+        out, acc = [], 0.0
+        for seg in self.segments:
+            out.append(acc)
+            acc += seg.length_m
+        return out
+
+    def normalize(self, s: float) -> float:
+        """Wrap a station onto [0, length) for a closed road; clamp for an open one."""
+        length = self.length_m
+        if self.closed:
+            return s % length
+        return min(max(s, 0.0), length)
+
+    def point_at(self, s: float) -> LanePoint:
+        """Station -> (x, y, heading, curvature) on the road centre line."""
+        s = self.normalize(s)
+        starts = self._starts()
+        for i in range(len(self.segments) - 1, -1, -1):
+            if s >= starts[i]:
+                return self.segments[i].point_at(min(s - starts[i], self.segments[i].length_m))
+        return self.segments[0].point_at(0.0)
+
+    def project(self, x: float, y: float, heading_rad: float = 0.0, near_s: float | None = None,
+                window_m: float | None = None) -> Projection:
+        """Closest point of the road to (x, y); with ``near_s`` only segments within ``window_m``."""
+        best: tuple[float, float, float, int, float] | None = None
+        for i, (seg, s0) in enumerate(zip(self.segments, self._starts(), strict=True)):
+            if near_s is not None and window_m is not None:
+                d = self.station_distance(near_s, s0, s0 + seg.length_m)
+                if d > window_m:
+                    continue
+            ds, lat, dist = seg.closest(x, y)
+            if best is None or dist < best[4] - 1e-12:
+                best = (s0 + ds, lat, seg.point_at(ds).heading_rad, i, dist)
+        if best is None:
+            return self.project(x, y, heading_rad)
+        s, lat, h, i, _ = best
+        return Projection(self.normalize(s) if self.closed else s, lat, wrap_angle(heading_rad - h), i)
+
+    def station_distance(self, s: float, a: float, b: float) -> float:
+        """Distance from station s to the interval [a, b] along the road (wrapping if closed)."""
+        if a <= s <= b:
+            return 0.0
+        d = min(abs(s - a), abs(s - b))
+        if self.closed:
+            length = self.length_m
+            d = min(d, abs(s + length - a), abs(s - length - b), abs(s - length - a), abs(s + length - b))
+        return d
+
+    def advance(self, s_from: float, s_to: float) -> float:
+        """Forward distance travelled from s_from to s_to (wrapping once on a closed road)."""
+        d = s_to - s_from
+        if self.closed and d < 0:
+            d += self.length_m
+        return d
+
+
+@dataclass(frozen=True)
+class ZoneEntry:
+    road: str
+    merge_start_m: float  # station where the merging zone begins on this road
+
+
+@dataclass(frozen=True)
+class MergingZone:
+    """A merging zone of length S and its control zones of length L on each road (seed §III.A)."""
+
+    id: str
+    length_m: float  # S
+    control_length_m: float  # L
+    entries: tuple[ZoneEntry, ...]
+
+    def entry_for(self, road: str) -> ZoneEntry | None:
+        return next((e for e in self.entries if e.road == road), None)
+
+
+@dataclass(frozen=True)
+class CityMap:
+    name: str
+    lane_width_m: float
+    roads: dict[str, Road]
+    merging_zones: tuple[MergingZone, ...]
+
+    def road(self, road_id: str) -> Road:
+        try:
+            return self.roads[road_id]
+        except KeyError:
+            raise MapError(f"map {self.name!r} has no road {road_id!r} (roads: {sorted(self.roads)})") from None
+
+    def zone_position(self, road_id: str, s: float) -> tuple[MergingZone, str, float] | None:
+        """Where station s of a road lies relative to a merging zone.
+
+        Returns (zone, region, p) with region "control" or "merge" and p the distance from the
+        control-zone entry (seed §III: p = 0 at entry, L at the merging zone, L + S at its exit),
+        or None when the station is in neither.
+        """
+        road = self.road(road_id)
+        for zone in self.merging_zones:
+            entry = zone.entry_for(road_id)
+            if entry is None:
+                continue
+            start = entry.merge_start_m - zone.control_length_m
+            p = road.advance(road.normalize(start), road.normalize(s)) if road.closed else s - start
+            if 0.0 <= p < zone.control_length_m:
+                return zone, "control", p
+            if zone.control_length_m <= p < zone.control_length_m + zone.length_m:
+                return zone, "merge", p
+        return None
+
+
+def _segment_from_json(road_id: str, index: int, d: dict) -> Segment:
+    where = f"road {road_id!r} segment {index}"
+    try:
+        x0, y0 = (float(v) for v in d["start"])
+        h0 = math.radians(float(d["heading_deg"]))
+        kind = d["type"]
+        if kind == "line":
+            length, k = float(d["length_m"]), 0.0
+        elif kind == "arc":
+            radius = float(d["radius_m"])
+            sweep = math.radians(float(d["sweep_deg"]))  # positive = left turn
+            if radius <= 0:
+                raise MapError(f"{where}: radius_m must be > 0 (got {radius})")
+            length, k = radius * abs(sweep), math.copysign(1.0 / radius, sweep)
+        else:
+            raise MapError(f"{where}: type must be 'line' or 'arc', got {kind!r}")
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, MapError):
+            raise
+        raise MapError(f"{where}: malformed ({exc})") from None
+    if not length > 0:
+        raise MapError(f"{where}: length must be > 0")
+    return Segment(kind, x0, y0, h0, length, k)
+
+
+def _check_continuity(road_id: str, segs: list[Segment], closed: bool) -> None:
+    pairs = list(zip(range(len(segs) - 1), range(1, len(segs)), strict=True))
+    if closed:
+        pairs.append((len(segs) - 1, 0))
+    for a, b in pairs:
+        e, n = segs[a].end(), segs[b]
+        gap = math.hypot(e.x_m - n.x0_m, e.y_m - n.y0_m)
+        jump = abs(wrap_angle(e.heading_rad - n.heading0_rad))
+        if gap > MAX_GAP_M:
+            raise MapError(f"road {road_id!r} segment {b}: starts {gap * 1000:.2f} mm from the end of segment {a}")
+        if jump > MAX_HEADING_JUMP_RAD:
+            raise MapError(
+                f"road {road_id!r} segment {b}: heading jumps {math.degrees(jump):.3f}° from the end of segment {a}"
+            )
+
+
+def parse_map(data: dict) -> CityMap:
+    if data.get("schema") != "udssc.map/1":
+        raise MapError(f"unsupported map schema {data.get('schema')!r} (expected 'udssc.map/1')")
+    roads: dict[str, Road] = {}
+    for r in data.get("roads", []):
+        rid = r["id"]
+        segs = [_segment_from_json(rid, i, d) for i, d in enumerate(r["segments"])]
+        if not segs:
+            raise MapError(f"road {rid!r} has no segments")
+        closed = bool(r.get("closed", False))
+        _check_continuity(rid, segs, closed)
+        lanes = tuple(float(v) for v in r.get("lane_offsets_m", [0.0]))
+        roads[rid] = Road(rid, closed, tuple(segs), lanes)
+    zones = []
+    for z in data.get("merging_zones", []):
+        entries = tuple(ZoneEntry(e["road"], float(e["merge_start_m"])) for e in z["entries"])
+        zone = MergingZone(z["id"], float(z["length_m"]), float(z["control_length_m"]), entries)
+        if not 0 < zone.length_m < zone.control_length_m:
+            raise MapError(f"merging zone {zone.id!r}: need 0 < S < L (seed §III.A)")
+        for e in entries:
+            if e.road not in roads:
+                raise MapError(f"merging zone {zone.id!r}: unknown road {e.road!r}")
+            road = roads[e.road]
+            if not road.closed and e.merge_start_m < zone.control_length_m:
+                raise MapError(f"merging zone {zone.id!r}: control zone on {e.road!r} starts before the road")
+        zones.append(zone)
+    return CityMap(data.get("name", "unnamed"), float(data.get("lane_width_m", 0.1524)), roads, tuple(zones))
+
+
+def load_map(path_or_name: str | Path) -> CityMap:
+    """Load a map file, or a bundled map by name (e.g. ``"merge"``)."""
+    p = Path(path_or_name)
+    if p.suffix != ".json" and not p.exists():
+        text = resources.files("protocol").joinpath("maps", f"{path_or_name}.json").read_text()
+    else:
+        text = p.read_text()
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise MapError(f"{path_or_name}: not JSON ({exc})") from None
+    return parse_map(data)

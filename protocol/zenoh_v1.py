@@ -1,0 +1,427 @@
+"""Zenoh contract v1 (Pi runtimes <-> mainframe): key expressions and strict JSON payloads.
+
+Every payload is a frozen dataclass with a ``SCHEMA`` string; :func:`encode` writes JSON with
+that schema; :func:`decode` accepts nothing else: wrong types, missing or unknown fields,
+NaN/inf, out-of-range values and unknown schema versions all raise :class:`PayloadError`
+with a ``kind`` so a :class:`DecodeStats` can count them. Callbacks use
+:func:`DecodeStats.decode`, which never raises. The table in ``protocol/README.md`` documents
+the same keys for humans.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import types
+import typing
+from collections import Counter
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
+from typing import Any, ClassVar, Literal, TypeVar, get_args, get_origin
+
+PREFIX = "udssc/v1"
+
+# ---------------------------------------------------------------------------- key expressions
+
+
+def key_pose(car_id: str) -> str:
+    return f"{PREFIX}/pose/{car_id}"
+
+
+def key_info(car_id: str) -> str:
+    return f"{PREFIX}/car/{car_id}/info"
+
+
+def key_telemetry(car_id: str) -> str:
+    return f"{PREFIX}/car/{car_id}/telemetry"
+
+
+def key_queue(zone_id: str) -> str:
+    return f"{PREFIX}/coord/{zone_id}/queue"
+
+
+def key_fleet_cmd(car_id: str | None = None) -> str:
+    """Fleet commands to one car, or to all cars with ``car_id=None``."""
+    return f"{PREFIX}/fleet/cmd/{car_id or 'all'}"
+
+
+def key_liveliness(car_id: str) -> str:
+    return f"{PREFIX}/alive/car/{car_id}"
+
+
+def key_sim_pose_input(car_id: str) -> str:
+    """Ground-truth-with-noise poses from the simulated motion capture, read by the mainframe."""
+    return f"{PREFIX}/sim/mocap/{car_id}"
+
+
+KEY_SAFETY_EVENTS = f"{PREFIX}/events/safety"
+KEY_FLEET_STATUS = f"{PREFIX}/fleet/status"
+# Lockstep simulation (the ready/trigger pattern of CPM Lab), per step k:
+#   world: mocap poses of step k on sim/mocap/<car>, then SimClock on KEY_SIM_CLOCK_MAINFRAME
+#   mainframe: processes them, publishes poses + queues, then SimReady("mainframe") on sim/ready/mainframe
+#   world: SimClock on KEY_SIM_CLOCK_CARS; every car ticks at t_k and answers SimReady(<car id>)
+# Zenoh delivers one session's samples in order and the router forwards FIFO per link, so what a
+# participant published before its SimReady reaches everyone before the next trigger does.
+KEY_SIM_CLOCK_MAINFRAME = f"{PREFIX}/sim/clock/mainframe"
+KEY_SIM_CLOCK_CARS = f"{PREFIX}/sim/clock/cars"
+KEY_ALL_SIM_MOCAP = f"{PREFIX}/sim/mocap/*"
+KEY_ALL_SIM_READY = f"{PREFIX}/sim/ready/*"
+KEY_ALL = f"{PREFIX}/**"
+KEY_ALL_POSES = f"{PREFIX}/pose/*"
+KEY_ALL_INFO = f"{PREFIX}/car/*/info"
+KEY_ALL_TELEMETRY = f"{PREFIX}/car/*/telemetry"
+KEY_ALL_QUEUES = f"{PREFIX}/coord/*/queue"
+KEY_ALL_LIVELINESS = f"{PREFIX}/alive/car/*"
+
+
+def key_sim_ready(participant: str) -> str:
+    """Lockstep simulation: a participant says it has consumed the inputs of a step."""
+    return f"{PREFIX}/sim/ready/{participant}"
+
+
+def car_id_from_key(key: str) -> str:
+    """The car id in a per-car key (``udssc/v1/pose/<id>``, ``udssc/v1/car/<id>/...``, liveliness)."""
+    parts = str(key).split("/")
+    for marker in ("pose", "car", "mocap"):
+        if marker in parts[2:]:
+            i = parts.index(marker, 2)
+            if i + 1 < len(parts):
+                return parts[i + 1]
+    raise PayloadError("key", f"no car id in key {key!r}")
+
+
+CAR_ID_PATTERN = "car ids are 1-32 characters of [A-Za-z0-9_-]"
+
+
+def valid_car_id(car_id: str) -> bool:
+    return 1 <= len(car_id) <= 32 and all(c.isalnum() or c in "_-" for c in car_id) and car_id.isascii()
+
+
+# ---------------------------------------------------------------------------- payloads
+
+
+def _rng(lo: float | None = None, hi: float | None = None) -> dict:
+    return {"min": lo, "max": hi}
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One rigid body from motion capture, in map coordinates, with its capture time."""
+
+    SCHEMA: ClassVar[str] = "udssc.pose/1"
+    car_id: str
+    t_capture_s: float = field(metadata=_rng(0.0))
+    x_m: float = field(metadata=_rng(-100.0, 100.0))
+    y_m: float = field(metadata=_rng(-100.0, 100.0))
+    yaw_rad: float = field(metadata=_rng(-math.pi - 1e-9, math.pi + 1e-9))
+    valid: bool = True  # False: the rigid body is missing or jumped; x/y/yaw are the last good pose
+    flags: tuple[str, ...] = ()  # e.g. ("missing",), ("jump",)
+    t_publish_s: float = field(default=0.0, metadata=_rng(0.0))
+
+
+@dataclass(frozen=True)
+class QueueEntry:
+    car_id: str
+    i: int = field(metadata=_rng(1, 10_000))  # position in the FIFO queue N(t) (seed §III.B)
+    j: int = field(metadata=_rng(1, 2))  # 1: predecessor on the same road (L_i), 2: conflicting road (C_i)
+    road: str
+    t_entry_s: float = field(metadata=_rng(0.0))
+
+
+@dataclass(frozen=True)
+class QueueSnapshot:
+    """The coordinator's FIFO queue of one merging zone; published on every change and at 10 Hz."""
+
+    SCHEMA: ClassVar[str] = "udssc.queue/1"
+    zone_id: str
+    t_s: float = field(metadata=_rng(0.0))
+    seq: int = field(metadata=_rng(0))
+    entries: tuple[QueueEntry, ...] = ()
+
+
+@dataclass(frozen=True)
+class InfoSet:
+    """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), plus what a follower needs to use it."""
+
+    SCHEMA: ClassVar[str] = "udssc.info/1"
+    car_id: str
+    t_s: float = field(metadata=_rng(0.0))
+    road: str
+    lane: int = field(metadata=_rng(0, 16))
+    zone_id: str
+    region: Literal["approach", "control", "merge", "exit"]
+    p_m: float = field(metadata=_rng(-1e3, 1e3))  # distance from the control-zone entry along the road
+    v_mps: float = field(metadata=_rng(-2.0, 2.0))
+    queue_i: int = field(metadata=_rng(0, 10_000))  # 0 = not yet in the queue
+    queue_j: int = field(metadata=_rng(0, 2))
+    t0_s: float = field(metadata=_rng(0.0))  # control-zone entry time t_i^0
+    t_m_s: float = field(metadata=_rng(0.0))  # merging-zone entry time t_i^m (0 = not yet computed)
+    t_f_s: float = field(metadata=_rng(0.0))  # merging-zone exit time t_i^f = t_m + S / v_srz
+    feasible: bool = True
+
+
+@dataclass(frozen=True)
+class CarTelemetry:
+    """What a car reports about itself at 10 Hz (fleet view, recording, safety)."""
+
+    SCHEMA: ClassVar[str] = "udssc.telemetry/1"
+    car_id: str
+    t_s: float = field(metadata=_rng(0.0))
+    state: Literal["idle", "running", "stopping", "stopped", "fault"]
+    stop_reason: str  # "" while running
+    x_m: float = field(metadata=_rng(-100.0, 100.0))
+    y_m: float = field(metadata=_rng(-100.0, 100.0))
+    yaw_rad: float = field(metadata=_rng(-4.0, 4.0))
+    v_mps: float = field(metadata=_rng(-2.0, 2.0))
+    pose_fresh: bool
+    link_ok: bool
+    battery_mv: int = field(metadata=_rng(0, 65535))
+    fw_version: str
+    sw_version: str
+    tracking_error_m: float = field(metadata=_rng(0.0, 100.0))
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FleetCommand:
+    """start / stop / estop, to one car (key with its id) or all (key .../all)."""
+
+    SCHEMA: ClassVar[str] = "udssc.fleet_cmd/1"
+    cmd: Literal["start", "stop", "estop"]
+    t_s: float = field(metadata=_rng(0.0))
+    reason: str = ""
+    scenario: str = ""
+    seq: int = field(default=0, metadata=_rng(0))
+
+
+@dataclass(frozen=True)
+class FleetCar:
+    car_id: str
+    alive: bool
+    fw_version: str
+    sw_version: str
+    battery_mv: int = field(metadata=_rng(0, 65535))
+    state: str
+    last_seen_s: float = field(metadata=_rng(0.0))
+
+
+@dataclass(frozen=True)
+class FleetStatus:
+    SCHEMA: ClassVar[str] = "udssc.fleet_status/1"
+    t_s: float = field(metadata=_rng(0.0))
+    cars: tuple[FleetCar, ...] = ()
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    SCHEMA: ClassVar[str] = "udssc.safety_event/1"
+    kind: Literal["collision", "near_miss"]
+    t_s: float = field(metadata=_rng(0.0))
+    car_a: str
+    car_b: str
+    distance_m: float = field(metadata=_rng(0.0, 1e3))
+
+
+@dataclass(frozen=True)
+class SimClock:
+    """Lockstep simulation time (CPM Lab's trigger): participants act on step ``step``."""
+
+    SCHEMA: ClassVar[str] = "udssc.sim_clock/1"
+    step: int = field(metadata=_rng(0))
+    t_s: float = field(metadata=_rng(0.0))
+    dt_s: float = field(metadata=_rng(0.0, 10.0))
+    running: bool = True
+
+
+@dataclass(frozen=True)
+class SimReady:
+    """Lockstep simulation: ``participant`` finished step ``step``."""
+
+    SCHEMA: ClassVar[str] = "udssc.sim_ready/1"
+    participant: str
+    step: int = field(metadata=_rng(0))
+    t_s: float = field(metadata=_rng(0.0))
+
+
+PAYLOADS: tuple[type, ...] = (
+    Pose, QueueSnapshot, InfoSet, CarTelemetry, FleetCommand, FleetStatus, SafetyEvent, SimClock, SimReady,
+)
+PAYLOADS_BY_SCHEMA = {cls.SCHEMA: cls for cls in PAYLOADS}
+
+# ---------------------------------------------------------------------------- strict codec
+
+
+class PayloadError(ValueError):
+    """A payload was rejected; ``kind`` is one of PAYLOAD_ERROR_KINDS."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+PAYLOAD_ERROR_KINDS = (
+    "json", "schema", "missing_field", "unknown_field", "wrong_type", "not_finite", "out_of_range", "key",
+)
+
+T = TypeVar("T")
+
+
+def _to_jsonable(value: Any) -> Any:
+    if is_dataclass(value):
+        return {f.name: _to_jsonable(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, tuple | list):
+        return [_to_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _to_jsonable(v) for k, v in value.items()}
+    return value
+
+
+def encode(payload: Any) -> bytes:
+    """JSON bytes with the payload's schema; refuses NaN/inf (a sender bug, caught at the source)."""
+    data = {"schema": type(payload).SCHEMA, **_to_jsonable(payload)}
+    return json.dumps(data, allow_nan=False, separators=(",", ":")).encode()
+
+
+def _reject_constant(name: str) -> Any:
+    raise PayloadError("not_finite", f"{name} is not a finite number")
+
+
+def _convert(value: Any, tp: Any, where: str, meta: dict) -> Any:
+    origin = get_origin(tp)
+    if origin is Literal:
+        if value not in get_args(tp) or isinstance(value, bool):
+            raise PayloadError("out_of_range", f"{where} = {value!r} is not one of {get_args(tp)}")
+        return value
+    if origin in (types.UnionType, typing.Union):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if value is None and len(args) < len(get_args(tp)):
+            return None
+        return _convert(value, args[0], where, meta)
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise PayloadError("wrong_type", f"{where} must be a list")
+        inner = get_args(tp)[0]
+        return tuple(_convert(v, inner, f"{where}[{i}]", {}) for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise PayloadError("wrong_type", f"{where} must be an object")
+        vt = get_args(tp)[1]
+        return {str(k): _convert(v, vt, f"{where}.{k}", {}) for k, v in value.items()}
+    if is_dataclass(tp):
+        return _from_dict(tp, value, where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise PayloadError("wrong_type", f"{where} must be a boolean, got {type(value).__name__}")
+        return value
+    if tp is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise PayloadError("wrong_type", f"{where} must be an integer, got {type(value).__name__}")
+    elif tp is float:
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise PayloadError("wrong_type", f"{where} must be a number, got {type(value).__name__}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise PayloadError("not_finite", f"{where} is not finite")
+    elif tp is str:
+        if not isinstance(value, str):
+            raise PayloadError("wrong_type", f"{where} must be a string, got {type(value).__name__}")
+        if len(value) > 256:
+            raise PayloadError("out_of_range", f"{where} is longer than 256 characters")
+        return value
+    lo, hi = meta.get("min"), meta.get("max")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise PayloadError("out_of_range", f"{where} = {value} is outside [{lo}, {hi}]")
+    return value
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _from_dict(cls: type[T], data: Any, where: str) -> T:
+    if not isinstance(data, dict):
+        raise PayloadError("wrong_type", f"{where} must be an object")
+    hints = _HINTS.get(cls)
+    if hints is None:
+        hints = _HINTS[cls] = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    extra = set(data) - known - {"schema"}
+    if extra:
+        raise PayloadError("unknown_field", f"{where}: unknown field(s) {sorted(extra)}")
+    kwargs = {}
+    for f in fields(cls):
+        if f.name not in data:
+            if f.default is MISSING and f.default_factory is MISSING:
+                raise PayloadError("missing_field", f"{where}: missing field {f.name!r}")
+            continue
+        kwargs[f.name] = _convert(data[f.name], hints[f.name], f"{where}.{f.name}", dict(f.metadata))
+    return cls(**kwargs)
+
+
+def decode(cls: type[T], payload: bytes | bytearray | memoryview | str) -> T:
+    """Strictly decode ``payload`` as ``cls``; raises PayloadError."""
+    try:
+        text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
+        data = json.loads(text, parse_constant=_reject_constant)
+    except PayloadError:
+        raise
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise PayloadError("json", f"not JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise PayloadError("wrong_type", "payload must be a JSON object")
+    schema = data.get("schema")
+    if schema != cls.SCHEMA:
+        raise PayloadError("schema", f"schema {schema!r} is not {cls.SCHEMA!r}")
+    return _from_dict(cls, data, cls.__name__)
+
+
+class DecodeStats:
+    """Decodes without raising and counts rejections by kind; safe inside a Zenoh callback."""
+
+    def __init__(self) -> None:
+        self.ok = 0
+        self.rejected: Counter[str] = Counter()
+        self.last_error: str = ""
+
+    def decode(self, cls: type[T], payload: Any) -> T | None:
+        try:
+            out = decode(cls, payload)
+        except PayloadError as exc:
+            self.rejected[exc.kind] += 1
+            self.last_error = str(exc)
+            return None
+        except Exception as exc:  # defensive: a decoder bug must not kill a Zenoh callback thread
+            self.rejected["internal"] += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return None
+        self.ok += 1
+        return out
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+
+# ---------------------------------------------------------------------------- session config
+
+
+def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                lease_ms: int | None = None, keep_alive: int | None = None) -> Any:
+    """Build every Zenoh config in one place: explicit endpoints, multicast scouting off."""
+    import zenoh
+
+    if mode not in ("router", "client", "peer"):
+        raise ValueError(f"zenoh mode must be router, client or peer, got {mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    if keep_alive is not None:
+        conf.insert_json5("transport/link/tx/keep_alive", str(int(keep_alive)))
+    if mode == "client":
+        # keep retrying the router instead of failing at open (a Pi boots before the mainframe)
+        conf.insert_json5("connect/timeout_ms", "-1")
+    return conf

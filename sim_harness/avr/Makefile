@@ -1,0 +1,32 @@
+# sim_harness/avr: the simavr target and the firmware emulator's motor/stepping library.
+#   build/zumo_sim          runs firmware_zumo/build/zumo.hex on a simulated ATmega32U4
+#   build/libzumo_emu.so    motor model + tick stepping around the host-built firmware core
+#   build/testfw.hex        a tiny firmware that exercises the harness without the real one
+CC ?= gcc
+CFLAGS ?= -O2 -g
+CFLAGS += -std=c11 -Wall -Wextra -Werror
+SIMAVR_LIBS := -lsimavrparts -lsimavr -lutil -lpthread -lelf -lm
+AVR_CC := avr-gcc
+AVR_CFLAGS := -mmcu=atmega32u4 -DF_CPU=16000000UL -Os -std=gnu11 -Wall -Wextra -Werror
+BUILD := build
+
+.PHONY: all clean
+all: $(BUILD)/zumo_sim $(BUILD)/libzumo_emu.so $(BUILD)/testfw.hex
+
+$(BUILD):
+	mkdir -p $@
+
+$(BUILD)/zumo_sim: zumo_sim.c motor_model.c motor_model.h | $(BUILD)
+	$(CC) $(CFLAGS) -I/usr/include/simavr -o $@ zumo_sim.c motor_model.c $(SIMAVR_LIBS)
+
+$(BUILD)/libzumo_emu.so: emu.c motor_model.c motor_model.h | $(BUILD)
+	$(CC) $(CFLAGS) -fPIC -shared -o $@ emu.c motor_model.c -lm
+
+$(BUILD)/testfw.elf: testfw/testfw.c | $(BUILD)
+	$(AVR_CC) $(AVR_CFLAGS) -o $@ $<
+
+$(BUILD)/testfw.hex: $(BUILD)/testfw.elf
+	avr-objcopy -O ihex -R .eeprom $< $@
+
+clean:
+	rm -rf $(BUILD)

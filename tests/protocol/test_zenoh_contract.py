@@ -1,0 +1,110 @@
+"""Zenoh contract v1: strict payload decoding and the key expressions."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from protocol import zenoh_v1 as z
+
+POSE = z.Pose("car3", 12.5, 0.25, -0.5, 1.0)
+INFO = z.InfoSet("car3", 3.0, "main", 0, "merge1", "control", 0.4, 0.2, 2, 1, 1.0, 6.0, 8.0, True)
+TELEM = z.CarTelemetry("car3", 1.0, "running", "", 0.1, 0.2, 0.3, 0.2, True, True, 7400, "0.1.0", "0.1.0", 0.004,
+                       {"crc": 1})
+QUEUE = z.QueueSnapshot(
+    "merge1", 2.0, 7, (z.QueueEntry("a", 1, 1, "main", 1.0), z.QueueEntry("b", 2, 2, "secondary", 1.5))
+)
+SAMPLES = [
+    POSE, INFO, TELEM, QUEUE,
+    z.FleetCommand("estop", 1.0, "test"),
+    z.SafetyEvent("near_miss", 1, "a", "b", 0.12),
+    z.FleetStatus(1.0, (z.FleetCar("a", True, "1.0.0", "0.1.0", 7400, "running", 0.9),)),
+    z.SimClock(3, 0.06, 0.02),
+    z.SimReady("mainframe", 3, 0.06),
+]
+
+
+@pytest.mark.parametrize("payload", SAMPLES, ids=lambda p: type(p).__name__)
+def test_that_every_payload_round_trips(payload) -> None:
+    assert z.decode(type(payload), z.encode(payload)) == payload
+
+
+def _mutated(payload, **changes) -> bytes:
+    data = json.loads(z.encode(payload))
+    data.update(changes)
+    return json.dumps(data).encode()
+
+
+@pytest.mark.parametrize(
+    ("payload", "kind"),
+    [
+        (b"not json", "json"),
+        (b"[1, 2]", "wrong_type"),
+        (_mutated(POSE, schema="udssc.pose/2"), "schema"),
+        (_mutated(POSE, x_m="0.1"), "wrong_type"),
+        (_mutated(POSE, valid=1), "wrong_type"),
+        (_mutated(POSE, x_m=1e6), "out_of_range"),
+        (_mutated(POSE, surprise=1), "unknown_field"),
+        (json.dumps({k: v for k, v in json.loads(z.encode(POSE)).items() if k != "x_m"}).encode(), "missing_field"),
+        (z.encode(POSE).replace(b'"x_m":0.25', b'"x_m":NaN'), "not_finite"),
+        (z.encode(POSE).replace(b'"x_m":0.25', b'"x_m":Infinity'), "not_finite"),
+        (_mutated(INFO, region="parking"), "out_of_range"),
+        (_mutated(INFO, queue_j=3), "out_of_range"),
+        (_mutated(QUEUE, entries=[{"car_id": "a", "i": 1, "j": 1, "road": "main"}]), "missing_field"),
+        (_mutated(TELEM, counters={"crc": 1.5}), "wrong_type"),
+    ],
+)
+def test_that_bad_payloads_are_rejected_with_a_typed_kind(payload, kind) -> None:
+    cls = type(POSE) if b"udssc.pose" in payload or payload in (b"not json", b"[1, 2]") else None
+    cls = cls or next(type(p) for p in SAMPLES if type(p).SCHEMA.encode() in payload)
+    with pytest.raises(z.PayloadError) as err:
+        z.decode(cls, payload)
+    assert err.value.kind == kind
+    stats = z.DecodeStats()
+    assert stats.decode(cls, payload) is None
+    assert stats.rejected[kind] == 1 and stats.ok == 0
+
+
+@settings(max_examples=300)
+@given(st.binary(max_size=300))
+def test_that_arbitrary_bytes_never_escape_decode_stats(data) -> None:
+    stats = z.DecodeStats()
+    for cls in z.PAYLOADS:
+        stats.decode(cls, data)
+    assert stats.rejected.get("internal", 0) == 0
+    assert stats.ok + stats.rejected_total == len(z.PAYLOADS)
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    max_leaves=6,
+)
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from([f.name for f in z.fields(z.InfoSet)]), json_values))
+def test_that_arbitrary_json_objects_are_decoded_or_rejected_never_crash(obj) -> None:
+    stats = z.DecodeStats()
+    out = stats.decode(z.InfoSet, json.dumps({"schema": z.InfoSet.SCHEMA, **obj}))
+    assert stats.rejected.get("internal", 0) == 0
+    if out is not None:
+        assert math.isfinite(out.p_m) and 0 <= out.queue_j <= 2
+
+
+def test_that_encode_refuses_nan() -> None:
+    with pytest.raises(ValueError):
+        z.encode(z.Pose("a", 0.0, float("nan"), 0.0, 0.0))
+
+
+def test_key_expressions_and_car_ids() -> None:
+    assert z.key_pose("c1") == "udssc/v1/pose/c1"
+    assert z.key_fleet_cmd(None) == "udssc/v1/fleet/cmd/all"
+    for key in (z.key_pose("c1"), z.key_info("c1"), z.key_telemetry("c1"), z.key_liveliness("c1"),
+                z.key_sim_pose_input("c1")):
+        assert z.car_id_from_key(key) == "c1"
+    assert z.valid_car_id("car_07") and not z.valid_car_id("car/7") and not z.valid_car_id("")
