@@ -157,6 +157,11 @@ class InfoSet:
     t_m_s: float = field(metadata=_rng(0.0))  # merging-zone entry time t_i^m (0 = not yet computed)
     t_f_s: float = field(metadata=_rng(0.0))  # merging-zone exit time t_i^f = t_m + S / v_srz
     feasible: bool = True
+    # the virtual robot the car tracks (its commanded profile), same p origin as p_m
+    p_ref_m: float = field(default=0.0, metadata=_rng(-1e3, 1e3))
+    v_ref_mps: float = field(default=0.0, metadata=_rng(-2.0, 2.0))
+    u_ref_mps2: float = field(default=0.0, metadata=_rng(-20.0, 20.0))
+    controller: str = ""  # "optimal" | "baseline"
 
 
 @dataclass(frozen=True)
@@ -240,6 +245,9 @@ class SimReady:
     participant: str
     step: int = field(metadata=_rng(0))
     t_s: float = field(metadata=_rng(0.0))
+    # bytes the participant has written to its serial port so far: the simulator waits for them to
+    # reach the firmware target before stepping it (a pty delivers asynchronously)
+    serial_bytes_written: int = field(default=0, metadata=_rng(0))
 
 
 PAYLOADS: tuple[type, ...] = (

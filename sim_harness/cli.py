@@ -1,0 +1,80 @@
+"""``udssc sim merge ...``: the simulation commands."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from sim_harness.report import WALL_CLOCK_FIELDS
+
+
+def _merge_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="udssc sim merge",
+                                description="The seed's ten-car merging experiment, end to end, with no cars.")
+    p.add_argument("--scenario", default="merge", help="scenario name or TOML path (default: merge)")
+    p.add_argument("--controller", choices=("optimal", "baseline"), default="optimal")
+    p.add_argument("--compare", action="store_true", help="run both controllers with the same seed")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--firmware", choices=("emulator", "simavr"), default="emulator")
+    p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
+    p.add_argument("--realtime", action="store_true", help="run at wall-clock speed (default: as fast as possible)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="keep the cars looping for S simulated seconds (default: until all have merged)")
+    p.add_argument("--cars-main", type=int, help="cars on the main road (default: scenario)")
+    p.add_argument("--cars-secondary", type=int, help="cars on the secondary road (default: scenario)")
+    p.add_argument("--out", type=Path, default=Path("out/merge"), help="output folder (default: out/merge)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def merge_main(argv: list[str]) -> int:
+    from sim_harness import figures
+    from sim_harness.merge import SimError, run_merge, summary_table
+    from sim_harness.scenario import ScenarioError, load_scenario
+
+    args = _merge_parser().parse_args(argv)
+    try:
+        sc = load_scenario(args.scenario)
+        if args.seed is not None:
+            sc = dataclasses.replace(sc, seed=args.seed)
+        sc = sc.with_cars(args.cars_main, args.cars_secondary)
+        sc.validate_against_map()
+        if sc.main.cars + sc.secondary.cars > 35:
+            raise ScenarioError("at most 35 cars (the UDSSC fleet)")
+    except ScenarioError as exc:
+        print(f"udssc sim merge: {exc}", file=sys.stderr)
+        return 2
+    controllers = ["baseline", "optimal"] if args.compare else [args.controller]
+    reports = []
+    for controller in controllers:
+        try:
+            rep = run_merge(sc, controller=controller, firmware=args.firmware, out_dir=args.out,
+                            zenoh_listen=args.zenoh_listen, realtime=args.realtime, duration_s=args.duration,
+                            progress=not args.no_progress)
+        except SimError as exc:
+            print(f"udssc sim merge ({controller}): {exc}", file=sys.stderr)
+            return 1
+        name = f"report-{controller}.json" if args.compare else "report.json"
+        (args.out / name).write_text(json.dumps(rep, indent=1) + "\n")
+        reports.append(rep)
+    figures.plot_trajectories(reports, args.out / "trajectories.png")
+    figures.plot_soc(reports, args.out / "soc.png")
+    print(summary_table(reports))
+    print(f"outputs in {args.out}/ (reports, trajectories.png, soc.png, run.mcap); "
+          f"fields that depend on the wall clock: {', '.join(WALL_CLOCK_FIELDS)}")
+    ok = all(r["all_merged"] and r["collisions"] == 0 for r in reports)
+    return 0 if ok else 3
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: udssc sim merge [options]   (udssc sim merge --help)")
+        return 0 if argv else 2
+    if argv[0] == "merge":
+        return merge_main(argv[1:])
+    print(f"udssc sim: unknown command {argv[0]!r} (known: merge)", file=sys.stderr)
+    return 2

@@ -1,0 +1,91 @@
+"""World simulator: body kinematics, virtual motion capture, battery model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
+
+TRACK_M = 0.09
+
+
+def test_that_equal_wheel_speeds_drive_straight() -> None:
+    body = Body(0.0, 0.0, math.radians(30))
+    for _ in range(1000):
+        body.integrate(0.2, 0.2, TRACK_M, 0.001)
+    assert body.x_m == pytest.approx(0.2 * math.cos(math.radians(30)), abs=1e-12)
+    assert body.y_m == pytest.approx(0.2 * math.sin(math.radians(30)), abs=1e-12)
+    assert body.odometer_m == pytest.approx(0.2)
+
+
+def test_that_different_wheel_speeds_follow_the_circle_of_the_kinematics() -> None:
+    # R = (d/2)(vR + vL)/(vR - vL) with the track width d (REFERENCE §1 erratum)
+    v_left, v_right = 0.1, 0.3
+    radius = TRACK_M / 2 * (v_right + v_left) / (v_right - v_left)
+    omega = (v_right - v_left) / TRACK_M
+    body = Body(0.0, 0.0, 0.0)
+    steps = round(math.pi / omega / 0.001)  # half a turn
+    for _ in range(steps):
+        body.integrate(v_left, v_right, TRACK_M, 0.001)
+    t = steps * 0.001
+    assert body.x_m == pytest.approx(radius * math.sin(omega * t), abs=1e-9)
+    assert body.y_m == pytest.approx(radius * (1 - math.cos(omega * t)), abs=1e-9)
+    assert body.omega_radps == pytest.approx(omega)
+
+
+def test_mocap_rate_latency_and_noise() -> None:
+    params = MocapParams(rate_hz=100.0, noise_pos_m=0.001, noise_yaw_rad=math.radians(0.5), latency_s=0.005)
+    mocap = VirtualMocap(params, np.random.default_rng(7))
+    bodies = [Body(1.0, 2.0, 0.5)]
+    delivered = []
+    for k in range(1, 2001):  # 2 s at 1 kHz
+        t = k * 0.001
+        mocap.capture(t, bodies)
+        frames = mocap.deliver(t)
+        for f in frames:
+            assert t - f.t_capture_s >= params.latency_s - 1e-9  # never before its latency
+            assert t - f.t_capture_s < params.latency_s + 0.001 + 1e-9  # and as soon as it is due
+        delivered += frames
+    assert len(delivered) == pytest.approx(200, abs=1)
+    dx = np.array([f.x_m - 1.0 for f in delivered])
+    dyaw = np.array([f.yaw_rad - 0.5 for f in delivered])
+    assert 0.0007 < dx.std() < 0.0013
+    assert math.radians(0.35) < dyaw.std() < math.radians(0.65)
+    gaps = np.diff([f.t_capture_s for f in delivered])
+    assert np.allclose(gaps, 0.01)
+
+
+def test_that_the_same_seed_gives_the_same_frames() -> None:
+    def run(seed: int) -> list:
+        mocap = VirtualMocap(MocapParams(), np.random.default_rng(seed))
+        out = []
+        for k in range(1, 101):
+            mocap.capture(k * 0.001, [Body(0, 0, 0)])
+            out += mocap.deliver(k * 0.001)
+        return out
+
+    assert run(3) == run(3)
+    assert run(3) != run(4)
+
+
+def test_mocap_parameters_catch_unit_mistakes() -> None:
+    with pytest.raises(ValueError, match="degrees"):
+        MocapParams(noise_yaw_rad=0.5 * 180 / math.pi)
+    with pytest.raises(ValueError, match="milliseconds"):
+        MocapParams(latency_s=5.0)
+
+
+def test_that_holding_still_under_power_costs_more_than_cruising() -> None:
+    params = BatteryParams.load()
+    stalled, cruising = Battery(params), Battery(params)
+    for _ in range(1000):
+        stalled.step((200, 200), (0.0, 0.0), 0.001)
+        cruising.step((200, 200), (0.36, 0.36), 0.001)  # free-running speed at half duty
+    assert stalled.drawn_mah > cruising.drawn_mah > 0
+    idle = Battery(params)
+    idle.step((0, 0), (0.0, 0.0), 3600.0)
+    assert idle.drawn_mah == pytest.approx(1000 * params.electronics_current_a)
+    assert idle.soc == pytest.approx(1 - params.electronics_current_a * 1000 / params.capacity_mah)
