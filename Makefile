@@ -32,7 +32,9 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
-firmware:
+# the AVR .hex (what gets flashed) and the host build of the same core (host tests, emulator)
+firmware: apt-deps
+	$(MAKE) -C firmware_zumo all size host
 
 check-generated: venv
 	$(PY) -m protocol.gen --check

@@ -330,6 +330,11 @@ void zumo_core_tick(zumo_core_t *z, int32_t enc_left_total, int32_t enc_right_to
     }
 }
 
+uint16_t zumo_core_tx_pending(const zumo_core_t *z)
+{
+    return tx_used(z);
+}
+
 void zumo_core_pwm(const zumo_core_t *z, int16_t *left, int16_t *right)
 {
     *left = z->ctrl_left.duty;

@@ -44,6 +44,9 @@ void zumo_core_tick(zumo_core_t *z, int32_t enc_left_total, int32_t enc_right_to
 /* take up to max pending transmit bytes; returns how many were copied */
 uint16_t zumo_core_tx_pop(zumo_core_t *z, uint8_t *out, uint16_t max);
 
+/* bytes still waiting in the core's transmit queue (added to the fixed API) */
+uint16_t zumo_core_tx_pending(const zumo_core_t *z);
+
 /* current PWM duty, -400..400 (sign = direction) */
 void zumo_core_pwm(const zumo_core_t *z, int16_t *left, int16_t *right);
 

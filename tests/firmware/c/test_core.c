@@ -1,0 +1,398 @@
+#include <string.h>
+
+#include "check.h"
+#include "cmd_wdt.h"
+#include "core_helpers.h"
+#include "telem_sched.h"
+
+/* one instance, reset per test: a failing CHECK returns early and must not leak */
+static zumo_core_t core_storage;
+
+static zumo_core_t *new_core(void)
+{
+    zumo_core_t *z = &core_storage;
+    memset(z, 0xA5, sizeof *z); /* init must set every field it relies on */
+    zumo_core_init(z, 0x08, 0xDEADBEEFu);
+    core_drain(z);
+    return z;
+}
+
+static void tick_n(zumo_core_t *z, int n)
+{
+    for (int i = 0; i < n; i++) {
+        zumo_core_tick(z, z->enc_left, z->enc_right, 7400, 0);
+        core_drain(z);
+    }
+}
+
+TEST(test_that_the_state_size_is_the_struct_size)
+{
+    CHECK_EQ(zumo_core_state_size(), sizeof(zumo_core_t));
+}
+
+TEST(test_that_a_hello_with_build_id_and_reset_cause_is_queued_at_boot)
+{
+    zumo_core_t *z = &core_storage;
+    out_frame_t f[4];
+
+    zumo_core_init(z, 0x08, 0xDEADBEEFu);
+    int n = core_take_frames(z, f, 4);
+
+    CHECK_EQ(n, 1);
+    CHECK_EQ(f[0].type, UDSSC_MSG_HELLO);
+    udssc_hello_t h;
+    udssc_hello_decode(f[0].payload, &h);
+    CHECK_EQ(h.protocol_version, UDSSC_PROTO_VERSION);
+    CHECK_EQ(h.build_id, 0xDEADBEEFu);
+    CHECK_EQ(h.reset_cause, 0x08);
+}
+
+TEST(test_that_set_wheel_speeds_is_acked_and_sets_the_targets)
+{
+    zumo_core_t *z = new_core();
+    out_frame_t f[4];
+
+    core_send_speeds(z, 17, 300, -250);
+    int n = core_take_frames(z, f, 4);
+
+    CHECK_EQ(n, 1);
+    CHECK_EQ(f[0].type, UDSSC_MSG_ACK);
+    CHECK_EQ(f[0].payload[0], 17);
+    CHECK_EQ(f[0].payload[1], UDSSC_MSG_SET_WHEEL_SPEEDS);
+    CHECK_EQ(z->target_left_mmps, 300);
+    CHECK_EQ(z->target_right_mmps, -250);
+    CHECK_EQ(z->last_cmd_seq, 17);
+}
+
+TEST(test_that_watchdog_trips_at_exactly_the_timeout_in_ticks_and_not_before)
+{
+    zumo_core_t *z = new_core();
+    core_send_speeds(z, 1, 300, 300);
+    const int timeout_ticks = UDSSC_DEFAULT_WATCHDOG_MS * 2;
+
+    tick_n(z, timeout_ticks - 1);
+    int16_t l_before, r_before;
+    zumo_core_pwm(z, &l_before, &r_before);
+    uint8_t tripped_before = z->wdt.tripped;
+    tick_n(z, 1);
+    int16_t l_after, r_after;
+    zumo_core_pwm(z, &l_after, &r_after);
+
+    CHECK_EQ(tripped_before, 0);
+    CHECK(l_before > 0 && r_before > 0);
+    CHECK_EQ(z->wdt.tripped, 1);
+    CHECK_EQ(z->wdt.trips, 1);
+    CHECK_EQ(l_after, 0);
+    CHECK_EQ(r_after, 0);
+    CHECK_EQ(z->target_left_mmps, 0);
+}
+
+TEST(test_that_telemetry_flags_the_trip_and_counts_it)
+{
+    zumo_core_t *z = new_core();
+    core_send_speeds(z, 1, 200, 200);
+    tick_n(z, UDSSC_DEFAULT_WATCHDOG_MS * 2);
+    udssc_telemetry_t t;
+
+    int found = core_next_telemetry(z, &t, 100);
+
+    CHECK(found);
+    CHECK(t.status_flags & UDSSC_STATUS_WATCHDOG_TRIPPED);
+    CHECK(!(t.status_flags & UDSSC_STATUS_MOTORS_ENABLED));
+    CHECK_EQ(t.watchdog_trips, 1);
+    CHECK_EQ(t.target_left_mmps, 0);
+}
+
+TEST(test_that_the_next_set_wheel_speeds_resumes_after_a_trip)
+{
+    zumo_core_t *z = new_core();
+    core_send_speeds(z, 1, 300, 300);
+    tick_n(z, 400);
+
+    core_send_speeds(z, 2, 150, 150);
+    tick_n(z, 8);
+    int16_t l, r;
+    zumo_core_pwm(z, &l, &r);
+
+    CHECK_EQ(z->wdt.tripped, 0);
+    CHECK_EQ(z->target_left_mmps, 150);
+    CHECK(l > 0 && r > 0);
+    CHECK_EQ(z->wdt.trips, 1);
+}
+
+TEST(test_that_commands_keep_the_watchdog_from_tripping)
+{
+    zumo_core_t *z = new_core();
+
+    for (int i = 0; i < 20; i++) {
+        core_send_speeds(z, (uint8_t)i, 300, 300);
+        tick_n(z, 399);
+    }
+
+    CHECK_EQ(z->wdt.trips, 0);
+    CHECK_EQ(z->wdt.tripped, 0);
+}
+
+TEST(test_that_configure_changes_the_watchdog_timeout)
+{
+    zumo_core_t *z = new_core();
+    core_send_configure(z, 1, 600, 50, 50);
+    core_send_speeds(z, 2, 300, 300);
+
+    tick_n(z, 99);
+    uint8_t before = z->wdt.tripped;
+    tick_n(z, 1);
+
+    CHECK_EQ(before, 0);
+    CHECK_EQ(z->wdt.tripped, 1);
+}
+
+TEST(test_that_after_reset_the_watchdog_reads_tripped_but_counts_no_trip)
+{
+    zumo_core_t *z = new_core();
+
+    tick_n(z, 4000);
+
+    CHECK_EQ(z->wdt.tripped, 1);
+    CHECK_EQ(z->wdt.trips, 0);
+}
+
+TEST(test_that_stop_zeroes_the_pwm_at_once_and_disarms_the_watchdog)
+{
+    zumo_core_t *z = new_core();
+    core_send_speeds(z, 1, 300, 300);
+    tick_n(z, 40);
+    out_frame_t f[4];
+
+    core_send(z, UDSSC_MSG_STOP, 2, NULL, 0);
+    int16_t l, r;
+    zumo_core_pwm(z, &l, &r);
+    int n = core_take_frames(z, f, 4);
+    tick_n(z, 1000);
+
+    CHECK_EQ(l, 0);
+    CHECK_EQ(r, 0);
+    CHECK_EQ(n, 1);
+    CHECK_EQ(f[0].type, UDSSC_MSG_ACK);
+    CHECK_EQ(z->wdt.trips, 0);
+}
+
+static int ticks_between_telemetry(zumo_core_t *z, int frames, int *first_gap)
+{
+    int last = -1, gap = -1, ticks = 0, seen = 0;
+    *first_gap = -1;
+    out_frame_t f[8];
+    while (seen < frames && ticks < 100000) {
+        zumo_core_tick(z, 0, 0, 7400, 0);
+        ticks++;
+        int n = core_take_frames(z, f, 8);
+        for (int k = 0; k < n; k++) {
+            if (f[k].type != UDSSC_MSG_TELEMETRY) {
+                continue;
+            }
+            if (last >= 0) {
+                int g = ticks - last;
+                if (gap >= 0 && g != gap) {
+                    return -1; /* uneven spacing */
+                }
+                gap = g;
+            } else {
+                *first_gap = ticks;
+            }
+            last = ticks;
+            seen++;
+        }
+    }
+    return gap;
+}
+
+TEST(test_that_telemetry_frames_are_2000_over_hz_ticks_apart)
+{
+    const uint8_t rates[] = {1, 4, 10, 25, 50, 100};
+    for (unsigned i = 0; i < sizeof rates; i++) {
+        zumo_core_t *z = new_core();
+        if (rates[i] != UDSSC_DEFAULT_TELEMETRY_HZ) {
+            core_send_configure(z, 1, 600, 200, rates[i]);
+            core_drain(z);
+        }
+        int first;
+
+        int gap = ticks_between_telemetry(z, 4, &first);
+
+        CHECK_EQ(gap, 2000 / rates[i]);
+        CHECK_EQ(first, 2000 / rates[i]);
+        }
+}
+
+TEST(test_that_rates_that_do_not_divide_2000_average_to_the_rate)
+{
+    telem_sched_t t;
+    telem_sched_init(&t, 3);
+    int frames = 0;
+
+    for (int i = 0; i < 20000; i++) {
+        frames += telem_sched_step(&t);
+    }
+
+    CHECK_EQ(frames, 30);
+}
+
+TEST(test_that_out_of_range_commands_change_nothing)
+{
+    zumo_core_t *z = new_core();
+    core_send_speeds(z, 1, 100, 100);
+    core_drain(z);
+    out_frame_t f[4];
+
+    core_send_speeds(z, 2, 801, 0);
+    core_send_configure(z, 3, 600, 49, 50);
+    int n = core_take_frames(z, f, 4);
+
+    CHECK_EQ(n, 2);
+    CHECK_EQ(f[0].type, UDSSC_MSG_NACK);
+    CHECK_EQ(f[0].payload[2], UDSSC_NACK_OUT_OF_RANGE);
+    CHECK_EQ(f[0].payload[3], 0);
+    CHECK_EQ(f[1].payload[3], 1);
+    CHECK_EQ(z->target_left_mmps, 100);
+    CHECK_EQ(z->wdt.timeout_ticks, 400);
+    CHECK_EQ(z->last_cmd_seq, 1);
+    CHECK_EQ(z->err_range, 2);
+}
+
+TEST(test_that_enter_bootloader_while_moving_is_refused_as_invalid_state)
+{
+    zumo_core_t *z = new_core();
+    core_send_speeds(z, 1, 100, 100);
+    core_drain(z);
+    uint8_t p[2] = {0x07, 0xB0};
+    out_frame_t f[4];
+
+    core_send(z, UDSSC_MSG_ENTER_BOOTLOADER, 2, p, 2);
+    int n = core_take_frames(z, f, 4);
+
+    CHECK_EQ(n, 1);
+    CHECK_EQ(f[0].type, UDSSC_MSG_NACK);
+    CHECK_EQ(f[0].payload[2], UDSSC_NACK_INVALID_STATE);
+    CHECK_EQ(zumo_core_bootloader_requested(z), 0);
+}
+
+TEST(test_that_enter_bootloader_when_stopped_is_acked_and_holds_the_motors)
+{
+    zumo_core_t *z = new_core();
+    uint8_t p[2] = {0x07, 0xB0};
+    out_frame_t f[4];
+
+    core_send(z, UDSSC_MSG_ENTER_BOOTLOADER, 9, p, 2);
+    int n = core_take_frames(z, f, 4);
+    core_send_speeds(z, 10, 300, 300);
+    tick_n(z, 40);
+    int16_t l, r;
+    zumo_core_pwm(z, &l, &r);
+
+    CHECK_EQ(n, 1);
+    CHECK_EQ(f[0].type, UDSSC_MSG_ACK);
+    CHECK_EQ(f[0].payload[0], 9);
+    CHECK(zumo_core_bootloader_requested(z));
+    CHECK_EQ(l, 0);
+    CHECK_EQ(r, 0);
+}
+
+TEST(test_that_ping_is_answered_with_token_and_time)
+{
+    zumo_core_t *z = new_core();
+    tick_n(z, 2468);
+    uint8_t p[4] = {0x04, 0x03, 0x02, 0x01};
+    out_frame_t f[4];
+
+    core_send(z, UDSSC_MSG_PING, 5, p, 4);
+    int n = core_take_frames(z, f, 4);
+
+    CHECK_EQ(n, 1);
+    CHECK_EQ(f[0].type, UDSSC_MSG_PONG);
+    udssc_pong_t pong;
+    udssc_pong_decode(f[0].payload, &pong);
+    CHECK_EQ(pong.token, 0x01020304u);
+    CHECK_EQ(pong.fw_time_ms, 1234);
+}
+
+TEST(test_that_telemetry_reports_encoders_battery_flags_and_counters)
+{
+    zumo_core_t *z = new_core();
+    zumo_core_note_rx_overflow(z);
+    zumo_core_rx_byte(z, 0x09);  /* cobs code past the end */
+    zumo_core_rx_byte(z, 0x00);
+    udssc_telemetry_t t;
+    for (int i = 0; i < 39; i++) {
+        zumo_core_tick(z, 1000 + i, -2000 - i, 6300, 3);
+    }
+
+    int found = core_next_telemetry(z, &t, 2);
+
+    CHECK(found);
+    CHECK_EQ(t.enc_left, 1038);
+    CHECK_EQ(t.enc_right, -2038);
+    CHECK_EQ(t.battery_mv, 7400); /* core_next_telemetry ticks with 7400 */
+    CHECK_EQ(t.err_encoder, 0);
+    CHECK_EQ(t.err_framing, 1);
+    CHECK(t.status_flags & UDSSC_STATUS_RX_OVERFLOW);
+    CHECK(t.status_flags & UDSSC_STATUS_BOOTED);
+    CHECK(t.status_flags & UDSSC_STATUS_WATCHDOG_TRIPPED);
+    CHECK_EQ(t.fw_time_ms, 20);
+}
+
+TEST(test_that_low_battery_and_encoder_errors_reach_the_telemetry)
+{
+    zumo_core_t *z = new_core();
+    out_frame_t f[8];
+    udssc_telemetry_t t = {0};
+    int found = 0;
+
+    for (int i = 0; i < 40 && !found; i++) {
+        zumo_core_tick(z, 0, 0, 6300, 5);
+        int n = core_take_frames(z, f, 8);
+        for (int k = 0; k < n; k++) {
+            if (f[k].type == UDSSC_MSG_TELEMETRY) {
+                udssc_telemetry_decode(f[k].payload, &t);
+                found = 1;
+            }
+        }
+    }
+
+    CHECK(found);
+    CHECK(t.status_flags & UDSSC_STATUS_LOW_BATTERY);
+    CHECK_EQ(t.err_encoder, 5);
+    CHECK_EQ(t.battery_mv, 6300);
+}
+
+TEST(test_that_the_booted_flag_clears_after_one_second)
+{
+    zumo_core_t *z = new_core();
+    tick_n(z, 2000);
+    udssc_telemetry_t t;
+
+    int found = core_next_telemetry(z, &t, 100);
+
+    CHECK(found);
+    CHECK(!(t.status_flags & UDSSC_STATUS_BOOTED));
+}
+
+TEST(test_that_a_full_transmit_queue_drops_whole_frames_only)
+{
+    zumo_core_t *z = new_core();
+    uint8_t p[4] = {1, 2, 3, 4};
+    for (int i = 0; i < 20; i++) {
+        core_send(z, UDSSC_MSG_PING, (uint8_t)i, p, 4);
+    }
+    out_frame_t f[32];
+
+    uint16_t pending = zumo_core_tx_pending(z);
+    int n = core_take_frames(z, f, 32);
+
+    CHECK(pending <= ZUMO_TX_RING - 1);
+    CHECK(n >= 5);
+    CHECK(n < 20);
+    for (int k = 0; k < n; k++) {
+        CHECK_EQ(f[k].type, UDSSC_MSG_PONG);
+        CHECK_EQ(f[k].seq, k);
+    }
+}
