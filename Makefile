@@ -35,6 +35,7 @@ $(VENV)/.installed: pyproject.toml
 # the AVR .hex (what gets flashed) and the host build of the same core (host tests, emulator)
 firmware: apt-deps
 	$(MAKE) -C firmware_zumo all size host
+	$(MAKE) -C sim_harness/avr
 
 check-generated: venv
 	$(PY) -m protocol.gen --check

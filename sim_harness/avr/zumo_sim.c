@@ -120,6 +120,11 @@ static void reply(const char *fmt, ...) {
 }
 
 static void quiet_logger(avr_t *avr, const int level, const char *format, va_list ap) {
+    /* Timer1 mode 8 is expected to be unmodelled (we read OCR1x ourselves): say so once */
+    static int ocr_warned;
+    if (strstr(format, "UNSUPPORTED")) {
+        if (ocr_warned++) return;
+    }
     if (level <= LOG_WARNING && (!avr || avr->log >= level)) vfprintf(stderr, format, ap);
 }
 
@@ -166,8 +171,13 @@ static void restore_pins(void) {
 }
 
 static void set_battery(double mv) {
+    /* the real ADC gives floor(Vin * 1024 / AVCC); simavr 1.6 computes Vin * 1023 / AVCC, so hand it
+     * the smallest millivolt value that makes it produce the hardware's reading */
     S.battery_mv = mv;
-    avr_raise_irq(avr_io_getirq(S.avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC6), (uint32_t)(mv / 2.0 + 0.5));
+    double raw = floor(mv / 2.0 * 1024.0 / 5000.0);
+    if (raw > 1023.0) raw = 1023.0;
+    uint32_t pin_mv = (uint32_t)ceil(raw * 5000.0 / 1023.0);
+    avr_raise_irq(avr_io_getirq(S.avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC6), pin_mv);
 }
 
 /* ---------------------------------------------------------------- motors */

@@ -1,0 +1,196 @@
+"""``udssc flash``: put a firmware image on a Zumo 32U4 through its Caterina bootloader.
+
+Steps: the 1200-baud touch on the application port (open at 1200 baud with DTR low, close),
+wait for the bootloader's port (a new port matching ``--boot-glob``, or ``--boot-port``), then
+``avrdude -c avr109 -p m32u4 -P <boot port> -b 57600 -U flash:w:<hex>:i``. avrdude 7.1 does not
+do the touch itself (REFERENCE.md §3). Every failure is a ``FlashError`` with its own exit code,
+so a fleet script can tell a missing car from a broken image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import serial
+
+DEFAULT_HEX = Path(__file__).resolve().parent.parent / "firmware_zumo" / "build" / "zumo.hex"
+APP_FLASH_BYTES = 0x7000  # 28 KiB below the Caterina bootloader
+
+
+class FlashError(RuntimeError):
+    """Base of the flashing errors; ``exit_code`` is what ``udssc flash`` returns."""
+
+    exit_code = 1
+
+
+class HexFileError(FlashError):
+    exit_code = 2
+
+
+class PortNotFound(FlashError):
+    exit_code = 3
+
+
+class TouchFailed(FlashError):
+    exit_code = 4
+
+
+class BootloaderNotFound(FlashError):
+    exit_code = 5
+
+
+class AvrdudeFailed(FlashError):
+    exit_code = 6
+
+
+class AvrdudeMissing(FlashError):
+    exit_code = 7
+
+
+def read_intel_hex(path: Path | str) -> dict[int, int]:
+    """Byte address -> value of an Intel HEX file (record types 00, 01, 02, 04; checksums checked)."""
+    image: dict[int, int] = {}
+    base = 0
+    try:
+        lines = Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise HexFileError(f"cannot read {path}: {exc}") from None
+    for n, line in enumerate(lines, 1):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            if not line.startswith(":"):
+                raise ValueError("no ':'")
+            rec = bytes.fromhex(line[1:])
+            count, addr, kind, data = rec[0], int.from_bytes(rec[1:3], "big"), rec[3], rec[4:-1]
+            if len(data) != count or sum(rec) & 0xFF:
+                raise ValueError("length or checksum")
+        except (ValueError, IndexError) as exc:
+            raise HexFileError(f"{path}:{n}: not Intel HEX ({exc})") from None
+        if kind == 0:
+            for i, b in enumerate(data):
+                image[base + addr + i] = b
+        elif kind == 1:
+            return image
+        elif kind == 2:
+            base = int.from_bytes(data, "big") << 4
+        elif kind == 4:
+            base = int.from_bytes(data, "big") << 16
+    return image
+
+
+def check_image(path: Path) -> int:
+    """Refuse images that are empty or would overwrite the bootloader; returns the image size."""
+    image = read_intel_hex(path)
+    if not image:
+        raise HexFileError(f"{path} holds no data")
+    top = max(image)
+    if top >= APP_FLASH_BYTES:
+        raise HexFileError(f"{path} reaches 0x{top:04x}: the application must stay below 0x{APP_FLASH_BYTES:04x}")
+    return top + 1
+
+
+def touch_1200(port: str) -> None:
+    """The 1200-baud touch: the application sees 1200 baud and DTR dropping, and resets."""
+    if not os.path.exists(port):
+        raise PortNotFound(f"{port} does not exist (is the car connected and running the udssc firmware?)")
+    try:
+        s = serial.Serial()
+        s.port = port
+        s.baudrate = 1200
+        s.dtr = False  # applied by open(); ptys and some adapters have no DTR, which open() tolerates
+        s.open()
+        s.close()
+    except (serial.SerialException, OSError) as exc:
+        raise TouchFailed(f"1200-baud touch on {port} failed: {exc}") from None
+
+
+def wait_for_boot_port(before: set[str], boot_glob: str, boot_port: str | None, app_port: str, timeout_s: float) -> str:
+    """The bootloader's port: --boot-port once it (re)appears, else a new port matching boot_glob."""
+    deadline = time.monotonic() + timeout_s
+    gone = boot_port is None or boot_port != app_port or not os.path.exists(boot_port)
+    while time.monotonic() < deadline:
+        if boot_port is not None:
+            if not gone:  # same name as the app port: it must vanish (reset) and come back
+                gone = not os.path.exists(boot_port)
+            elif os.path.exists(boot_port):
+                return boot_port
+        else:
+            new = sorted(set(glob.glob(boot_glob)) - before)
+            if new:
+                return new[0]
+        time.sleep(0.02)  # a device node appearing has no portable event to wait on
+    where = boot_port or f"a new port matching {boot_glob}"
+    raise BootloaderNotFound(f"the bootloader did not appear as {where} within {timeout_s} s")
+
+
+def run_avrdude(boot_port: str, hex_path: Path, avrdude: str = "avrdude", timeout_s: float = 60.0) -> str:
+    """Write (and verify) the flash with avrdude's AVR109 programmer; returns avrdude's output."""
+    exe = shutil.which(avrdude)
+    if exe is None:
+        raise AvrdudeMissing(f"{avrdude} not found (apt-get install avrdude)")
+    cmd = [exe, "-c", "avr109", "-p", "m32u4", "-P", boot_port, "-b", "57600", "-U", f"flash:w:{hex_path}:i"]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    except subprocess.TimeoutExpired:
+        raise AvrdudeFailed(f"avrdude did not finish within {timeout_s} s") from None
+    out = res.stdout + res.stderr
+    if res.returncode != 0:
+        tail = "\n".join(out.strip().splitlines()[-6:])
+        raise AvrdudeFailed(f"avrdude exited with {res.returncode}:\n{tail}")
+    return out
+
+
+def flash(port: str | None, hex_path: Path, *, touch: bool = True, boot_port: str | None = None,
+          boot_glob: str = "/dev/ttyACM*", timeout_s: float = 10.0, avrdude: str = "avrdude") -> str:
+    """Touch, find the bootloader, run avrdude; returns the bootloader port used."""
+    size = check_image(hex_path)
+    before = set(glob.glob(boot_glob))
+    if touch:
+        if port is None:
+            raise PortNotFound("--port is needed for the 1200-baud touch (or give --no-touch --boot-port)")
+        touch_1200(port)
+        found = wait_for_boot_port(before, boot_glob, boot_port, port, timeout_s)
+    else:
+        found = boot_port or port or ""
+        if not found or not os.path.exists(found):
+            raise BootloaderNotFound(f"--no-touch: bootloader port {found or '(none given)'} does not exist")
+    run_avrdude(found, hex_path, avrdude)
+    print(f"udssc flash: wrote {size} bytes of {hex_path} through {found}")
+    return found
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="udssc flash", description=__doc__.splitlines()[0])
+    p.add_argument("--port", help="the application's serial port (e.g. /dev/ttyACM0)")
+    p.add_argument("--hex", type=Path, default=DEFAULT_HEX, help="Intel HEX image (default: %(default)s)")
+    p.add_argument("--no-touch", action="store_true", help="the car is already in its bootloader")
+    p.add_argument("--boot-port", help="the bootloader's port (default: the new port matching --boot-glob)")
+    p.add_argument("--boot-glob", default="/dev/ttyACM*", help="where a new bootloader port appears")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the bootloader port")
+    p.add_argument("--avrdude", default="avrdude", help="avrdude executable")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``udssc flash``; returns the exit code (0, or a FlashError's exit_code)."""
+    args = _parser().parse_args(argv)
+    try:
+        flash(args.port, args.hex, touch=not args.no_touch, boot_port=args.boot_port, boot_glob=args.boot_glob,
+              timeout_s=args.timeout, avrdude=args.avrdude)
+    except FlashError as exc:
+        print(f"udssc flash: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,250 @@
+"""``EmulatedFirmware``: the firmware's own core logic on a pseudo-terminal, cheap enough for a fleet.
+
+The control logic is not re-implemented: ``libzumo_core.so`` (``make -C firmware_zumo host``) is
+the same C the AVR runs, loaded with ctypes; ``libzumo_emu.so`` (``make -C sim_harness/avr``) adds
+the motor/encoder model (motor_model.c, shared with the simavr target) and runs many 0.5 ms ticks
+per call, so Python only works once per step, not once per tick.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import select
+import threading
+import time
+import tty
+from pathlib import Path
+from types import TracebackType
+
+from sim_harness.target import ZUMO_CORE_SO, ZUMO_EMU_SO, GroundTruth, TargetError
+from sim_harness.vehicle_model import MotorModel, VehicleModel, load_vehicle_model
+
+__all__ = ["EmulatedFirmware"]
+
+TICK_HZ = 2000
+_CORE_FUNCS = (
+    "zumo_core_state_size", "zumo_core_init", "zumo_core_rx_byte", "zumo_core_note_rx_overflow",
+    "zumo_core_tick", "zumo_core_tx_pop", "zumo_core_pwm", "zumo_core_bootloader_requested", "zumo_core_time_ms",
+)
+
+
+class _MotorParams(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_double) for n in (
+        "free_speed_mps", "time_constant_s", "stiction_mps", "nominal_battery_mv", "gain",
+        "wheel_radius_m", "counts_per_rev")]
+
+
+class _CoreApi(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_void_p) for n in _CORE_FUNCS]
+
+
+def _motor_params(model: VehicleModel, m: MotorModel) -> _MotorParams:
+    return _MotorParams(m.free_speed_mps, m.time_constant_s, m.stiction_mps, m.nominal_battery_mv, m.gain,
+                        model.wheel_radius_m, model.counts_per_wheel_rev)
+
+
+_LIBS: dict[tuple[str, str], tuple[ctypes.CDLL, ctypes.CDLL, _CoreApi]] = {}
+_LIBS_LOCK = threading.Lock()
+
+
+def _load(core_so: Path, emu_so: Path) -> tuple[ctypes.CDLL, ctypes.CDLL, _CoreApi]:
+    """Load both libraries once per process (the core keeps no globals, so cars can share it)."""
+    key = (str(core_so), str(emu_so))
+    with _LIBS_LOCK:
+        if key not in _LIBS:
+            for path, hint in ((core_so, "make -C firmware_zumo host"), (emu_so, "make -C sim_harness/avr")):
+                if not path.exists():
+                    raise FileNotFoundError(f"{path} does not exist: run `{hint}`")
+            core = ctypes.CDLL(str(core_so))
+            emu = ctypes.CDLL(str(emu_so))
+            api = _CoreApi(*(ctypes.cast(getattr(core, n), ctypes.c_void_p).value for n in _CORE_FUNCS))
+            emu.emu_new.restype = ctypes.c_void_p
+            emu.emu_new.argtypes = [ctypes.POINTER(_CoreApi), ctypes.POINTER(_MotorParams),
+                                    ctypes.POINTER(_MotorParams), ctypes.c_double, ctypes.c_uint32]
+            emu.emu_free.argtypes = [ctypes.c_void_p]
+            emu.emu_set_battery.argtypes = [ctypes.c_void_p, ctypes.c_double]
+            emu.emu_feed.restype = ctypes.c_uint32
+            emu.emu_feed.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_uint32]
+            emu.emu_step.restype = ctypes.c_uint32
+            emu.emu_step.argtypes = [ctypes.c_void_p, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_uint32]
+            emu.emu_ground_truth.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)]
+            emu.emu_ground_truth_len.restype = ctypes.c_uint32
+            _LIBS[key] = (core, emu, api)
+        return _LIBS[key]
+
+
+class EmulatedFirmware:
+    """One emulated car: lockstep ``step(dt_s)`` (default) or a real-time thread."""
+
+    def __init__(
+        self,
+        *,
+        realtime: bool = False,
+        model: VehicleModel | None = None,
+        core_so: Path | str = ZUMO_CORE_SO,
+        emu_so: Path | str = ZUMO_EMU_SO,
+        build_id: int = 0,
+        realtime_period_s: float = 0.005,
+    ) -> None:
+        self.realtime = realtime
+        self.model = model or load_vehicle_model()
+        self._core_so, self._emu_so = Path(core_so), Path(emu_so)
+        self.build_id = build_id
+        self._period = realtime_period_s
+        self._emu: int | None = None
+        self._lib: ctypes.CDLL | None = None
+        self._master = self._slave = -1
+        self._port = ""
+        self._rx_total = 0
+        self._tx_written = 0
+        self._pending = bytearray()
+        self._tick_frac = 0.0
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._gt_buf: ctypes.Array[ctypes.c_double] | None = None
+        self._tx_buf = ctypes.create_string_buffer(16384)
+
+    # -------------------------------------------------------------- lifecycle
+    def start(self) -> str:
+        """Create the pseudo-terminal and the emulated core; returns the port path."""
+        _, lib, api = _load(self._core_so, self._emu_so)
+        self._lib = lib
+        left, right = _motor_params(self.model, self.model.left), _motor_params(self.model, self.model.right)
+        self._emu = lib.emu_new(ctypes.byref(api), ctypes.byref(left), ctypes.byref(right),
+                                self.model.battery_mv, self.build_id)
+        if not self._emu:
+            raise TargetError("emu_new failed")
+        self._gt_buf = (ctypes.c_double * lib.emu_ground_truth_len())()
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # the slave stays open here: no EIO on the master when a host closes
+        os.set_blocking(self._master, False)
+        self._port = os.ttyname(self._slave)
+        if self.realtime:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run_realtime, name=f"emu {self._port}", daemon=True)
+            self._thread.start()
+        return self._port
+
+    def stop(self) -> None:
+        """Stop the real-time thread and free the core and the pseudo-terminal."""
+        self._stop.set()
+        if self._thread:
+            self._thread.join()
+            self._thread = None
+        with self._lock:
+            if self._emu and self._lib:
+                self._lib.emu_free(self._emu)
+            self._emu = None
+            for fd in (self._master, self._slave):
+                if fd >= 0:
+                    os.close(fd)
+            self._master = self._slave = -1
+
+    def __enter__(self) -> EmulatedFirmware:
+        self.start()
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
+        self.stop()
+
+    # -------------------------------------------------------------- target API
+    @property
+    def port(self) -> str:
+        return self._port
+
+    @property
+    def lockstep(self) -> bool:
+        return not self.realtime
+
+    def step(self, dt_s: float, *, host_bytes: int | None = None) -> GroundTruth:
+        """Run round(dt_s * 2 kHz) ticks once host_bytes written bytes have arrived."""
+        if self.realtime:
+            raise TargetError("step() needs a lockstep target (realtime=False)")
+        if host_bytes is not None:
+            self._wait_rx(host_bytes)
+        return self._advance(dt_s)
+
+    def ground_truth(self) -> GroundTruth:
+        with self._lock:
+            self._check()
+            assert self._lib and self._gt_buf is not None
+            self._lib.emu_ground_truth(self._emu, self._gt_buf)
+            g = list(self._gt_buf)
+        return GroundTruth(
+            t_s=g[0], angle_rad=(g[1], g[2]), speed_mps=(g[3], g[4]), pwm=(int(g[5]), int(g[6])),
+            counts=(int(g[7]), int(g[8])), rx_bytes=int(g[9]), tx_bytes=self._tx_written, resets=int(g[11]),
+            wdt_resets=int(g[12]), key_writes=int(g[13]), battery_mv=g[14],
+        )
+
+    def set_battery_mv(self, mv: float) -> None:
+        with self._lock:
+            self._check()
+            assert self._lib
+            self._lib.emu_set_battery(self._emu, mv)
+
+    # -------------------------------------------------------------- internals
+    def _check(self) -> None:
+        if not self._emu:
+            raise TargetError("the emulator is not running (call start())")
+
+    def _pull(self) -> None:
+        assert self._lib
+        while True:
+            try:
+                data = os.read(self._master, 4096)
+            except BlockingIOError:
+                return
+            if not data:
+                return
+            self._rx_total += len(data)
+            if self._lib.emu_feed(self._emu, data, len(data)) != len(data):
+                raise TargetError("emulator receive queue overflowed (64 KiB)")
+
+    def _wait_rx(self, host_bytes: int, timeout_s: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            self._check()
+            self._pull()
+            while self._rx_total < host_bytes:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TargetError(f"only {self._rx_total} of {host_bytes} host bytes arrived")
+                select.select([self._master], [], [], left)
+                self._pull()
+
+    def _advance(self, dt_s: float) -> GroundTruth:
+        with self._lock:
+            self._check()
+            assert self._lib
+            self._pull()
+            ticks_f = dt_s * TICK_HZ + self._tick_frac
+            ticks = math.floor(ticks_f + 1e-9)
+            self._tick_frac = ticks_f - ticks
+            while ticks > 0:
+                n = min(ticks, 1000)  # 13 bytes per tick at most: fits the 16 KiB buffer
+                got = self._lib.emu_step(self._emu, n, self._tx_buf, len(self._tx_buf))
+                self._pending += self._tx_buf.raw[:got]
+                ticks -= n
+            self._flush()
+        return self.ground_truth()
+
+    def _flush(self) -> None:
+        while self._pending:
+            try:
+                n = os.write(self._master, self._pending)
+            except BlockingIOError:
+                return
+            self._tx_written += n
+            del self._pending[:n]
+
+    def _run_realtime(self) -> None:
+        t0 = time.monotonic()
+        done = 0
+        while not self._stop.wait(self._period):
+            due = math.floor((time.monotonic() - t0) * TICK_HZ) - done
+            if due > 0:
+                self._advance(due / TICK_HZ)
+                done += due

@@ -1,0 +1,106 @@
+"""The ctypes emulator and both targets' real-time mode, agreement with simavr, and its cost per car."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import serial
+
+from protocol import serial as ps
+from protocol import serial_messages as sm
+from sim_harness.firmware import EmulatedFirmware
+from sim_harness.link import FrameLink
+from sim_harness.simavr import SimavrTarget
+from sim_harness.target import FirmwareTarget, GroundTruth
+from sim_harness.vehicle_model import MotorModel, load_vehicle_model
+
+
+def _wait_frame(ser: serial.Serial, cls: type, timeout_s: float = 5.0) -> object:
+    dec = ps.StreamDecoder()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for d in dec.feed(ser.read(64)):
+            if isinstance(d.msg, cls):
+                return d.msg
+    raise AssertionError(f"no {cls.__name__}")
+
+
+def _check_realtime(t: FirmwareTarget) -> None:
+    with serial.Serial(t.port, 250_000, timeout=0.2) as ser:
+        t0 = time.monotonic()
+        g0 = t.ground_truth()
+        first = _wait_frame(ser, sm.Telemetry)
+        last = first
+        while last.fw_time_ms < first.fw_time_ms + 300:  # type: ignore[attr-defined]
+            last = _wait_frame(ser, sm.Telemetry)
+        wall = time.monotonic() - t0
+        sim = t.ground_truth().t_s - g0.t_s
+    assert sim > 0.25 and 0.5 * wall < sim < 1.5 * wall + 0.05, (sim, wall)
+
+
+
+
+def test_that_simavr_runs_in_real_time() -> None:
+    with SimavrTarget(realtime=True) as t:
+        assert not t.lockstep
+        _check_realtime(t)
+
+
+def test_that_both_targets_satisfy_the_protocol() -> None:
+    assert isinstance(EmulatedFirmware(), FirmwareTarget)
+    assert isinstance(SimavrTarget(), FirmwareTarget)
+
+
+def test_that_the_emulator_runs_in_real_time() -> None:
+    with EmulatedFirmware(realtime=True) as t:
+        _check_realtime(t)
+
+
+def _drive(t: FirmwareTarget, left: int, right: int, seconds: float) -> GroundTruth:
+    with FrameLink(t) as link:
+        link.step(0.01)
+        for _ in range(int(seconds / 0.05)):
+            link.send(sm.SetWheelSpeeds(left, right))
+            link.step(0.05)
+        assert link.gt is not None
+        return link.gt
+
+
+def test_that_emulator_and_simavr_agree_on_the_motion() -> None:
+    with EmulatedFirmware() as emu, SimavrTarget() as avr:
+        a, b = _drive(emu, 250, -150, 1.0), _drive(avr, 250, -150, 1.0)
+    assert a.speed_mps == pytest.approx(b.speed_mps, abs=0.01)
+    assert a.angle_rad == pytest.approx(b.angle_rad, rel=0.03)
+
+
+def test_that_35_emulated_cars_cost_little() -> None:
+    cars = [EmulatedFirmware() for _ in range(35)]
+    links = []
+    try:
+        for c in cars:
+            c.start()
+            links.append(FrameLink(c))
+        t0 = time.process_time()
+        sim_s = 2.0
+        for _ in range(int(sim_s / 0.05)):  # the mainframe's 20 Hz loop
+            for lk in links:
+                lk.send(sm.SetWheelSpeeds(300, 300))
+                lk.step(0.05)
+        cost = (time.process_time() - t0) / (sim_s * len(cars))
+        assert all(lk.gt is not None and lk.gt.speed_mps[0] > 0.25 for lk in links)
+    finally:
+        for lk in links:
+            lk.close()
+        for c in cars:
+            c.stop()
+    print(f"\nemulator: {cost * 1e3:.2f} ms CPU per car-second (35 cars in real time need < {2 / 35 * 1e3:.0f} ms)")
+    assert cost < 0.010
+
+
+def test_that_unit_mistakes_in_the_vehicle_model_are_caught() -> None:
+    m = load_vehicle_model().left
+    with pytest.raises(ValueError, match="mm/s"):
+        MotorModel(720.0, m.time_constant_s, m.stiction_mps, m.nominal_battery_mv, m.gain)
+    with pytest.raises(ValueError, match="ms"):
+        MotorModel(m.free_speed_mps, 35.0, m.stiction_mps, m.nominal_battery_mv, m.gain)
