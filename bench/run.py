@@ -23,7 +23,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-o", "--out", type=Path, default=OUT)
     args = parser.parse_args(argv)
     for module in GROUP_MODULES:
-        importlib.import_module(module)
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            print(f"[bench] {module} not available: {exc}", file=sys.stderr)
     groups = args.groups or list(REGISTRY)
     unknown = set(groups) - set(REGISTRY)
     if unknown:
