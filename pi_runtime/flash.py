@@ -1,6 +1,11 @@
 """``udssc flash``: put a firmware image on a Zumo 32U4 through its Caterina bootloader.
 
-Steps: the 1200-baud touch on the application port (open at 1200 baud with DTR low, close),
+Two ways into the bootloader: ``--via-link PORT`` sends the protocol's enter_bootloader command
+over the car's serial link (the udssc firmware has no USB stack, so this is how a Pi re-flashes
+a car running it); ``--port PORT`` does the 1200-baud touch on a USB CDC application port (a car
+still running a USB-serial firmware such as Pololu's).
+
+Steps: enter the bootloader (the touch opens the port at 1200 baud with DTR low and closes it),
 wait for the bootloader's port (a new port matching ``--boot-glob``, or ``--boot-port``), then
 ``avrdude -c avr109 -p m32u4 -P <boot port> -b 57600 -U flash:w:<hex>:i``. avrdude 7.1 does not
 do the touch itself (REFERENCE.md §3). Every failure is a ``FlashError`` with its own exit code,
@@ -98,6 +103,39 @@ def check_image(path: Path) -> int:
     return top + 1
 
 
+class BootloaderRefused(FlashError):
+    """The firmware answered enter_bootloader with a nack (e.g. invalid_state: the car is moving)."""
+
+    exit_code = 8
+
+
+def request_bootloader(link_port: str, *, baud: int = 250_000, timeout_s: float = 1.0) -> None:
+    """Send enter_bootloader over the udssc serial link and wait for its ack (protocol v1)."""
+    from protocol import serial as ps
+    from protocol import serial_messages as sm
+
+    if not os.path.exists(link_port):
+        raise PortNotFound(f"{link_port} does not exist (the car's serial link, e.g. /dev/serial0)")
+    seq = 0x5A
+    try:
+        with serial.Serial(link_port, baud, timeout=0.05) as s:
+            s.reset_input_buffer()
+            s.write(ps.encode_frame(sm.EnterBootloader(0xB007), seq))
+            decoder = ps.StreamDecoder()
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                for d in decoder.feed(s.read(256)):
+                    if isinstance(d.msg, sm.Ack) and d.msg.acked_seq == seq:
+                        return
+                    if isinstance(d.msg, sm.Nack) and d.msg.nacked_seq == seq:
+                        reason = sm.NACK_REASONS.get(d.msg.reason, str(d.msg.reason))
+                        hint = " (stop the car first)" if d.msg.reason == sm.NACK_INVALID_STATE else ""
+                        raise BootloaderRefused(f"the firmware refused enter_bootloader: {reason}{hint}")
+    except (serial.SerialException, OSError) as exc:
+        raise TouchFailed(f"enter_bootloader over {link_port} failed: {exc}") from None
+    raise TouchFailed(f"no ack to enter_bootloader on {link_port} within {timeout_s} s (udssc firmware running?)")
+
+
 def touch_1200(port: str) -> None:
     """The 1200-baud touch: the application sees 1200 baud and DTR dropping, and resets."""
     if not os.path.exists(port):
@@ -150,11 +188,15 @@ def run_avrdude(boot_port: str, hex_path: Path, avrdude: str = "avrdude", timeou
 
 
 def flash(port: str | None, hex_path: Path, *, touch: bool = True, boot_port: str | None = None,
-          boot_glob: str = "/dev/ttyACM*", timeout_s: float = 10.0, avrdude: str = "avrdude") -> str:
-    """Touch, find the bootloader, run avrdude; returns the bootloader port used."""
+          boot_glob: str = "/dev/ttyACM*", timeout_s: float = 10.0, avrdude: str = "avrdude",
+          via_link: str | None = None) -> str:
+    """Enter the bootloader (link command or touch), find its port, run avrdude; returns that port."""
     size = check_image(hex_path)
     before = set(glob.glob(boot_glob))
-    if touch:
+    if via_link is not None:
+        request_bootloader(via_link)
+        found = wait_for_boot_port(before, boot_glob, boot_port, via_link, timeout_s)
+    elif touch:
         if port is None:
             raise PortNotFound("--port is needed for the 1200-baud touch (or give --no-touch --boot-port)")
         touch_1200(port)
@@ -170,7 +212,9 @@ def flash(port: str | None, hex_path: Path, *, touch: bool = True, boot_port: st
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="udssc flash", description=__doc__.splitlines()[0])
-    p.add_argument("--port", help="the application's serial port (e.g. /dev/ttyACM0)")
+    p.add_argument("--via-link", metavar="PORT",
+                   help="enter the bootloader with the protocol command on the car's serial link (e.g. /dev/serial0)")
+    p.add_argument("--port", help="the application's USB CDC port for the 1200-baud touch (e.g. /dev/ttyACM0)")
     p.add_argument("--hex", type=Path, default=DEFAULT_HEX, help="Intel HEX image (default: %(default)s)")
     p.add_argument("--no-touch", action="store_true", help="the car is already in its bootloader")
     p.add_argument("--boot-port", help="the bootloader's port (default: the new port matching --boot-glob)")
@@ -185,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         flash(args.port, args.hex, touch=not args.no_touch, boot_port=args.boot_port, boot_glob=args.boot_glob,
-              timeout_s=args.timeout, avrdude=args.avrdude)
+              timeout_s=args.timeout, avrdude=args.avrdude, via_link=args.via_link)
     except FlashError as exc:
         print(f"udssc flash: error: {exc}", file=sys.stderr)
         return exc.exit_code

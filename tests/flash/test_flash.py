@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -98,3 +99,51 @@ def test_that_bad_images_are_refused_before_touching(tmp_path: Path, board: Cate
     for path in (junk, too_big, tmp_path / "missing.hex"):
         assert fl.main(["--port", str(board.app_link), "--hex", str(path)]) == fl.HexFileError.exit_code
     assert board.touches == 0
+
+
+def test_that_flash_via_the_serial_link_enters_the_bootloader_and_writes_the_image(tmp_path: Path) -> None:
+    from sim_harness.firmware import EmulatedFirmware
+
+    with EmulatedFirmware(realtime=True) as car, \
+            CaterinaBoard(tmp_path / "app", tmp_path / "boot", start_in_bootloader=True) as board:
+        rc = fl.main(["--via-link", car.port, "--boot-port", str(board.boot_link), "--hex", str(ZUMO_HEX)])
+        assert rc == 0
+        _flash_holds(board, ZUMO_HEX)
+        deadline = time.monotonic() + 5
+        while car.ground_truth().key_writes == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)  # the real-time emulator writes the key once the ack has left
+        assert car.ground_truth().key_writes == 1
+
+
+def test_that_a_moving_car_refuses_the_bootloader_and_nothing_is_flashed(tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from protocol import serial as ps
+    from protocol import serial_messages as sm
+    from sim_harness.firmware import EmulatedFirmware
+
+    with EmulatedFirmware(realtime=True) as car, \
+            CaterinaBoard(tmp_path / "app", tmp_path / "boot", start_in_bootloader=True) as board, \
+            serial.Serial(car.port, 250_000, timeout=1) as s:
+        s.write(ps.encode_frame(sm.SetWheelSpeeds(200, 200), 1))
+        ack = ps.StreamDecoder()
+        deadline = time.monotonic() + 5
+        while not any(isinstance(d.msg, sm.Ack) for d in ack.feed(s.read(64))) and time.monotonic() < deadline:
+            pass
+        rc = fl.main(["--via-link", car.port, "--boot-port", str(board.boot_link), "--hex", str(ZUMO_HEX)])
+        assert rc == fl.BootloaderRefused.exit_code
+        assert "invalid_state" in capsys.readouterr().err
+        assert not board.commands and car.ground_truth().key_writes == 0  # avrdude never ran
+
+
+def test_that_a_silent_link_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import os
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        rc = fl.main(["--via-link", os.ttyname(slave), "--boot-port", str(tmp_path / "none"), "--hex", str(ZUMO_HEX)])
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert rc == fl.TouchFailed.exit_code
+    assert "no ack to enter_bootloader" in capsys.readouterr().err
