@@ -89,11 +89,19 @@ def _toml_value(v: Any) -> str:
 
 
 def write_toml(path: Path, data: dict) -> None:
-    """A tiny TOML writer for our flat two-level configs (stdlib has a reader only)."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    for section, table in data.items():
-        if isinstance(table, dict):
-            lines += ["", f"[{section}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    """A small TOML writer for our configs (the stdlib reads TOML but does not write it)."""
+    lines: list[str] = []
+
+    def table(prefix: str, d: dict) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        if prefix:
+            lines.extend(["", f"[{prefix}]"])
+        lines.extend(f"{json.dumps(k) if not k.isidentifier() else k} = {_toml_value(v)}" for k, v in scalars.items())
+        for k, v in d.items():
+            if isinstance(v, dict):
+                table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", data)
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -167,12 +175,11 @@ def _car_config(sc: Scenario, car: SimCar, controller: str, endpoint: str) -> di
 
 def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str]) -> dict:
     return {
-        "listen": [endpoint],
         "map": sc.map_name,
-        "pose_source": "sim",
         "clock": "sim",
-        "seed": sc.seed,
-        "cars": {car_id: road for car_id, road in car_roads.items()},
+        "router": {"listen": [endpoint]},
+        "poses": {"source": "sim"},
+        "coordinator": {"seed": sc.seed, "roads": dict(car_roads)},
     }
 
 

@@ -1,0 +1,318 @@
+"""One validated configuration per car: frozen dataclasses checked in ``__post_init__``.
+
+A TOML file maps onto :class:`CarConfig` section by section; unknown keys, wrong types and
+out-of-range values fail at start with a :class:`ConfigError` naming the key, and values that
+look like a unit mistake say so ("did you pass degrees instead of radians?").
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+from protocol.zenoh_v1 import CAR_ID_PATTERN, valid_car_id
+
+
+class ConfigError(ValueError):
+    """The car configuration is invalid; the message names the offending key."""
+
+
+def _req(ok: bool, key: str, msg: str) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: {msg}")
+
+
+def _pos(value: float, key: str, hint: str = "") -> None:
+    _req(math.isfinite(value) and value > 0, key, f"must be a finite number > 0, got {value}{hint}")
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    port: str = "/dev/ttyACM0"
+    baud: int = 250_000
+    kp_milli: int = 600
+    watchdog_ms: int = 200
+    telemetry_hz: int = 50
+    ack_timeout_s: float = 0.1
+    hello_timeout_s: float = 0.5
+    reconnect_period_s: float = 0.25
+    link_timeout_s: float = 0.25  # no telemetry for this long -> link lost
+
+    def __post_init__(self) -> None:
+        _req(bool(self.port), "serial.port", "must not be empty")
+        _req(self.baud in (250_000, 500_000, 1_000_000), "serial.baud",
+             f"must be 250000, 500000 or 1000000 (exact at 16 MHz), got {self.baud}")
+        _req(0 <= self.kp_milli <= 5000, "serial.kp_milli", f"must be in [0, 5000], got {self.kp_milli}")
+        _req(50 <= self.watchdog_ms <= 2000, "serial.watchdog_ms",
+             f"must be in [50, 2000] ms, got {self.watchdog_ms}"
+             + (" (did you pass seconds?)" if self.watchdog_ms < 5 else ""))
+        _req(1 <= self.telemetry_hz <= 100, "serial.telemetry_hz", f"must be in [1, 100], got {self.telemetry_hz}")
+        for name in ("ack_timeout_s", "hello_timeout_s", "reconnect_period_s", "link_timeout_s"):
+            v = getattr(self, name)
+            _pos(v, f"serial.{name}", " (did you pass milliseconds?)" if v > 30 else "")
+            _req(v <= 30, f"serial.{name}", f"{v} s is implausibly long (did you pass milliseconds?)")
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    lease_ms: int = 2000
+    keep_alive: int = 4
+
+    def __post_init__(self) -> None:
+        _req(len(self.connect) > 0, "zenoh.connect", "needs at least one endpoint, e.g. 'tcp/10.0.0.1:7447'")
+        for ep in self.connect:
+            _req("/" in ep and ":" in ep, "zenoh.connect", f"endpoint {ep!r} must look like 'tcp/host:port'")
+        _req(100 <= self.lease_ms <= 60_000, "zenoh.lease_ms", f"must be in [100, 60000] ms, got {self.lease_ms}")
+        _req(1 <= self.keep_alive <= 100, "zenoh.keep_alive", f"must be in [1, 100], got {self.keep_alive}")
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    name: str = "merge"
+    road: str = "main"
+    lane: int = 0
+    start_station_m: float = 0.0  # simulation: where the car is placed
+
+    def __post_init__(self) -> None:
+        _req(bool(self.name), "map.name", "must not be empty")
+        _req(bool(self.road), "map.road", "must not be empty")
+        _req(self.lane >= 0, "map.lane", f"must be >= 0, got {self.lane}")
+        _req(math.isfinite(self.start_station_m) and self.start_station_m >= 0, "map.start_station_m",
+             f"must be >= 0 m, got {self.start_station_m}")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    wheel_radius_m: float = 0.016
+    track_m: float = 0.09
+    max_wheel_speed_mps: float = 0.6  # below the ~0.7 m/s saturation of the wheel loop
+    length_m: float = 0.13
+
+    def __post_init__(self) -> None:
+        _pos(self.wheel_radius_m, "vehicle.wheel_radius_m")
+        _req(self.wheel_radius_m < 0.2, "vehicle.wheel_radius_m",
+             f"{self.wheel_radius_m} m is not a Zumo wheel (did you pass millimetres or centimetres?)")
+        _pos(self.track_m, "vehicle.track_m")
+        _req(self.track_m < 1.0, "vehicle.track_m", f"{self.track_m} m is too wide (did you pass millimetres?)")
+        _pos(self.max_wheel_speed_mps, "vehicle.max_wheel_speed_mps")
+        _req(self.max_wheel_speed_mps <= 0.8, "vehicle.max_wheel_speed_mps",
+             f"{self.max_wheel_speed_mps} m/s exceeds the firmware's 0.8 m/s (did you pass mm/s?)")
+        _pos(self.length_m, "vehicle.length_m")
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Seed eq. (speed_accel constraints) and Assumption 1."""
+
+    v_min_mps: float = 0.05
+    v_max_mps: float = 0.4
+    u_min_mps2: float = -0.3
+    u_max_mps2: float = 0.3
+    v_srz_mps: float = 0.2  # imposed speed in the merging zone
+    v_cruise_mps: float = 0.2  # road speed outside the control zone
+    delta_m: float = 0.3  # rear-end safe distance delta (< S)
+
+    def __post_init__(self) -> None:
+        _req(math.isfinite(self.v_min_mps) and self.v_min_mps >= 0, "limits.v_min_mps", "must be >= 0")
+        _pos(self.v_max_mps, "limits.v_max_mps")
+        for name in ("v_min_mps", "v_max_mps", "v_srz_mps", "v_cruise_mps"):
+            v = getattr(self, name)
+            _req(v <= 0.8, f"limits.{name}", f"{v} m/s is beyond what a Zumo can do (did you pass mm/s?)")
+        _req(self.v_min_mps < self.v_max_mps, "limits.v_min_mps", "must be < limits.v_max_mps")
+        _req(math.isfinite(self.u_min_mps2) and self.u_min_mps2 < 0, "limits.u_min_mps2",
+             f"must be < 0 (a deceleration), got {self.u_min_mps2}")
+        _pos(self.u_max_mps2, "limits.u_max_mps2")
+        for name in ("u_min_mps2", "u_max_mps2"):
+            v = abs(getattr(self, name))
+            _req(v <= 5.0, f"limits.{name}", f"|{v}| m/s^2 is implausible for a Zumo (did you pass mm/s^2?)")
+        for name in ("v_srz_mps", "v_cruise_mps"):
+            v = getattr(self, name)
+            _req(self.v_min_mps <= v <= self.v_max_mps, f"limits.{name}",
+                 f"{v} m/s must lie in [v_min_mps, v_max_mps] = [{self.v_min_mps}, {self.v_max_mps}]")
+            _req(v > 0, f"limits.{name}", "must be > 0")
+        _pos(self.delta_m, "limits.delta_m", " (did you pass centimetres?)" if self.delta_m > 5 else "")
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Oriolo, De Luca, Vendittelli 2002 linear controller: poles -2*zeta*a, roots of l^2 + 2 zeta a l + a^2."""
+
+    zeta: float = 0.7
+    a_radps: float = 4.0
+    v_floor_mps: float = 0.02  # |v_d| used in k2 when the reference nearly stops (k2 ~ 1/|v_d|)
+    lane_gain_1pm: float = 8.0  # potential field: heading pull toward the lane centre per metre of offset
+    recover_distance_m: float = 0.25  # farther than this from the reference -> direct lane tracking
+
+    def __post_init__(self) -> None:
+        _req(0 < self.zeta < 1, "tracking.zeta", f"must be in (0, 1), got {self.zeta}")
+        _pos(self.a_radps, "tracking.a_radps")
+        _req(self.a_radps < 50, "tracking.a_radps", f"{self.a_radps} rad/s is too fast for a 50 Hz loop")
+        _pos(self.v_floor_mps, "tracking.v_floor_mps")
+        _pos(self.lane_gain_1pm, "tracking.lane_gain_1pm")
+        _pos(self.recover_distance_m, "tracking.recover_distance_m")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    stale_after_s: float = 0.2
+    pose_sigma_m: float = 0.002
+    pose_sigma_yaw_rad: float = 0.01
+    odom_sigma_v_mps: float = 0.02
+    odom_sigma_w_radps: float = 0.2
+    accel_sigma_mps2: float = 1.0
+    alpha_sigma_radps2: float = 10.0
+    gate_chi2: float = 16.27  # 3 dof, 99.9 %
+    history_s: float = 0.5  # how far back a late pose may be re-applied
+    max_pose_age_s: float = 0.3  # poses older than this are dropped
+
+    def __post_init__(self) -> None:
+        _pos(self.stale_after_s, "estimator.stale_after_s",
+             " (did you pass milliseconds?)" if self.stale_after_s > 10 else "")
+        _req(self.stale_after_s <= 10, "estimator.stale_after_s",
+             f"{self.stale_after_s} s is too long (did you pass milliseconds?)")
+        _pos(self.pose_sigma_m, "estimator.pose_sigma_m")
+        _req(self.pose_sigma_m < 0.5, "estimator.pose_sigma_m", "too large (did you pass millimetres?)")
+        _pos(self.pose_sigma_yaw_rad, "estimator.pose_sigma_yaw_rad")
+        _req(self.pose_sigma_yaw_rad < 0.5, "estimator.pose_sigma_yaw_rad",
+             f"{self.pose_sigma_yaw_rad} rad is implausible (did you pass degrees instead of radians?)")
+        for name in ("odom_sigma_v_mps", "odom_sigma_w_radps", "accel_sigma_mps2", "alpha_sigma_radps2",
+                     "gate_chi2", "history_s", "max_pose_age_s"):
+            _pos(getattr(self, name), f"estimator.{name}")
+
+
+@dataclass(frozen=True)
+class IdmConfig:
+    """Baseline car following (REFERENCE §6): a = a_max[1 - (v/v0)^4 - (s*/s)^2]."""
+
+    a_max_mps2: float = 0.3
+    b_mps2: float = 0.3
+    headway_s: float = 1.0
+    s0_m: float = 0.1  # standstill bumper gap
+    gap_margin_s: float = 0.5  # yielding: extra time a main-road car must leave before we cross
+
+    def __post_init__(self) -> None:
+        for name in ("a_max_mps2", "b_mps2", "headway_s", "s0_m", "gap_margin_s"):
+            _pos(getattr(self, name), f"idm.{name}")
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    rate_hz: float = 50.0
+    clock: Literal["wall", "sim"] = "wall"
+    controller: Literal["optimal", "baseline"] = "optimal"
+    telemetry_pub_hz: float = 10.0
+    info_outside_hz: float = 1.0
+    autostart: bool = False
+    sim_timeout_s: float = 5.0
+    ping_period_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _pos(self.rate_hz, "service.rate_hz")
+        _req(self.rate_hz <= 200, "service.rate_hz", f"{self.rate_hz} Hz is more than the Pi can sustain")
+        _req(self.clock in ("wall", "sim"), "service.clock", f"must be 'wall' or 'sim', got {self.clock!r}")
+        _req(self.controller in ("optimal", "baseline"), "service.controller",
+             f"must be 'optimal' or 'baseline', got {self.controller!r}")
+        _pos(self.telemetry_pub_hz, "service.telemetry_pub_hz")
+        _pos(self.info_outside_hz, "service.info_outside_hz")
+        _req(self.info_outside_hz >= 1.0, "service.info_outside_hz", "must be >= 1 Hz (the coordinator needs it)")
+        _pos(self.sim_timeout_s, "service.sim_timeout_s")
+        _pos(self.ping_period_s, "service.ping_period_s")
+
+
+@dataclass(frozen=True)
+class CarConfig:
+    id: str
+    serial: SerialConfig = field(default_factory=SerialConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    idm: IdmConfig = field(default_factory=IdmConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+
+    def __post_init__(self) -> None:
+        _req(isinstance(self.id, str) and valid_car_id(self.id), "id", f"{self.id!r}: {CAR_ID_PATTERN}")
+        _req(self.limits.v_srz_mps * 1.0 <= self.vehicle.max_wheel_speed_mps, "limits.v_srz_mps",
+             "exceeds vehicle.max_wheel_speed_mps")
+        _req(self.limits.v_max_mps <= self.vehicle.max_wheel_speed_mps, "limits.v_max_mps",
+             f"{self.limits.v_max_mps} m/s exceeds vehicle.max_wheel_speed_mps = {self.vehicle.max_wheel_speed_mps}")
+
+
+def _build(cls: type, data: Any, where: str) -> Any:
+    """Build dataclass ``cls`` from a TOML table, checking keys and types (names the key on error)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'}: must be a table")
+    hints = get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{where + '.' if where else ''}{key}: unknown key (known: {', '.join(sorted(known))})")
+    kwargs: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.name not in data:
+            continue
+        key = f"{where + '.' if where else ''}{f.name}"
+        tp, value = hints[f.name], data[f.name]
+        if is_dataclass(tp):
+            kwargs[f.name] = _build(tp, value, key)  # type: ignore[arg-type]
+            continue
+        kwargs[f.name] = _coerce(tp, value, key)
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a required field missing
+        raise ConfigError(f"{where or 'config'}: {exc}") from None
+
+
+def _coerce(tp: Any, value: Any, key: str) -> Any:
+    origin = get_origin(tp)
+    if origin is Literal:
+        _req(value in get_args(tp), key, f"must be one of {get_args(tp)}, got {value!r}")
+        return value
+    if origin is tuple:
+        _req(isinstance(value, list) and all(isinstance(v, str) for v in value), key, "must be a list of strings")
+        return tuple(value)
+    if tp is bool:
+        _req(isinstance(value, bool), key, f"must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        _req(isinstance(value, int) and not isinstance(value, bool), key, f"must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        _req(isinstance(value, int | float) and not isinstance(value, bool), key, f"must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        _req(isinstance(value, str), key, f"must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {tp}")  # pragma: no cover - a bug in this module
+
+
+def config_from_dict(data: dict[str, Any]) -> CarConfig:
+    """Validate a parsed TOML document into a :class:`CarConfig`."""
+    _req("id" in data, "id", "is required")
+    return _build(CarConfig, data, "")
+
+
+def load_config(path: str | Path, *, car_id: str | None = None, port: str | None = None,
+                connect: list[str] | None = None) -> CarConfig:
+    """Read and validate ``path``; command-line overrides (``--id``, ``--port``, ``--connect``) win."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    if car_id is not None:
+        data["id"] = car_id
+    cfg = config_from_dict(data)
+    if port is not None:
+        cfg = replace(cfg, serial=replace(cfg.serial, port=port))
+    if connect:
+        cfg = replace(cfg, zenoh=replace(cfg.zenoh, connect=tuple(connect)))
+    return cfg

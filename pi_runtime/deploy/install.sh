@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Install the udssc car program on a Raspberry Pi (Raspberry Pi OS / Debian), as root:
+#   sudo ./install.sh [path/to/udssc/checkout] [car-id]
+# Creates the `udssc` system user, a venv in /opt/udssc/venv, /etc/udssc/car.toml (kept if present)
+# and enables udssc-car.service. Re-running it upgrades the code and keeps the config.
+set -euo pipefail
+
+SRC="${1:-$(cd "$(dirname "$0")/../.." && pwd)}"
+CAR_ID="${2:-$(hostname -s)}"
+PREFIX=/opt/udssc
+UNIT=/etc/systemd/system/udssc-car.service
+
+[ "$(id -u)" -eq 0 ] || { echo "install.sh: run as root (sudo)" >&2; exit 1; }
+[ -f "$SRC/pyproject.toml" ] || { echo "install.sh: $SRC is not a udssc checkout" >&2; exit 1; }
+
+id udssc >/dev/null 2>&1 || useradd --system --home-dir "$PREFIX" --shell /usr/sbin/nologin udssc
+usermod -aG dialout udssc
+
+install -d -m 0755 "$PREFIX" /etc/udssc
+[ -x "$PREFIX/venv/bin/python" ] || python3 -m venv "$PREFIX/venv"
+"$PREFIX/venv/bin/pip" install -q --upgrade pip
+"$PREFIX/venv/bin/pip" install -q "$SRC"
+install -d "$PREFIX/pi_runtime"
+install -m 0644 "$SRC/pi_runtime/README.md" "$PREFIX/pi_runtime/README.md"
+
+if [ ! -f /etc/udssc/car.toml ]; then
+  sed "s/^id = .*/id = \"$CAR_ID\"/" "$SRC/pi_runtime/deploy/car.example.toml" > /etc/udssc/car.toml
+  echo "wrote /etc/udssc/car.toml for $CAR_ID: set zenoh.connect to the mainframe"
+fi
+chmod 0644 /etc/udssc/car.toml
+
+# refuse a broken config now rather than in a restart loop
+"$PREFIX/venv/bin/python" -c "from pi_runtime.config import load_config; load_config('/etc/udssc/car.toml')"
+
+install -m 0644 "$SRC/pi_runtime/deploy/udssc-car.service" "$UNIT"
+systemd-analyze verify "$UNIT"
+systemctl daemon-reload
+systemctl enable --now udssc-car.service
+systemctl --no-pager status udssc-car.service || true

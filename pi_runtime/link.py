@@ -1,0 +1,447 @@
+"""The serial link to the Zumo firmware (protocol/serial_v1.toml).
+
+A reader thread owns the port: it opens it, does the handshake (``request_hello`` -> ``hello``,
+protocol-version check, ``configure`` acked), then streams frames through a
+:class:`protocol.serial.StreamDecoder`. When the port vanishes (USB unplug: read/write raise
+``OSError``/``SerialException``) it closes it and re-opens it every ``reconnect_period_s`` until
+it reappears, then handshakes again. Commands carry a sequence number; ``command()`` awaits the
+ack/nack with a timeout, ``send()`` fires and tracks the outcome in counters. ``ping()`` measures
+the round trip. The port is behind the :class:`SerialTransport` protocol so tests use a pty.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from protocol.serial import PROTOCOL_VERSION, StreamDecoder, UnsupportedVersion, encode_frame
+from protocol.serial_messages import (
+    NACK_REASONS,
+    Ack,
+    Configure,
+    Hello,
+    Nack,
+    Ping,
+    Pong,
+    RequestHello,
+    Stop,
+    Telemetry,
+)
+
+log = logging.getLogger("udssc.car.link")
+
+
+class SerialTransport(Protocol):
+    """What the link needs from a port: blocking read with a short timeout, write, close."""
+
+    def read(self, max_bytes: int) -> bytes:
+        """Up to max_bytes; b"" on timeout; raises OSError when the device is gone."""
+        ...
+
+    def write(self, data: bytes) -> int: ...
+
+    def close(self) -> None: ...
+
+
+class PySerialTransport:
+    """A real serial port (or a pty path) through pyserial."""
+
+    def __init__(self, port: str, baud: int = 250_000, timeout_s: float = 0.02) -> None:
+        import serial
+
+        self._serial_exc = serial.SerialException
+        self._ser = serial.Serial(port, baud, timeout=timeout_s, write_timeout=0.2, exclusive=True)
+
+    def read(self, max_bytes: int) -> bytes:
+        try:
+            data = self._ser.read(max(1, min(max_bytes, self._ser.in_waiting or 1)))
+        except self._serial_exc as exc:
+            raise OSError(str(exc)) from exc
+        return bytes(data)
+
+    def write(self, data: bytes) -> int:
+        try:
+            return int(self._ser.write(data) or 0)
+        except self._serial_exc as exc:
+            raise OSError(str(exc)) from exc
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._ser.close()
+
+
+class LinkError(RuntimeError):
+    pass
+
+
+class IncompatibleFirmware(LinkError):
+    """The firmware speaks another serial protocol version: refuse to drive it."""
+
+
+class LinkTimeout(LinkError):
+    pass
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    kp_milli: int = 600
+    watchdog_ms: int = 200
+    telemetry_hz: int = 50
+    ack_timeout_s: float = 0.1
+    hello_timeout_s: float = 0.5
+    hello_attempts: int = 4  # then close and re-open the port; 0 = keep asking (lockstep simulation)
+    reconnect_period_s: float = 0.25
+
+
+@dataclass
+class _Pending:
+    type_id: int
+    sent_s: float
+    event: threading.Event
+    result: Ack | Nack | None = None
+
+
+class FirmwareLink:
+    """Thread-safe driver of one firmware over a :class:`SerialTransport` (re)opened by ``opener``."""
+
+    def __init__(self, opener: Callable[[], SerialTransport], params: LinkParams | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._opener = opener
+        self.params = params or LinkParams()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._tx_lock = threading.Lock()
+        self._transport: SerialTransport | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._seq = 0
+        self._pending: dict[int, _Pending] = {}
+        self._pings: dict[int, float] = {}
+        self._token = 0
+        self.decoder = StreamDecoder()
+        self.state = "closed"  # closed | connecting | connected | incompatible
+        self.hello: Hello | None = None
+        self.incompatible_message = ""
+        self.telemetry: Telemetry | None = None
+        self.telemetry_rx_s = -1.0
+        self.rtt_s: float | None = None
+        self.rtt_min_s: float | None = None
+        self.counters: Counter[str] = Counter()
+        self.connected_event = threading.Event()
+        self.last_nack: Nack | None = None
+        self.bytes_written = 0  # over the link's life (the lockstep simulator waits for them)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Start the reader thread (idempotent)."""
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+        self.state = "connecting"
+        self._thread = threading.Thread(target=self._run, name="firmware-link", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._drop_transport()
+        self.state = "closed"
+
+    def __enter__(self) -> FirmwareLink:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        """Block until the handshake succeeded (True), or timeout / incompatible firmware (False)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self.state != "connected":
+                if self.state == "incompatible":
+                    return False
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def wait_state(self, states: tuple[str, ...] | str, timeout_s: float) -> bool:
+        """Block until the link is in one of ``states``; False on timeout."""
+        wanted = (states,) if isinstance(states, str) else states
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self.state not in wanted:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    @property
+    def connected(self) -> bool:
+        return self.state == "connected"
+
+    def telemetry_age_s(self) -> float:
+        return self._clock() - self.telemetry_rx_s if self.telemetry_rx_s >= 0 else float("inf")
+
+    def wait_fw_time(self, fw_time_ms: int, timeout_s: float) -> Telemetry | None:
+        """Block until telemetry with fw_time_ms >= the given value arrives (lockstep simulation)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self.telemetry is None or self.telemetry.fw_time_ms < fw_time_ms:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self.telemetry
+
+    # ------------------------------------------------------------------ commands
+
+    def send(self, msg: Any) -> int:
+        """Send a command without waiting; returns its sequence number. Raises LinkError if down."""
+        with self._tx_lock:
+            transport = self._transport
+            if transport is None or self.state not in ("connected", "handshake"):
+                self.counters["tx_dropped"] += 1
+                raise LinkError(f"link is {self.state}")
+            with self._lock:
+                self._seq = (self._seq + 1) & 0xFF
+                seq = self._seq
+                if getattr(msg, "ACK", False):
+                    old = self._pending.pop(seq, None)
+                    if old is not None and old.result is None:
+                        self.counters["ack_lost"] += 1
+                    self._pending[seq] = _Pending(msg.ID, self._clock(), threading.Event())
+            frame = encode_frame(msg, seq)
+            try:
+                written = transport.write(frame)
+            except OSError as exc:
+                self.counters["tx_error"] += 1
+                self._lost(f"write failed: {exc}")
+                raise LinkError(f"write failed: {exc}") from exc
+            self.bytes_written += written
+            self.counters[f"tx_{msg.NAME}"] += 1
+            return seq
+
+    def command(self, msg: Any, timeout_s: float | None = None) -> Ack | Nack:
+        """Send an acked command and wait for its ack or nack; raises LinkTimeout."""
+        seq = self.send(msg)
+        with self._lock:
+            pending = self._pending.get(seq)
+        if pending is None:  # pragma: no cover - only for messages without ack
+            raise LinkError(f"{msg.NAME} is not acknowledged by the protocol")
+        if not pending.event.wait(self.params.ack_timeout_s if timeout_s is None else timeout_s):
+            self.counters["ack_timeout"] += 1
+            raise LinkTimeout(f"no ack for {msg.NAME} seq {seq}")
+        assert pending.result is not None
+        return pending.result
+
+    def stop_motors(self, timeout_s: float = 0.2) -> bool:
+        """Send Stop and wait for its ack; True if acked (the firmware watchdog stops it anyway)."""
+        try:
+            return isinstance(self.command(Stop(), timeout_s), Ack)
+        except LinkError:
+            return False
+
+    def ping(self, timeout_s: float = 0.5) -> float:
+        """Round-trip time of a ping/pong in seconds; raises LinkTimeout."""
+        token = self.send_ping()
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while token in self._pings:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self._pings.pop(token, None)
+                    raise LinkTimeout("no pong")
+                self._cond.wait(left)
+            assert self.rtt_s is not None
+            return self.rtt_s
+
+    def send_ping(self) -> int:
+        with self._lock:
+            self._token = (self._token + 1) & 0xFFFFFFFF
+            token = self._token
+            self._pings[token] = self._clock()
+            for old in [t for t, s in self._pings.items() if self._clock() - s > 5.0]:
+                del self._pings[old]
+        self.send(Ping(token))
+        return token
+
+    # ------------------------------------------------------------------ reader thread
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                transport = self._opener()
+            except (OSError, ValueError) as exc:
+                self.counters["open_failed"] += 1
+                log.debug("open failed: %s", exc)
+                self._stop.wait(self.params.reconnect_period_s)
+                continue
+            with self._tx_lock:
+                self._transport = transport
+            self.decoder = StreamDecoder()
+            self._set_state("handshake")
+            self.counters["opened"] += 1
+            try:
+                self._serve(transport)
+            except OSError as exc:
+                self._lost(f"port gone: {exc}")
+            if self.state == "incompatible":
+                # keep the port closed: a wrong firmware must not be driven; re-check after a reflash
+                self._drop_transport()
+                self._stop.wait(max(1.0, self.params.reconnect_period_s))
+                if not self._stop.is_set():
+                    self._set_state("connecting")
+                continue
+            self._stop.wait(self.params.reconnect_period_s)
+
+    def _serve(self, transport: SerialTransport) -> None:
+        handshake = threading.Thread(target=self._handshake, name="firmware-handshake", daemon=True)
+        handshake.start()
+        while not self._stop.is_set() and self.state in ("handshake", "connected"):
+            data = transport.read(256)
+            if not data:
+                continue
+            for dec in self.decoder.feed(data):
+                self._dispatch(dec.msg)
+            err = self.decoder.last_error
+            if isinstance(err, UnsupportedVersion) and self.state == "handshake":
+                self._incompatible(err.got, None)
+        handshake.join(timeout=0.1)
+
+    def _handshake(self) -> None:
+        attempt = 0
+        while self.params.hello_attempts <= 0 or attempt < self.params.hello_attempts:
+            attempt += 1
+            if self._stop.is_set() or self.state != "handshake":
+                return
+            with self._lock:
+                self.hello = None
+            try:
+                self.send(RequestHello())
+            except LinkError:
+                return
+            deadline = time.monotonic() + self.params.hello_timeout_s
+            with self._cond:
+                while self.hello is None and self.state == "handshake":
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+                hello = self.hello
+            if self.state != "handshake":
+                return
+            if hello is None:
+                self.counters["hello_timeout"] += 1
+                continue
+            if hello.protocol_version != PROTOCOL_VERSION:
+                self._incompatible(hello.protocol_version, hello)
+                return
+            p = self.params
+            try:
+                reply = self.command(Configure(p.kp_milli, p.watchdog_ms, p.telemetry_hz), p.ack_timeout_s * 3)
+            except LinkError:
+                self.counters["configure_failed"] += 1
+                continue
+            if isinstance(reply, Nack):
+                self.counters["configure_nacked"] += 1
+                continue
+            self.counters["handshakes"] += 1
+            self._set_state("connected")
+            self.connected_event.set()
+            log.info("firmware %s connected", self.fw_version)
+            return
+        self._lost("handshake failed (no hello or configure not acked)")
+
+    def _incompatible(self, fw_version: int, hello: Hello | None) -> None:
+        what = f" (firmware {hello.fw_major}.{hello.fw_minor}.{hello.fw_patch})" if hello else ""
+        self.incompatible_message = (
+            f"incompatible firmware: it speaks serial protocol v{fw_version}{what}, this runtime speaks "
+            f"v{PROTOCOL_VERSION}; flash a matching firmware with `udssc flash` - refusing to drive it")
+        log.error(self.incompatible_message)
+        self.counters["incompatible"] += 1
+        self._set_state("incompatible")
+
+    @property
+    def fw_version(self) -> str:
+        h = self.hello
+        return f"{h.fw_major}.{h.fw_minor}.{h.fw_patch}+{h.build_id:08x}" if h else ""
+
+    def _dispatch(self, msg: Any) -> None:
+        now = self._clock()
+        with self._cond:
+            if isinstance(msg, Telemetry):
+                if self.telemetry is not None and msg.fw_time_ms < self.telemetry.fw_time_ms:
+                    self.counters["fw_time_backwards"] += 1  # the firmware rebooted
+                self.telemetry, self.telemetry_rx_s = msg, now
+                self.counters["rx_telemetry"] += 1
+            elif isinstance(msg, Hello):
+                self.hello = msg
+                self.counters["rx_hello"] += 1
+            elif isinstance(msg, Ack | Nack):
+                seq = msg.acked_seq if isinstance(msg, Ack) else msg.nacked_seq
+                pending = self._pending.pop(seq, None)
+                if isinstance(msg, Nack):
+                    self.last_nack = msg
+                    self.counters[f"nack_{NACK_REASONS.get(msg.reason, msg.reason)}"] += 1
+                else:
+                    self.counters["rx_ack"] += 1
+                if pending is None:
+                    self.counters["unexpected_ack"] += 1
+                else:
+                    pending.result = msg
+                    pending.event.set()
+                    self.counters["ack_latency_ms_last"] = round((now - pending.sent_s) * 1000)
+            elif isinstance(msg, Pong):
+                sent = self._pings.pop(msg.token, None)
+                if sent is not None:
+                    self.rtt_s = now - sent
+                    self.rtt_min_s = self.rtt_s if self.rtt_min_s is None else min(self.rtt_min_s, self.rtt_s)
+                    self.counters["rx_pong"] += 1
+            else:
+                self.counters["rx_unexpected"] += 1
+            # forget commands whose ack never came
+            for seq in [s for s, p in self._pending.items() if now - p.sent_s > 2.0]:
+                del self._pending[seq]
+                self.counters["ack_lost"] += 1
+            self._cond.notify_all()
+
+    def _set_state(self, state: str) -> None:
+        with self._cond:
+            self.state = state
+            if state != "connected":
+                self.connected_event.clear()
+            self._cond.notify_all()
+
+    def _drop_transport(self) -> None:
+        with self._tx_lock:
+            t, self._transport = self._transport, None
+        if t is not None:
+            t.close()
+
+    def _lost(self, why: str) -> None:
+        if self.state in ("connected", "handshake"):
+            self.counters["disconnects"] += 1
+            log.warning("firmware link lost: %s", why)
+            self._set_state("connecting")
+        self._drop_transport()
+
+    def stats(self) -> dict[str, int]:
+        """Counters for CarTelemetry (link + decoder errors)."""
+        out = {f"link_{k}": int(v) for k, v in self.counters.items()}
+        out.update({f"serial_err_{k}": int(v) for k, v in self.decoder.errors.items() if v})
+        if self.rtt_s is not None:
+            out["link_rtt_us"] = int(self.rtt_s * 1e6)
+        return out

@@ -1,0 +1,518 @@
+"""Decentralized merging (seed §III) and the IDM baseline (seed §IV, REFERENCE §6).
+
+Pieces, from pure to stateful:
+
+* :func:`merge_time` — the merge-time recursion, eqs. (condition1a/1b) in the corrected form of
+  REFERENCE §6 (clock times and durations kept apart), with infeasibility reported.
+* :class:`Profile` / :func:`unconstrained_profile` — the closed-form energy-optimal solution of
+  eq. (decentral) in relative time tau = t - t0.
+* :func:`plan_profile` — the constrained problem: if the unconstrained arc breaks u or v bounds,
+  t_m is *re-timed* (moved later, the smallest such time on a grid refined by bisection) until no
+  bound is active (Malikopoulos, Beaver & Chremos, Automatica 2021). Arriving later never breaks
+  a separation, and followers read the new t_m from our Y_i. No profile outside the bounds is
+  ever returned: ``None`` means "no feasible arc", and the caller yields (stops before the zone).
+* :func:`idm_accel`, :func:`gap_accepted` — the baseline.
+* :class:`MergeController` — per-tick longitudinal decision for one car.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from protocol.citymap import CityMap, MergingZone
+from protocol.zenoh_v1 import InfoSet, QueueEntry, QueueSnapshot
+
+BOUND_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Seed eq. (speed_accel constraints): u_min <= u <= u_max, 0 <= v_min <= v <= v_max."""
+
+    u_min_mps2: float
+    u_max_mps2: float
+    v_min_mps: float
+    v_max_mps: float
+
+
+# --------------------------------------------------------------------------- merge-time recursion
+
+
+@dataclass(frozen=True)
+class MergeTime:
+    t_m_s: float
+    feasible: bool
+    reason: str = ""  # "" | "infeasible: ..." ; why the separation cannot be met within v_min
+
+
+def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, v_min_mps: float,
+               v_max_mps: float, *, pred_t_m_s: float | None, same_road: bool, delta_m: float,
+               zone_length_m: float) -> MergeTime:
+    """Corrected recursion (REFERENCE §6, seed eqs. condition1a/1b).
+
+    t_i^m = max{ min{t_{i-1}^m + Delta, t0 + L/v_min}, t0 + L/v_i(t0), t0 + L/v_max },
+    Delta = delta/v_srz (same road, j = 1) or S/v_srz (conflicting road, j = 2). With no
+    predecessor (first car of an empty queue) t_1^m = max(t0 + L/v0, t0 + L/v_max): it cruises.
+    If t_{i-1}^m + Delta > t0 + L/v_min the min would silently break the separation: the result
+    is flagged infeasible and carries the separation time t_{i-1}^m + Delta instead.
+    ``distance_m`` is L at entry (or L - p when re-planning from p).
+    """
+    v0 = min(max(v0_mps, v_min_mps, 1e-3), v_max_mps)
+    t_cruise = t0_s + distance_m / v0
+    t_fastest = t0_s + distance_m / v_max_mps
+    if pred_t_m_s is None:
+        return MergeTime(max(t_cruise, t_fastest), True)
+    gap = (delta_m if same_road else zone_length_m) / v_srz_mps
+    t_sep = pred_t_m_s + gap
+    t_slowest = t0_s + distance_m / v_min_mps if v_min_mps > 0 else math.inf
+    if t_sep > t_slowest:
+        why = f"infeasible: separation needs t_m >= {t_sep:.3f} s but v_min allows at most {t_slowest:.3f} s"
+        return MergeTime(max(t_sep, t_cruise, t_fastest), False, why)
+    return MergeTime(max(min(t_sep, t_slowest), t_cruise, t_fastest), True)
+
+
+# --------------------------------------------------------------------------- energy-optimal profile
+
+
+@dataclass(frozen=True)
+class Profile:
+    """u = a tau + b, v = v0 + b tau + a tau^2/2, p = v0 tau + b tau^2/2 + a tau^3/6 on [0, T]."""
+
+    a: float
+    b: float
+    v0_mps: float
+    duration_s: float
+
+    def u(self, tau: float) -> float:
+        return self.a * tau + self.b
+
+    def v(self, tau: float) -> float:
+        return self.v0_mps + self.b * tau + 0.5 * self.a * tau * tau
+
+    def p(self, tau: float) -> float:
+        return self.v0_mps * tau + 0.5 * self.b * tau * tau + self.a * tau**3 / 6.0
+
+    def cost(self) -> float:
+        """1/2 integral of u^2 over [0, T] (exact for the affine u)."""
+        t = self.duration_s
+        return 0.5 * (self.a**2 * t**3 / 3.0 + self.a * self.b * t * t + self.b**2 * t)
+
+    def extremes(self) -> tuple[float, float, float, float]:
+        """(u_lo, u_hi, v_lo, v_hi) over [0, T]: u at the ends, v also at tau* = -b/a."""
+        t = self.duration_s
+        us = (self.u(0.0), self.u(t))
+        vs = [self.v(0.0), self.v(t)]
+        if self.a != 0.0:
+            tau_star = -self.b / self.a
+            if 0.0 < tau_star < t:
+                vs.append(self.v(tau_star))
+        return min(us), max(us), min(vs), max(vs)
+
+
+def unconstrained_profile(distance_m: float, v0_mps: float, vf_mps: float, duration_s: float) -> Profile:
+    """Closed form of eq. (decentral) without constraints (REFERENCE §6), relative time.
+
+    a = [6(v0 + vf)T - 12D]/T^3,  b = 6D/T^2 - (4 v0 + 2 vf)/T.
+    """
+    t, d = duration_s, distance_m
+    if not t > 0:
+        raise ValueError(f"duration must be > 0, got {t}")
+    a = (6.0 * (v0_mps + vf_mps) * t - 12.0 * d) / t**3
+    b = 6.0 * d / t**2 - (4.0 * v0_mps + 2.0 * vf_mps) / t
+    return Profile(a, b, v0_mps, t)
+
+
+def closed_form_cost(distance_m: float, v0_mps: float, vf_mps: float, duration_s: float) -> float:
+    """(2/T)(v0^2 + v0 vf + vf^2) - (6/T^2) D (v0 + vf) + (6/T^3) D^2."""
+    t, d, v0, vf = duration_s, distance_m, v0_mps, vf_mps
+    return 2.0 / t * (v0 * v0 + v0 * vf + vf * vf) - 6.0 / t**2 * d * (v0 + vf) + 6.0 / t**3 * d * d
+
+
+def within_bounds(profile: Profile, bounds: Bounds, tol: float = BOUND_TOL) -> bool:
+    u_lo, u_hi, v_lo, v_hi = profile.extremes()
+    return (u_lo >= bounds.u_min_mps2 - tol and u_hi <= bounds.u_max_mps2 + tol
+            and v_lo >= bounds.v_min_mps - tol and v_hi <= bounds.v_max_mps + tol)
+
+
+@dataclass(frozen=True)
+class Plan:
+    profile: Profile
+    duration_s: float  # T actually used (>= the requested one)
+    retimed: bool
+
+
+def plan_profile(distance_m: float, v0_mps: float, vf_mps: float, duration_s: float, bounds: Bounds,
+                 *, max_extra_s: float = 60.0, grid: int = 240) -> Plan | None:
+    """Energy-optimal arc to (D, vf) in T, re-timed later if a bound would be active; None if impossible.
+
+    The returned profile satisfies every bound of ``bounds`` (checked analytically, to 1e-9).
+    Re-timing scans T' in [T, T + max_extra_s] (geometric grid), then bisects the first feasible
+    cell down to 1e-6 s, keeping the feasible end.
+    """
+    if distance_m <= 0 or not duration_s > 0:
+        return None
+    prof = unconstrained_profile(distance_m, v0_mps, vf_mps, duration_s)
+    if within_bounds(prof, bounds):
+        return Plan(prof, duration_s, False)
+    t_hi = duration_s + max_extra_s
+    if bounds.v_min_mps > 0:
+        t_hi = min(t_hi, distance_m / bounds.v_min_mps * 1.5 + 1e-3)
+    if t_hi <= duration_s:
+        return None
+    ratio = (t_hi / duration_s) ** (1.0 / grid)
+    lo = duration_s
+    for k in range(1, grid + 1):
+        t = duration_s * ratio**k
+        cand = unconstrained_profile(distance_m, v0_mps, vf_mps, t)
+        if within_bounds(cand, bounds):
+            hi, best = t, cand
+            while hi - lo > 1e-6:
+                mid = 0.5 * (lo + hi)
+                m = unconstrained_profile(distance_m, v0_mps, vf_mps, mid)
+                if within_bounds(m, bounds):
+                    hi, best = mid, m
+                else:
+                    lo = mid
+            return Plan(best, hi, True)
+        lo = t
+    return None
+
+
+def stop_accel(v_mps: float, distance_m: float, u_min_mps2: float) -> float:
+    """Constant deceleration that stops within ``distance_m``, never harder than u_min (best effort)."""
+    if v_mps <= 0:
+        return 0.0
+    if distance_m <= 1e-4:
+        return u_min_mps2
+    return max(-v_mps * v_mps / (2.0 * distance_m), u_min_mps2)
+
+
+# --------------------------------------------------------------------------- baseline (IDM)
+
+
+@dataclass(frozen=True)
+class IdmParams:
+    a_max_mps2: float = 0.3
+    b_mps2: float = 0.3
+    headway_s: float = 1.0
+    s0_m: float = 0.1
+
+
+def idm_accel(v_mps: float, v_desired_mps: float, gap_m: float | None, dv_mps: float, p: IdmParams) -> float:
+    """IDM: a = a_max[1 - (v/v0)^4 - (s*/s)^2], s* = s0 + v T_h + v dv/(2 sqrt(a_max b)).
+
+    ``gap_m`` is the bumper gap to the leader (None: free road), ``dv_mps`` = v - v_leader.
+    """
+    free = 1.0 - (max(v_mps, 0.0) / v_desired_mps) ** 4
+    if gap_m is None:
+        return p.a_max_mps2 * free
+    s_star = p.s0_m + max(0.0, v_mps * p.headway_s + v_mps * dv_mps / (2.0 * math.sqrt(p.a_max_mps2 * p.b_mps2)))
+    gap = max(gap_m, 1e-3)
+    return p.a_max_mps2 * (free - (s_star / gap) ** 2)
+
+
+def gap_accepted(p_self_m: float, v_self_mps: float, zone: MergingZone, others: list[InfoSet],
+                 priority_road: str, margin_s: float) -> bool:
+    """Baseline yielding: cross only if the merging zone is empty and no priority-road car arrives
+    at it before we have cleared it (plus a margin)."""
+    crossing_s = (zone.control_length_m + zone.length_m - p_self_m) / max(v_self_mps, 0.05)
+    for o in others:
+        if o.zone_id != zone.id:
+            continue
+        if o.region == "merge":
+            return False
+        if o.road == priority_road and o.region in ("approach", "control"):
+            eta = (zone.control_length_m - o.p_m) / max(o.v_mps, 0.05)
+            if eta < crossing_s + margin_s:
+                return False
+    return True
+
+
+# --------------------------------------------------------------------------- zone geometry
+
+
+Region = Literal["approach", "control", "merge", "exit"]
+
+
+@dataclass(frozen=True)
+class ZonePos:
+    zone: MergingZone
+    region: Region
+    p_m: float  # from the control-zone entry; negative while approaching
+
+
+EXIT_LENGTH_M = 1.0
+
+
+def zone_pos(cmap: CityMap, road_id: str, s_m: float) -> ZonePos | None:
+    """Where station s lies relative to the (first) merging zone of this road.
+
+    p = 0 at the control-zone entry, L at the merging zone, L + S at its exit (seed §III); a car
+    within EXIT_LENGTH_M after the exit is in "exit", elsewhere it is "approach" with p < 0.
+    """
+    road = cmap.road(road_id)
+    for zone in cmap.merging_zones:
+        entry = zone.entry_for(road_id)
+        if entry is None:
+            continue
+        big_l, big_s = zone.control_length_m, zone.length_m
+        start = entry.merge_start_m - big_l
+        p = road.advance(road.normalize(start), road.normalize(s_m)) if road.closed else s_m - start
+        if 0.0 <= p < big_l:
+            return ZonePos(zone, "control", p)
+        if big_l <= p < big_l + big_s:
+            return ZonePos(zone, "merge", p)
+        if big_l + big_s <= p < big_l + big_s + EXIT_LENGTH_M:
+            return ZonePos(zone, "exit", p)
+        if road.closed and p > 0:
+            p -= road.length_m
+        return ZonePos(zone, "approach" if p < 0 else "exit", p)
+    return None
+
+
+def leader_gap(own: InfoSet, others: list[InfoSet], road_length_m: float | None) -> tuple[InfoSet, float] | None:
+    """The nearest car physically ahead on our lane and its centre-to-centre distance.
+
+    Same road and lane: p difference (modulo the loop length). Another road: only while it is in
+    the shared merging zone of the same zone and we have not passed it.
+    """
+    best: tuple[InfoSet, float] | None = None
+    for o in others:
+        if o.car_id == own.car_id:
+            continue
+        if o.road == own.road and o.lane == own.lane:
+            d = o.p_m - own.p_m
+            if road_length_m is not None:
+                d %= road_length_m
+        elif o.zone_id == own.zone_id and o.region == "merge" and own.region in ("approach", "control", "merge"):
+            d = o.p_m - own.p_m
+        else:
+            continue
+        if d > 0 and (best is None or d < best[1]):
+            best = (o, d)
+    return best
+
+
+# --------------------------------------------------------------------------- per-car controller
+
+
+@dataclass
+class MergeParams:
+    v_srz_mps: float
+    v_cruise_mps: float
+    delta_m: float
+    bounds: Bounds
+    idm: IdmParams
+    car_length_m: float = 0.13
+    controller: Literal["optimal", "baseline"] = "optimal"
+    hold_margin_m: float = 0.05  # where a yielding car stops, before the merging zone
+    gap_margin_s: float = 0.5
+    replan_tol_s: float = 1e-3
+
+
+@dataclass
+class MergeState:
+    """What this car knows about its pass through the current zone (feeds Y_i)."""
+
+    zone_id: str = ""
+    region: Region = "approach"
+    queue_i: int = 0
+    queue_j: int = 0
+    t0_s: float = 0.0
+    t_m_s: float = 0.0
+    feasible: bool = True
+    mode: str = "cruise"  # cruise | follow | wait_queue | wait_pred | profile | yield | merge | brake
+    reason: str = ""
+    plan: Plan | None = None
+    plan_t_s: float = 0.0
+    plan_p_m: float = 0.0
+    planned_pred_t_m_s: float | None = None
+    accepted_gap: bool = False
+    in_pass: bool = False
+    counters: dict[str, int] = field(default_factory=lambda: {"plans": 0, "retimed": 0, "infeasible": 0,
+                                                              "rear_end_brakes": 0})
+
+
+@dataclass(frozen=True)
+class Longitudinal:
+    """The virtual robot's command: an acceleration, or an exact (p, v) from a profile."""
+
+    u_mps2: float
+    p_m: float | None = None
+    v_mps: float | None = None
+
+
+class MergeController:
+    """Per-tick longitudinal decision of one car (seed §III + baseline); I/O-free."""
+
+    def __init__(self, car_id: str, cmap: CityMap, road_id: str, lane: int, params: MergeParams) -> None:
+        self.car_id = car_id
+        self.cmap = cmap
+        self.road_id = road_id
+        self.lane = lane
+        self.params = params
+        self.road = cmap.road(road_id)
+        self.state = MergeState()
+
+    def info(self, now_s: float, pos: ZonePos | None, p_est_m: float, v_est_mps: float) -> InfoSet:
+        """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), with the fields a follower needs."""
+        st = self.state
+        t_f = st.t_m_s + (pos.zone.length_m / self.params.v_srz_mps if pos else 0.0) if st.t_m_s > 0 else 0.0
+        return InfoSet(car_id=self.car_id, t_s=max(now_s, 0.0), road=self.road_id, lane=self.lane,
+                       zone_id=pos.zone.id if pos else "", region=pos.region if pos else "approach",
+                       p_m=max(-1e3, min(1e3, p_est_m)), v_mps=max(-2.0, min(2.0, v_est_mps)),
+                       queue_i=st.queue_i, queue_j=st.queue_j, t0_s=max(st.t0_s, 0.0),
+                       t_m_s=max(st.t_m_s, 0.0), t_f_s=max(t_f, 0.0), feasible=st.feasible)
+
+    def step(self, now_s: float, pos: ZonePos | None, v_ref_mps: float, p_est_m: float, v_est_mps: float,
+             queue: QueueSnapshot | None, infos: dict[str, InfoSet]) -> Longitudinal:
+        """One decision at ``now_s``. ``pos``/``v_ref`` are the virtual robot's, ``p_est``/``v_est`` the car's."""
+        prm, st = self.params, self.state
+        if pos is None:
+            st.mode = "cruise"
+            return Longitudinal(self._toward(v_ref_mps, prm.v_cruise_mps))
+        prev_region = st.region
+        if pos.zone.id != st.zone_id:
+            self._reset(pos.zone.id)
+            st = self.state
+        if pos.region == "control" and not st.in_pass:
+            # a new pass through this zone starts at the control-zone entry: t_i^0
+            self._reset(pos.zone.id)
+            st = self.state
+            st.in_pass, st.t0_s = True, now_s
+        elif pos.region in ("approach", "exit"):
+            st.in_pass = False
+            if prev_region == "merge":
+                st.queue_i = st.queue_j = 0  # left the queue (the coordinator drops us too)
+        st.region = pos.region
+
+        own = self.info(now_s, pos, p_est_m, v_est_mps)
+        others = [o for cid, o in infos.items() if cid != self.car_id]
+        lead = leader_gap(own, others, self.road.length_m if self.road.closed else None)
+
+        # Rear-end monitor (seed eq. rearend): brake whenever the car ahead is closer than delta.
+        if lead is not None and lead[1] < prm.delta_m:
+            if st.mode != "brake":
+                st.counters["rear_end_brakes"] += 1
+            st.mode, st.reason = "brake", f"rear-end gap {lead[1]:.3f} m < delta {prm.delta_m} m to {lead[0].car_id}"
+            st.plan = None  # re-plan from the new state once the gap is back
+            return Longitudinal(prm.bounds.u_min_mps2)
+
+        if pos.region == "control":
+            if prm.controller == "baseline":
+                return self._baseline_control(now_s, pos, v_ref_mps, own, others, lead)
+            return self._optimal_control(now_s, pos, v_ref_mps, queue, infos)
+        if pos.region == "merge":
+            st.mode = "merge"
+            if prm.controller == "optimal":
+                return Longitudinal(self._toward(v_ref_mps, prm.v_srz_mps))
+        # approach / exit / baseline in the merging zone: car following at road speed
+        st.mode = "follow"
+        return Longitudinal(self._idm(v_ref_mps, prm.v_cruise_mps, lead))
+
+    # ------------------------------------------------------------------ helpers
+
+    def _reset(self, zone_id: str) -> None:
+        counters = self.state.counters
+        self.state = MergeState(zone_id=zone_id, counters=counters)
+
+    def _toward(self, v_mps: float, target_mps: float) -> float:
+        """Approach a speed with a 0.5 s time constant, within [u_min, u_max]."""
+        b = self.params.bounds
+        return min(max((target_mps - v_mps) / 0.5, b.u_min_mps2), b.u_max_mps2)
+
+    def _idm(self, v_mps: float, v_desired: float, lead: tuple[InfoSet, float] | None,
+             stop_line_m: float | None = None) -> float:
+        prm = self.params
+        gap, dv = None, 0.0
+        if lead is not None:
+            gap, dv = lead[1] - prm.car_length_m, v_mps - lead[0].v_mps
+        if stop_line_m is not None and (gap is None or stop_line_m < gap):
+            gap, dv = stop_line_m, v_mps
+        u = idm_accel(v_mps, v_desired, gap, dv, prm.idm)
+        return min(max(u, prm.bounds.u_min_mps2), prm.bounds.u_max_mps2)
+
+    def _yield(self, pos: ZonePos, v_mps: float, mode: str, reason: str) -> Longitudinal:
+        """Conservative: plan to stop before the merging zone (never guess)."""
+        st = self.state
+        st.mode, st.reason, st.plan = mode, reason, None
+        hold = pos.zone.control_length_m - self.params.hold_margin_m - pos.p_m
+        return Longitudinal(stop_accel(v_mps, hold, self.params.bounds.u_min_mps2))
+
+    def _optimal_control(self, now_s: float, pos: ZonePos, v_mps: float, queue: QueueSnapshot | None,
+                         infos: dict[str, InfoSet]) -> Longitudinal:
+        prm, st = self.params, self.state
+        entry = _own_entry(queue, self.car_id, pos.zone.id)
+        if entry is None:
+            st.queue_i = st.queue_j = 0
+            return self._yield(pos, v_mps, "wait_queue", "in the control zone without the coordinator's queue")
+        st.queue_i, st.queue_j = entry.i, entry.j
+        pred_t_m: float | None = None
+        same_road = entry.j == 1
+        if entry.i > 1:
+            pred = next((e for e in queue.entries if e.i == entry.i - 1), None) if queue else None
+            info = infos.get(pred.car_id) if pred else None
+            if pred is None or info is None or info.t_m_s <= 0.0:
+                why = f"waiting for Y_{entry.i - 1} of the car ahead in the queue"
+                return self._yield(pos, v_mps, "wait_pred", why)
+            pred_t_m = info.t_m_s
+        # keep the current plan unless the predecessor re-timed
+        if st.plan is not None and (pred_t_m is None) == (st.planned_pred_t_m_s is None) and (
+                pred_t_m is None or abs(pred_t_m - (st.planned_pred_t_m_s or 0.0)) <= prm.replan_tol_s):
+            return self._follow_plan(now_s, pos, v_mps)
+        dist = pos.zone.control_length_m - pos.p_m
+        if dist <= 1e-3:
+            st.mode = "merge"
+            return Longitudinal(self._toward(v_mps, prm.v_srz_mps))
+        b = prm.bounds
+        mt = merge_time(now_s, v_mps, dist, prm.v_srz_mps, b.v_min_mps, b.v_max_mps, pred_t_m_s=pred_t_m,
+                        same_road=same_road, delta_m=prm.delta_m, zone_length_m=pos.zone.length_m)
+        st.feasible = mt.feasible
+        if not mt.feasible:
+            st.counters["infeasible"] += 1
+        # a car already below v_min (it was stopped or slowed) is only asked not to go lower
+        bounds = Bounds(b.u_min_mps2, b.u_max_mps2, min(b.v_min_mps, max(v_mps, 0.0)), max(b.v_max_mps, v_mps))
+        plan = plan_profile(dist, max(v_mps, 0.0), prm.v_srz_mps, mt.t_m_s - now_s, bounds)
+        if plan is None:
+            st.t_m_s = mt.t_m_s
+            return self._yield(pos, v_mps, "yield", mt.reason or "no profile within the bounds reaches the zone")
+        st.counters["plans"] += 1
+        st.counters["retimed"] += int(plan.retimed)
+        st.plan, st.plan_t_s, st.plan_p_m, st.planned_pred_t_m_s = plan, now_s, pos.p_m, pred_t_m
+        st.t_m_s = now_s + plan.duration_s
+        st.reason = mt.reason
+        return self._follow_plan(now_s, pos, v_mps)
+
+    def _follow_plan(self, now_s: float, pos: ZonePos, v_mps: float) -> Longitudinal:
+        st = self.state
+        assert st.plan is not None
+        tau = min(max(now_s - st.plan_t_s, 0.0), st.plan.duration_s)
+        st.mode = "profile"
+        prof = st.plan.profile
+        return Longitudinal(prof.u(tau), st.plan_p_m + prof.p(tau), prof.v(tau))
+
+    def _baseline_control(self, now_s: float, pos: ZonePos, v_mps: float, own: InfoSet, others: list[InfoSet],
+                          lead: tuple[InfoSet, float] | None) -> Longitudinal:
+        prm, st = self.params, self.state
+        priority_road = pos.zone.entries[0].road
+        stop_line = None
+        # decide near the line (like a driver at a yield sign), with a fresh view of the other cars
+        decide_m = max(0.3, v_mps * v_mps / (2.0 * -prm.bounds.u_min_mps2) + prm.hold_margin_m)
+        near_line = pos.p_m >= pos.zone.control_length_m - decide_m and now_s - st.t0_s >= 0.2
+        if self.road_id != priority_road and not st.accepted_gap:
+            if near_line and gap_accepted(pos.p_m, max(v_mps, prm.v_cruise_mps * 0.5), pos.zone, others, priority_road,
+                            prm.gap_margin_s):
+                st.accepted_gap = True
+            else:
+                stop_line = pos.zone.control_length_m - prm.hold_margin_m - pos.p_m
+                st.reason = "yielding to the main road"
+        st.mode = "follow" if stop_line is None else "yield"
+        return Longitudinal(self._idm(v_mps, prm.v_cruise_mps, lead, stop_line))
+
+
+def _own_entry(queue: QueueSnapshot | None, car_id: str, zone_id: str) -> QueueEntry | None:
+    if queue is None or queue.zone_id != zone_id:
+        return None
+    return next((e for e in queue.entries if e.car_id == car_id), None)

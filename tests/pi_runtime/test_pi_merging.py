@@ -1,0 +1,231 @@
+"""Seed §III: merge-time recursion (corrected), energy-optimal profile, constrained re-timing, baseline."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize
+
+from pi_runtime.merging import (
+    Bounds,
+    IdmParams,
+    MergeController,
+    MergeParams,
+    closed_form_cost,
+    gap_accepted,
+    idm_accel,
+    merge_time,
+    plan_profile,
+    unconstrained_profile,
+    within_bounds,
+    zone_pos,
+)
+from protocol.citymap import load_map
+from protocol.zenoh_v1 import InfoSet, QueueEntry, QueueSnapshot
+
+L, S, V_SRZ, DELTA = 1.0, 0.4, 0.2, 0.3
+BOUNDS = Bounds(-0.3, 0.3, 0.05, 0.4)
+
+
+def numerical_min_energy(distance: float, v0: float, vf: float, duration: float, n: int = 400) -> float:
+    """Independent solution: piecewise-constant u on n cells, exact double integrator, SLSQP."""
+    h = duration / n
+    k = np.arange(n)
+    # v(T) = v0 + h sum u_k ; p(T) = v0 T + sum u_k h^2 ((n - k) - 1/2)
+    a_v = np.full(n, h)
+    a_p = h * h * ((n - k) - 0.5)
+    cons = [{"type": "eq", "fun": lambda u: a_v @ u - (vf - v0), "jac": lambda u: a_v},
+            {"type": "eq", "fun": lambda u: a_p @ u - (distance - v0 * duration), "jac": lambda u: a_p}]
+    res = minimize(lambda u: 0.5 * h * u @ u, np.zeros(n), jac=lambda u: h * u, constraints=cons, method="SLSQP",
+                   options={"maxiter": 500, "ftol": 1e-14})
+    assert res.success, res.message
+    return float(res.fun)
+
+
+@pytest.mark.parametrize(("v0", "duration"), [(0.2, 4.5), (0.3, 3.0), (0.1, 6.0), (0.25, 4.2), (0.35, 7.0)])
+def test_that_the_profile_meets_the_terminal_conditions_and_is_energy_optimal(v0: float, duration: float) -> None:
+    prof = unconstrained_profile(L, v0, V_SRZ, duration)
+    assert prof.p(duration) == pytest.approx(L, abs=1e-9)
+    assert prof.v(duration) == pytest.approx(V_SRZ, abs=1e-9)
+    assert prof.p(0.0) == 0.0 and prof.v(0.0) == v0
+    assert prof.cost() == pytest.approx(closed_form_cost(L, v0, V_SRZ, duration), rel=1e-9)
+    numeric = numerical_min_energy(L, v0, V_SRZ, duration)
+    assert abs(prof.cost() - numeric) <= 1e-3 * numeric
+
+
+def test_that_the_first_car_of_an_empty_queue_cruises() -> None:
+    mt = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=None, same_road=True, delta_m=DELTA, zone_length_m=S)
+    assert mt.feasible and mt.t_m_s == pytest.approx(10.0 + L / 0.2)
+
+
+def test_that_a_same_road_predecessor_is_followed_by_delta_over_v_srz() -> None:
+    mt = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=14.0, same_road=True, delta_m=DELTA, zone_length_m=S)
+    assert mt.feasible and mt.t_m_s == pytest.approx(14.0 + DELTA / V_SRZ)
+
+
+def test_that_a_conflicting_road_predecessor_is_followed_by_s_over_v_srz() -> None:
+    mt = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=14.0, same_road=False, delta_m=DELTA, zone_length_m=S)
+    assert mt.feasible and mt.t_m_s == pytest.approx(14.0 + S / V_SRZ)
+
+
+def test_that_a_far_predecessor_lets_the_car_cruise() -> None:
+    mt = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=9.0, same_road=False, delta_m=DELTA, zone_length_m=S)
+    assert mt.feasible and mt.t_m_s == pytest.approx(10.0 + L / 0.2)
+
+
+def test_that_an_unreachable_separation_is_reported_infeasible() -> None:
+    # t0 + L/v_min = 30 s < t_pred + S/v_srz = 32 s
+    mt = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=30.0, same_road=False, delta_m=DELTA, zone_length_m=S)
+    assert not mt.feasible
+    assert "infeasible" in mt.reason
+    assert mt.t_m_s == pytest.approx(32.0)  # keeps the separation instead of silently breaking it
+
+
+def test_that_a_too_short_time_is_retimed_within_bounds() -> None:
+    plan = plan_profile(L, 0.2, V_SRZ, 2.6, BOUNDS)  # needs a peak speed above v_max
+    assert not within_bounds(unconstrained_profile(L, 0.2, V_SRZ, 2.6), BOUNDS)
+    assert plan is not None and plan.retimed and plan.duration_s > 2.6
+    assert within_bounds(plan.profile, BOUNDS)
+    assert plan.profile.p(plan.duration_s) == pytest.approx(L, abs=1e-9)
+    assert plan.profile.v(plan.duration_s) == pytest.approx(V_SRZ, abs=1e-9)
+
+
+@settings(max_examples=300, deadline=None)
+@given(distance=st.floats(0.05, 2.0), v0=st.floats(0.05, 0.4), vf=st.floats(0.05, 0.4), duration=st.floats(0.1, 40.0),
+       u_max=st.floats(0.05, 1.0), u_min=st.floats(-1.0, -0.05), v_min=st.floats(0.0, 0.05), v_max=st.floats(0.4, 0.6))
+def test_that_a_planned_profile_never_leaves_the_bounds(distance: float, v0: float, vf: float, duration: float,
+                                                       u_max: float, u_min: float, v_min: float, v_max: float) -> None:
+    bounds = Bounds(u_min, u_max, v_min, v_max)
+    plan = plan_profile(distance, v0, vf, duration, bounds)
+    if plan is None:
+        return  # reported as impossible: the caller yields
+    assert plan.duration_s >= duration - 1e-12  # only ever later: separations are kept
+    taus = np.linspace(0.0, plan.duration_s, 2001)
+    prof = plan.profile
+    us = prof.a * taus + prof.b
+    vs = prof.v0_mps + prof.b * taus + 0.5 * prof.a * taus**2
+    assert us.min() >= u_min - 1e-9 and us.max() <= u_max + 1e-9
+    assert vs.min() >= v_min - 1e-9 and vs.max() <= v_max + 1e-9
+    assert prof.p(plan.duration_s) == pytest.approx(distance, abs=1e-9)
+    assert prof.v(plan.duration_s) == pytest.approx(vf, abs=1e-9)
+
+
+def test_that_some_problems_are_reported_impossible_rather_than_solved_outside_the_bounds() -> None:
+    # 0.05 m to go at 0.4 m/s and arrive at 0.05 m/s: needs ~-1.6 m/s^2
+    assert plan_profile(0.05, 0.4, 0.05, 0.1, Bounds(-0.3, 0.3, 0.05, 0.4)) is None
+
+
+# ------------------------------------------------------------------ the per-car controller
+
+
+def params(controller: str = "optimal") -> MergeParams:
+    return MergeParams(v_srz_mps=V_SRZ, v_cruise_mps=0.2, delta_m=DELTA, bounds=BOUNDS, idm=IdmParams(),
+                       controller=controller)  # type: ignore[arg-type]
+
+
+def info(car: str, road: str, region: str, p: float, v: float, t_m: float = 0.0, t: float = 10.0) -> InfoSet:
+    return InfoSet(car, t, road, 0, "merge1", region, p, v, 1, 1, 0.0, t_m, 0.0)  # type: ignore[arg-type]
+
+
+def test_that_the_control_zone_without_a_queue_plans_to_stop_before_the_merging_zone() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("a", cmap, "main", 0, params())
+    pos = zone_pos(cmap, "main", 0.6)  # p = 0.1 in the control zone
+    assert pos is not None and pos.region == "control"
+    out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, None, {})
+    assert mc.state.mode == "wait_queue"
+    assert out.u_mps2 < 0
+    # stopping distance at this deceleration ends before the merging zone
+    assert pos.p_m + 0.2**2 / (2 * -out.u_mps2) <= L
+
+
+def test_that_the_first_car_in_the_queue_plans_a_cruise_and_publishes_t_m() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("a", cmap, "main", 0, params())
+    pos = zone_pos(cmap, "main", 0.5)
+    q = QueueSnapshot("merge1", 10.0, 1, (QueueEntry("a", 1, 1, "main", 10.0),))
+    out = mc.step(10.0, pos, 0.2, 0.0, 0.2, q, {})
+    assert mc.state.mode == "profile"
+    assert mc.state.t_m_s == pytest.approx(10.0 + L / 0.2)
+    assert out.v_mps == pytest.approx(0.2)
+    y = mc.info(10.0, pos, 0.0, 0.2)
+    assert y.queue_i == 1 and y.t_m_s == pytest.approx(15.0) and y.t_f_s == pytest.approx(15.0 + S / V_SRZ)
+
+
+def test_that_a_follower_uses_its_predecessors_t_m_and_replans_when_it_changes() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("b", cmap, "secondary", 0, params())
+    pos = zone_pos(cmap, "secondary", 3.3375 + 0.01)
+    assert pos is not None and pos.region == "control"
+    q = QueueSnapshot("merge1", 10.0, 2, (QueueEntry("a", 1, 1, "main", 9.0), QueueEntry("b", 2, 2, "secondary", 10.0)))
+    mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.3, 0.2, t_m=14.0)})
+    assert mc.state.t_m_s == pytest.approx(14.0 + S / V_SRZ, abs=1e-3)
+    mc.step(10.02, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.3, 0.2, t_m=14.5)})
+    assert mc.state.t_m_s == pytest.approx(14.5 + S / V_SRZ, abs=1e-3)
+    assert mc.state.counters["plans"] == 2
+
+
+def test_that_a_follower_waits_for_its_predecessors_information() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("b", cmap, "main", 0, params())
+    pos = zone_pos(cmap, "main", 0.55)
+    q = QueueSnapshot("merge1", 10.0, 2, (QueueEntry("a", 1, 1, "main", 9.0), QueueEntry("b", 2, 1, "main", 10.0)))
+    out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {})
+    assert mc.state.mode == "wait_pred" and out.u_mps2 < 0
+
+
+def test_that_an_infeasible_car_says_so_in_its_information_set() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("b", cmap, "main", 0, params())
+    pos = zone_pos(cmap, "main", 0.5)
+    q = QueueSnapshot("merge1", 10.0, 2, (QueueEntry("a", 1, 2, "secondary", 9.0), QueueEntry("b", 2, 2, "main", 10.0)))
+    mc.step(10.0, pos, 0.2, 0.0, 0.2, q, {"a": info("a", "secondary", "control", 0.0, 0.05, t_m=40.0)})
+    y = mc.info(10.0, pos, 0.0, 0.2)
+    assert y.feasible is False
+    assert mc.state.counters["infeasible"] == 1
+    assert mc.state.t_m_s >= 40.0 + S / V_SRZ - 1e-9 or mc.state.mode == "yield"
+
+
+def test_that_the_rear_end_monitor_brakes_below_delta() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("b", cmap, "main", 0, params())
+    pos = zone_pos(cmap, "main", 0.0)
+    out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, None, {"a": info("a", "main", "approach", pos.p_m + 0.2, 0.0)})
+    assert mc.state.mode == "brake" and out.u_mps2 == BOUNDS.u_min_mps2
+
+
+def test_that_idm_brakes_for_a_close_leader_and_accelerates_on_a_free_road() -> None:
+    p = IdmParams()
+    assert idm_accel(0.1, 0.2, None, 0.0, p) > 0
+    assert idm_accel(0.2, 0.2, 0.12, 0.2, p) < 0
+    assert idm_accel(0.2, 0.2, 5.0, 0.0, p) == pytest.approx(0.0, abs=0.01)
+
+
+def test_that_baseline_secondary_cars_yield_to_main_road_cars() -> None:
+    cmap = load_map("merge")
+    zone = cmap.merging_zones[0]
+    main_car = info("m1", "main", "control", 0.7, 0.2)
+    assert not gap_accepted(0.5, 0.2, zone, [main_car], "main", 0.5)
+    assert gap_accepted(0.5, 0.2, zone, [info("m1", "main", "control", 0.0, 0.05)], "main", 0.5)
+    mc = MergeController("s1", cmap, "secondary", 0, params("baseline"))
+    pos = zone_pos(cmap, "secondary", 4.2)  # p = 0.86: close to the merge line
+    out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, None, {"m1": main_car})
+    assert mc.state.mode == "yield" and out.u_mps2 < 0
+    mc_main = MergeController("m2", cmap, "main", 0, params("baseline"))
+    out = mc_main.step(10.0, zone_pos(cmap, "main", 1.3), 0.15, 0.8, 0.15, None, {})
+    assert mc_main.state.mode == "follow" and out.u_mps2 > 0
+
+
+def test_that_zone_positions_cover_approach_control_merge_and_exit() -> None:
+    cmap = load_map("merge")
+    assert zone_pos(cmap, "main", 0.4).region == "approach"
+    assert zone_pos(cmap, "main", 0.4).p_m == pytest.approx(-0.1)
+    assert zone_pos(cmap, "main", 1.0).region == "control"
+    assert zone_pos(cmap, "main", 1.6).region == "merge"
+    assert zone_pos(cmap, "main", 2.0).region == "exit"
+    assert zone_pos(cmap, "secondary", 0.1).region == "merge"
+    assert math.isclose(zone_pos(cmap, "secondary", 0.1).p_m, L + 0.1, abs_tol=1e-9)

@@ -1,0 +1,209 @@
+"""Service.tick called directly: start/stop/e-stop, stale pose, lost link, malformed messages, outputs."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import pytest
+
+from pi_runtime.config import config_from_dict
+from pi_runtime.service import Service
+from protocol import zenoh_v1 as z
+from protocol.citymap import load_map
+from protocol.serial_messages import SetWheelSpeeds, Stop, Telemetry
+
+DT = 0.02
+
+
+class FakeLink:
+    """Duck-typed FirmwareLink: records commands, reports a settable telemetry."""
+
+    def __init__(self) -> None:
+        self.sent: list[object] = []
+        self.telemetry: Telemetry | None = Telemetry(fw_time_ms=0, battery_mv=7400)
+        self.state = "connected"
+        self.incompatible_message = ""
+        self.fw_version = "0.1.0"
+        self.bytes_written = 0
+        self.counters: Counter[str] = Counter()
+        self.age_s = 0.0
+
+    @property
+    def connected(self) -> bool:
+        return self.state == "connected"
+
+    def telemetry_age_s(self) -> float:
+        return self.age_s
+
+    def send(self, msg: object) -> int:
+        self.sent.append(msg)
+        return len(self.sent)
+
+    def send_ping(self) -> int:
+        return 0
+
+    def stop_motors(self, timeout_s: float = 0.2) -> bool:
+        self.sent.append(Stop())
+        return True
+
+    def stats(self) -> dict[str, int]:
+        return {}
+
+
+class World:
+    def __init__(self, road: str = "main", s0: float = 0.0, car_id: str = "c1", controller: str = "optimal") -> None:
+        self.cfg = config_from_dict({"id": car_id, "map": {"road": road, "start_station_m": s0},
+                                     "service": {"controller": controller}})
+        self.link = FakeLink()
+        self.out: list[tuple[str, bytes]] = []
+        self.svc = Service(self.cfg, self.link, publish=lambda k, b: self.out.append((k, b)))  # type: ignore[arg-type]
+        p = load_map("merge").road(road).point_at(s0)
+        self.x, self.y, self.yaw = p.x_m, p.y_m, p.heading_rad
+        self.t = 0.0
+
+    def step(self, pose: bool = True) -> None:
+        """Advance the perfect car by the last wheel command, publish its pose, tick."""
+        self.t = round(self.t + DT, 9)
+        cmd = next((m for m in reversed(self.link.sent) if isinstance(m, SetWheelSpeeds | Stop)), None)
+        vl, vr = (cmd.left_mmps / 1000, cmd.right_mmps / 1000) if isinstance(cmd, SetWheelSpeeds) else (0.0, 0.0)
+        v, w = 0.5 * (vl + vr), (vr - vl) / 0.09
+        self.x += v * DT * math.cos(self.yaw)
+        self.y += v * DT * math.sin(self.yaw)
+        self.yaw += w * DT
+        self.link.telemetry = Telemetry(fw_time_ms=round(self.t * 1000), speed_left_mmps=round(vl * 1000),
+                                        speed_right_mmps=round(vr * 1000), battery_mv=7400)
+        if pose:
+            self.svc.on_pose(z.encode(z.Pose(self.cfg.id, self.t, self.x, self.y, math.atan2(math.sin(self.yaw),
+                                                                                      math.cos(self.yaw)))))
+        self.svc.tick(self.t)
+
+    def command(self, cmd: str) -> None:
+        self.svc.on_fleet(z.encode(z.FleetCommand(cmd, self.t, "test")))  # type: ignore[arg-type]
+
+    def published(self, cls: type, key: str) -> list:
+        return [z.decode(cls, b) for k, b in self.out if k == key]
+
+
+def started_world() -> World:
+    w = World()
+    for _ in range(5):
+        w.step()
+    w.command("start")
+    for _ in range(100):
+        w.step()
+    assert w.svc.state == "running"
+    return w
+
+
+def test_that_the_car_waits_for_start_and_then_drives() -> None:
+    w = World()
+    for _ in range(10):
+        w.step()
+    assert w.svc.state == "idle"
+    assert not any(isinstance(m, SetWheelSpeeds) for m in w.link.sent)
+    w.command("start")
+    for _ in range(100):
+        w.step()
+    assert w.svc.state == "running"
+    assert w.svc.vr.v_mps > 0.1
+    tel = w.published(z.CarTelemetry, z.key_telemetry("c1"))[-1]
+    assert tel.state == "running" and tel.pose_fresh and tel.link_ok and tel.tracking_error_m < 0.01
+
+
+def test_that_start_is_refused_without_a_pose() -> None:
+    w = World()
+    w.command("start")
+    w.step(pose=False)
+    assert w.svc.state == "idle"
+    assert "no fresh pose" in w.svc.stop_reason
+
+
+@pytest.mark.parametrize("cmd", ["estop", "stop"])
+def test_that_a_stop_command_brakes_at_u_min_then_sends_stop(cmd: str) -> None:
+    w = started_world()
+    v0 = w.svc.vr.v_mps
+    w.command(cmd)
+    w.step()
+    assert w.svc.state == "stopping"
+    w.step()
+    assert w.svc.vr.v_mps == pytest.approx(v0 + 2 * DT * w.cfg.limits.u_min_mps2, abs=1e-6)
+    steps = 0
+    while w.svc.state == "stopping":
+        w.step()
+        steps += 1
+    assert w.svc.state == "stopped" and cmd in w.svc.stop_reason
+    assert isinstance(w.link.sent[-1], Stop)
+    assert steps <= math.ceil(v0 / -w.cfg.limits.u_min_mps2 / DT) + 1
+    for _ in range(6):  # CarTelemetry goes out at 10 Hz
+        w.step()
+    tel = w.published(z.CarTelemetry, z.key_telemetry("c1"))[-1]
+    assert tel.state == "stopped" and cmd in tel.stop_reason
+
+
+def test_that_a_stale_pose_stops_the_car_and_resume_needs_a_fresh_pose_and_start() -> None:
+    w = started_world()
+    for _ in range(11):  # 220 ms without a pose
+        w.step(pose=False)
+    assert w.svc.state in ("stopping", "stopped") and w.svc.stop_reason == "pose stale"
+    while w.svc.state == "stopping":
+        w.step(pose=False)
+    w.step()  # a fresh pose alone does not resume
+    assert w.svc.state == "stopped"
+    w.command("start")
+    w.step()
+    assert w.svc.state == "running"
+
+
+def test_that_a_lost_link_is_reported() -> None:
+    w = started_world()
+    w.link.age_s = 1.0  # no telemetry for a second
+    w.step()
+    assert w.svc.state == "stopped" and w.svc.stop_reason == "firmware link lost"
+    for _ in range(6):
+        w.step()
+    tel = w.published(z.CarTelemetry, z.key_telemetry("c1"))[-1]
+    assert tel.link_ok is False and tel.stop_reason == "firmware link lost"
+
+
+def test_that_malformed_and_out_of_range_messages_are_rejected_and_counted() -> None:
+    w = World()
+    w.svc.on_pose(b"not json")
+    w.svc.on_pose(b'{"schema":"udssc.pose/1","car_id":"c1","t_capture_s":1,"x_m":1e9,"y_m":0,"yaw_rad":0}')
+    w.svc.on_fleet(b'{"schema":"udssc.fleet_cmd/1","cmd":"jump","t_s":0}')
+    w.svc.on_pose(z.encode(z.Pose("other", 0.0, 0.0, 0.0, 0.0)))
+    assert w.svc.stats["pose"].rejected == {"json": 1, "out_of_range": 1, "wrong_car": 1}
+    assert w.svc.stats["fleet"].rejected["out_of_range"] == 1
+    w.step()
+    counters = w.published(z.CarTelemetry, z.key_telemetry("c1"))[-1].counters
+    assert counters["zenoh_pose_rejected_json"] == 1
+
+
+def test_that_info_is_published_at_50_hz_in_the_zone_and_1_hz_outside() -> None:
+    w = World(s0=0.55)  # inside the control zone of the main road
+    for _ in range(50):
+        w.step()
+    inside = w.published(z.InfoSet, z.key_info("c1"))
+    assert len(inside) == 50 and inside[-1].region == "control"
+    w2 = World(s0=4.0)
+    for _ in range(50):
+        w2.step()
+    assert len(w2.published(z.InfoSet, z.key_info("c1"))) == 1
+
+
+def test_that_a_car_in_the_control_zone_without_a_queue_stops_before_the_merging_zone() -> None:
+    w = World(s0=0.2)
+    w.step()
+    w.command("start")
+    for _ in range(1500):
+        w.step()
+    info = w.published(z.InfoSet, z.key_info("c1"))[-1]
+    assert info.region == "control" and info.p_m < 1.0
+    assert w.svc.vr.v_mps == pytest.approx(0.0, abs=1e-6)
+    assert w.svc.merge.state.mode == "wait_queue"
+
+
+def test_that_a_sim_tick_is_timed() -> None:
+    w = started_world()
+    assert len(w.svc.compute_times_s) > 100
+    assert sorted(w.svc.compute_times_s)[len(w.svc.compute_times_s) // 2] < 0.01
