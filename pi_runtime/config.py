@@ -115,6 +115,7 @@ class LimitsConfig:
     v_srz_mps: float = 0.2  # imposed speed in the merging zone
     v_cruise_mps: float = 0.2  # road speed outside the control zone
     delta_m: float = 0.3  # rear-end safe distance delta (< S)
+    separation_margin_s: float = 0.1  # added to delta/v_srz and S/v_srz: room for tracking error
 
     def __post_init__(self) -> None:
         _req(math.isfinite(self.v_min_mps) and self.v_min_mps >= 0, "limits.v_min_mps", "must be >= 0")
@@ -135,6 +136,9 @@ class LimitsConfig:
                  f"{v} m/s must lie in [v_min_mps, v_max_mps] = [{self.v_min_mps}, {self.v_max_mps}]")
             _req(v > 0, f"limits.{name}", "must be > 0")
         _pos(self.delta_m, "limits.delta_m", " (did you pass centimetres?)" if self.delta_m > 5 else "")
+        _req(math.isfinite(self.separation_margin_s) and 0 <= self.separation_margin_s <= 2.0,
+             "limits.separation_margin_s", f"must be in [0, 2] s, got {self.separation_margin_s}"
+             + (" (did you pass milliseconds?)" if self.separation_margin_s > 2 else ""))
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,7 @@ class MergeTime:
 
 def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, v_min_mps: float,
                v_max_mps: float, *, pred_t_m_s: float | None, same_road: bool, delta_m: float,
-               zone_length_m: float) -> MergeTime:
+               zone_length_m: float, margin_s: float = 0.0) -> MergeTime:
     """Corrected recursion (REFERENCE §6, seed eqs. condition1a/1b).
 
     t_i^m = max{ min{t_{i-1}^m + Delta, t0 + L/v_min}, t0 + L/v_i(t0), t0 + L/v_max },
@@ -57,14 +57,16 @@ def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, 
     predecessor (first car of an empty queue) t_1^m = max(t0 + L/v0, t0 + L/v_max): it cruises.
     If t_{i-1}^m + Delta > t0 + L/v_min the min would silently break the separation: the result
     is flagged infeasible and carries the separation time t_{i-1}^m + Delta instead.
-    ``distance_m`` is L at entry (or L - p when re-planning from p).
+    ``distance_m`` is L at entry (or L - p when re-planning from p). ``margin_s`` widens Delta:
+    the seed's separation is exact, so a car tracking its profile a few millimetres late would
+    share the merging zone with its conflicting predecessor for a few milliseconds.
     """
     v0 = min(max(v0_mps, v_min_mps, 1e-3), v_max_mps)
     t_cruise = t0_s + distance_m / v0
     t_fastest = t0_s + distance_m / v_max_mps
     if pred_t_m_s is None:
         return MergeTime(max(t_cruise, t_fastest), True)
-    gap = (delta_m if same_road else zone_length_m) / v_srz_mps
+    gap = (delta_m if same_road else zone_length_m) / v_srz_mps + margin_s
     t_sep = pred_t_m_s + gap
     t_slowest = t0_s + distance_m / v_min_mps if v_min_mps > 0 else math.inf
     if t_sep > t_slowest:
@@ -307,8 +309,11 @@ class MergeParams:
     idm: IdmParams
     car_length_m: float = 0.13
     controller: Literal["optimal", "baseline"] = "optimal"
-    hold_margin_m: float = 0.05  # where a yielding car stops, before the merging zone
+    hold_margin_m: float = 0.2  # where a yielding car stops before the merging zone: > v_srz²/(2 u_max),
+    #                             so that from standstill it can still reach v_srz at the zone
+    stop_line_margin_m: float = 0.05  # baseline: where a yielding car waits for its gap
     gap_margin_s: float = 0.5
+    separation_margin_s: float = 0.0  # added to Delta in the merge-time recursion
     replan_tol_s: float = 1e-3
 
 
@@ -329,6 +334,8 @@ class MergeState:
     plan_t_s: float = 0.0
     plan_p_m: float = 0.0
     planned_pred_t_m_s: float | None = None
+    planned_pred_car_id: str = ""
+    v0_mps: float = 0.0  # v_i(t_i^0), the speed at the control-zone entry
     accepted_gap: bool = False
     in_pass: bool = False
     counters: dict[str, int] = field(default_factory=lambda: {"plans": 0, "retimed": 0, "infeasible": 0,
@@ -381,7 +388,7 @@ class MergeController:
             # a new pass through this zone starts at the control-zone entry: t_i^0
             self._reset(pos.zone.id)
             st = self.state
-            st.in_pass, st.t0_s = True, now_s
+            st.in_pass, st.t0_s, st.v0_mps = True, now_s, max(v_ref_mps, 0.0)
         elif pos.region in ("approach", "exit"):
             st.in_pass = False
             if prev_region == "merge":
@@ -449,38 +456,47 @@ class MergeController:
             st.queue_i = st.queue_j = 0
             return self._yield(pos, v_mps, "wait_queue", "in the control zone without the coordinator's queue")
         st.queue_i, st.queue_j = entry.i, entry.j
+        pred = next((e for e in queue.entries if e.i == entry.i - 1), None) if queue and entry.i > 1 else None
+        pred_info = infos.get(pred.car_id) if pred else None
+        if st.plan is not None:
+            # t_i^m, once computed, stands (seed §III.B: later arrivals and the departure of cars that
+            # already merged do not change it); re-plan only when the same predecessor re-timed
+            planned = st.planned_pred_car_id
+            info = infos.get(planned) if planned else None
+            retimed = (info is not None and info.region == "control" and info.t_m_s > 0.0
+                       and abs(info.t_m_s - (st.planned_pred_t_m_s or 0.0)) > prm.replan_tol_s)
+            if not retimed:
+                return self._follow_plan(now_s, pos, v_mps)
         pred_t_m: float | None = None
-        same_road = entry.j == 1
-        if entry.i > 1:
-            pred = next((e for e in queue.entries if e.i == entry.i - 1), None) if queue else None
-            info = infos.get(pred.car_id) if pred else None
-            if pred is None or info is None or info.t_m_s <= 0.0:
+        if pred is not None:
+            if pred_info is None or pred_info.t_m_s <= 0.0:
                 why = f"waiting for Y_{entry.i - 1} of the car ahead in the queue"
                 return self._yield(pos, v_mps, "wait_pred", why)
-            pred_t_m = info.t_m_s
-        # keep the current plan unless the predecessor re-timed
-        if st.plan is not None and (pred_t_m is None) == (st.planned_pred_t_m_s is None) and (
-                pred_t_m is None or abs(pred_t_m - (st.planned_pred_t_m_s or 0.0)) <= prm.replan_tol_s):
-            return self._follow_plan(now_s, pos, v_mps)
+            pred_t_m = pred_info.t_m_s
         dist = pos.zone.control_length_m - pos.p_m
         if dist <= 1e-3:
             st.mode = "merge"
             return Longitudinal(self._toward(v_mps, prm.v_srz_mps))
         b = prm.bounds
-        mt = merge_time(now_s, v_mps, dist, prm.v_srz_mps, b.v_min_mps, b.v_max_mps, pred_t_m_s=pred_t_m,
-                        same_road=same_road, delta_m=prm.delta_m, zone_length_m=pos.zone.length_m)
+        # the recursion uses the entry conditions t_i^0, v_i(t_i^0) and L (seed eqs. condition1a/1b),
+        # whatever the car's state now: re-planning from a slowed state must not push t_m later
+        mt = merge_time(st.t0_s, st.v0_mps, pos.zone.control_length_m, prm.v_srz_mps, b.v_min_mps, b.v_max_mps,
+                        pred_t_m_s=pred_t_m, same_road=entry.j == 1, delta_m=prm.delta_m,
+                        zone_length_m=pos.zone.length_m, margin_s=prm.separation_margin_s)
         st.feasible = mt.feasible
         if not mt.feasible:
             st.counters["infeasible"] += 1
         # a car already below v_min (it was stopped or slowed) is only asked not to go lower
         bounds = Bounds(b.u_min_mps2, b.u_max_mps2, min(b.v_min_mps, max(v_mps, 0.0)), max(b.v_max_mps, v_mps))
-        plan = plan_profile(dist, max(v_mps, 0.0), prm.v_srz_mps, mt.t_m_s - now_s, bounds)
+        # the profile starts from the current state; plan_profile re-times t_m later if it must
+        plan = plan_profile(dist, max(v_mps, 0.0), prm.v_srz_mps, max(mt.t_m_s - now_s, 1e-3), bounds)
         if plan is None:
             st.t_m_s = mt.t_m_s
             return self._yield(pos, v_mps, "yield", mt.reason or "no profile within the bounds reaches the zone")
         st.counters["plans"] += 1
         st.counters["retimed"] += int(plan.retimed)
-        st.plan, st.plan_t_s, st.plan_p_m, st.planned_pred_t_m_s = plan, now_s, pos.p_m, pred_t_m
+        st.plan, st.plan_t_s, st.plan_p_m = plan, now_s, pos.p_m
+        st.planned_pred_t_m_s, st.planned_pred_car_id = pred_t_m, (pred.car_id if pred else "")
         st.t_m_s = now_s + plan.duration_s
         st.reason = mt.reason
         return self._follow_plan(now_s, pos, v_mps)
@@ -488,10 +504,14 @@ class MergeController:
     def _follow_plan(self, now_s: float, pos: ZonePos, v_mps: float) -> Longitudinal:
         st = self.state
         assert st.plan is not None
-        tau = min(max(now_s - st.plan_t_s, 0.0), st.plan.duration_s)
+        elapsed = max(now_s - st.plan_t_s, 0.0)
         st.mode = "profile"
-        prof = st.plan.profile
-        return Longitudinal(prof.u(tau), st.plan_p_m + prof.p(tau), prof.v(tau))
+        prof, T = st.plan.profile, st.plan.duration_s
+        if elapsed >= T:
+            # the profile ends at p = L, v = v_srz: cruise on at v_srz (Assumption 1) so the virtual
+            # robot crosses into the merging zone even when p(T) lands a hair short of L
+            return Longitudinal(0.0, st.plan_p_m + prof.p(T) + prof.v(T) * (elapsed - T), prof.v(T))
+        return Longitudinal(prof.u(elapsed), st.plan_p_m + prof.p(elapsed), prof.v(elapsed))
 
     def _baseline_control(self, now_s: float, pos: ZonePos, v_mps: float, own: InfoSet, others: list[InfoSet],
                           lead: tuple[InfoSet, float] | None) -> Longitudinal:
@@ -499,14 +519,14 @@ class MergeController:
         priority_road = pos.zone.entries[0].road
         stop_line = None
         # decide near the line (like a driver at a yield sign), with a fresh view of the other cars
-        decide_m = max(0.3, v_mps * v_mps / (2.0 * -prm.bounds.u_min_mps2) + prm.hold_margin_m)
+        decide_m = max(0.3, v_mps * v_mps / (2.0 * -prm.bounds.u_min_mps2) + prm.stop_line_margin_m)
         near_line = pos.p_m >= pos.zone.control_length_m - decide_m and now_s - st.t0_s >= 0.2
         if self.road_id != priority_road and not st.accepted_gap:
             if near_line and gap_accepted(pos.p_m, max(v_mps, prm.v_cruise_mps * 0.5), pos.zone, others, priority_road,
                             prm.gap_margin_s):
                 st.accepted_gap = True
             else:
-                stop_line = pos.zone.control_length_m - prm.hold_margin_m - pos.p_m
+                stop_line = pos.zone.control_length_m - prm.stop_line_margin_m - pos.p_m
                 st.reason = "yielding to the main road"
         st.mode = "follow" if stop_line is None else "yield"
         return Longitudinal(self._idm(v_mps, prm.v_cruise_mps, lead, stop_line))

@@ -85,7 +85,8 @@ class Service:
         self.merge = MergeController(cfg.id, self.cmap, cfg.map.road, cfg.map.lane, MergeParams(
             v_srz_mps=lim.v_srz_mps, v_cruise_mps=lim.v_cruise_mps, delta_m=lim.delta_m, bounds=self.bounds,
             idm=IdmParams(i.a_max_mps2, i.b_mps2, i.headway_s, i.s0_m), car_length_m=cfg.vehicle.length_m,
-            controller=cfg.service.controller, gap_margin_s=i.gap_margin_s))
+            controller=cfg.service.controller, gap_margin_s=i.gap_margin_s,
+            separation_margin_s=lim.separation_margin_s))
         t = cfg.tracking
         self.gains = TrackingGains(t.zeta, t.a_radps, t.v_floor_mps)
         self.field = LaneFieldParams(t.lane_gain_1pm)
@@ -480,7 +481,9 @@ class ZenohIO:
         cfg = self.cfg
 
         def sub(key: str, fn: Callable[[Any], None]) -> None:
-            self._subs.append(self.session.declare_subscriber(key, lambda s: fn(s.payload.to_bytes())))
+            # ordered(): in arrival order across subscribers, so a SimClock never overtakes the pose,
+            # queue and information sets published before it (protocol/zenoh_v1.py, lockstep)
+            self._subs.append(self.session.declare_subscriber(key, z.ordered(lambda s: fn(s.payload.to_bytes()))))
 
         sub(z.key_pose(cfg.id), svc.on_pose)
         for zone in svc.cmap.merging_zones:

@@ -60,7 +60,10 @@ KEY_FLEET_STATUS = f"{PREFIX}/fleet/status"
 #   mainframe: processes them, publishes poses + queues, then SimReady("mainframe") on sim/ready/mainframe
 #   world: SimClock on KEY_SIM_CLOCK_CARS; every car ticks at t_k and answers SimReady(<car id>)
 # Zenoh delivers one session's samples in order and the router forwards FIFO per link, so what a
-# participant published before its SimReady reaches everyone before the next trigger does.
+# participant published before its SimReady reaches everyone before the next trigger does -- but
+# only if the receiver's callbacks run in arrival order: zenoh-python's default callbacks run on a
+# thread per subscriber (measured: out of order across subscribers). Subscribe with
+# ``ordered(callback)`` (runs on the session's receive thread, in order; keep the callback short).
 KEY_SIM_CLOCK_MAINFRAME = f"{PREFIX}/sim/clock/mainframe"
 KEY_SIM_CLOCK_CARS = f"{PREFIX}/sim/clock/cars"
 KEY_ALL_SIM_MOCAP = f"{PREFIX}/sim/mocap/*"
@@ -409,6 +412,15 @@ class DecodeStats:
 
 
 # ---------------------------------------------------------------------------- session config
+
+
+def ordered(callback: Any) -> Any:
+    """A subscriber handler that runs ``callback`` on the session's receive thread, so samples of
+    different subscribers of one session are handled in the order they arrived (the lockstep
+    simulation relies on it). The callback must be short and must not call Zenoh."""
+    import zenoh
+
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,

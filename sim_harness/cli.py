@@ -53,7 +53,8 @@ def merge_main(argv: list[str]) -> int:
         try:
             rep = run_merge(sc, controller=controller, firmware=args.firmware, out_dir=args.out,
                             zenoh_listen=args.zenoh_listen, realtime=args.realtime, duration_s=args.duration,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress,
+                            record_name=f"run-{controller}.mcap" if args.compare else "run.mcap")
         except SimError as exc:
             print(f"udssc sim merge ({controller}): {exc}", file=sys.stderr)
             return 1
@@ -63,7 +64,7 @@ def merge_main(argv: list[str]) -> int:
     figures.plot_trajectories(reports, args.out / "trajectories.png")
     figures.plot_soc(reports, args.out / "soc.png")
     print(summary_table(reports))
-    print(f"outputs in {args.out}/ (reports, trajectories.png, soc.png, run.mcap); "
+    print(f"outputs in {args.out}/ (reports, trajectories.png, soc.png, MCAP recordings); "
           f"fields that depend on the wall clock: {', '.join(WALL_CLOCK_FIELDS)}")
     ok = all(r["all_merged"] and r["collisions"] == 0 for r in reports)
     return 0 if ok else 3

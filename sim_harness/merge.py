@@ -46,6 +46,14 @@ class SimError(RuntimeError):
     """The simulation could not run (a process died, a participant stopped answering)."""
 
 
+def _die_with_parent() -> None:
+    """preexec_fn: the kernel SIGTERMs the child when this process dies (Linux PR_SET_PDEATHSIG),
+    so an interrupted run never leaves cars holding pseudo-terminals that a later run reuses."""
+    import ctypes
+
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -126,15 +134,15 @@ class Lockstep:
             try:
                 msg = self._q.get(timeout=0.5)
             except queue.Empty:
+                msg = None
                 for name, proc in processes.items():
                     if proc.poll() is not None:
                         raise SimError(f"{name} exited with code {proc.returncode} at step {step}") from None
-                if time.monotonic() > deadline:
-                    missing = sorted(names - set(got))
-                    raise SimError(f"no SimReady for step {step} from {missing} within {timeout_s} s") from None
-                continue
-            if msg.step == step and msg.participant in names:
+            if msg is not None and msg.step == step and msg.participant in names:
                 got[msg.participant] = msg
+            elif time.monotonic() > deadline:
+                missing = sorted(names - set(got))
+                raise SimError(f"no SimReady for step {step} from {missing} within {timeout_s} s")
         self.ready.update(got)
         return got
 
@@ -185,9 +193,10 @@ def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str]) ->
 
 def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_dir: Path,
               zenoh_listen: str | None = None, realtime: bool = False, duration_s: float | None = None,
-              progress: bool = True, record: bool = True) -> dict:
+              progress: bool = True, record: bool = True, record_name: str | None = None) -> dict:
     """Run one controller on the scenario; returns the report dict (also written by the caller)."""
     import zenoh
+
     from mainframe.recorder import Recorder
 
     city: CityMap = sc.city()
@@ -222,7 +231,7 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
         log = (work / f"{name}.log").open("w")
         logs.append(log)
         proc = subprocess.Popen([sys.executable, "-m", "udssc.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
-                                env=env, start_new_session=True)
+                                env=env, start_new_session=True, preexec_fn=_die_with_parent)
         processes[name] = proc
         return proc
 
@@ -238,8 +247,7 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
             subs = [session.declare_subscriber(z.KEY_ALL_SIM_READY, lockstep.on_sample),
                     session.declare_subscriber(z.KEY_ALL_INFO, infos.on_sample)]
             if record:
-                recorder = Recorder(session, out_dir / ("run.mcap" if controller == "optimal" and not
-                                                        (out_dir / "run.mcap").exists() else f"run-{controller}.mcap"))
+                recorder = Recorder(session, out_dir / (record_name or "run.mcap"))
                 recorder.start()
             pubs = {c.car_id: session.declare_publisher(z.key_sim_pose_input(c.car_id)) for c in cars}
             clock_mf = session.declare_publisher(z.KEY_SIM_CLOCK_MAINFRAME)
@@ -251,8 +259,10 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
                 write_toml(cfg, _car_config(sc, c, controller, endpoint))
                 spawn(c.car_id, ["car", "--config", str(cfg)])
             names = {c.car_id for c in cars}
-            # step 0: everyone has joined (sessions open, subscribers declared)
-            lockstep.wait(0, names | {"mainframe"}, processes, timeout_s=60.0)
+            # step 0: every car has joined (session open, subscribers declared) and the router knows
+            # the subscribers of our triggers (a sample put before that is silently dropped)
+            lockstep.wait(0, names, processes, timeout_s=60.0)
+            _wait_matching([clock_mf, clock_cars, fleet, *pubs.values()], processes)
             result = _loop(sc, city, cars, mocap, pubs, clock_mf, clock_cars, fleet, lockstep, processes,
                            dt=dt, substeps=substeps, duration=duration, realtime=realtime, progress=progress)
             if recorder:
@@ -287,6 +297,17 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
                             "recorded_samples": recorder.written if recorder else 0}},
     )
     return report
+
+
+def _wait_matching(publishers: list[Any], processes: dict, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not all(p.matching_status.matching for p in publishers):
+        if time.monotonic() > deadline:
+            raise SimError("the mainframe and the cars did not subscribe to the simulator's keys in time")
+        for name, proc in processes.items():
+            if proc.poll() is not None:
+                raise SimError(f"{name} exited with code {proc.returncode} before the start")
+        time.sleep(0.02)  # matching status has no blocking wait in zenoh-python 1.10
 
 
 def _attach_reference(car: SimCar, infos: list[z.InfoSet]) -> None:

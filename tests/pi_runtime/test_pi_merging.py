@@ -229,3 +229,38 @@ def test_that_zone_positions_cover_approach_control_merge_and_exit() -> None:
     assert zone_pos(cmap, "main", 2.0).region == "exit"
     assert zone_pos(cmap, "secondary", 0.1).region == "merge"
     assert math.isclose(zone_pos(cmap, "secondary", 0.1).p_m, L + 0.1, abs_tol=1e-9)
+
+
+def test_that_the_separation_margin_widens_delta_for_both_roads() -> None:
+    for same_road, gap in ((True, DELTA / V_SRZ), (False, S / V_SRZ)):
+        exact = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=14.0, same_road=same_road, delta_m=DELTA,
+                           zone_length_m=S)
+        wide = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=14.0, same_road=same_road, delta_m=DELTA,
+                          zone_length_m=S, margin_s=0.1)
+        assert exact.t_m_s == pytest.approx(14.0 + gap)
+        assert wide.t_m_s == pytest.approx(14.0 + gap + 0.1)
+
+
+def test_that_a_finished_profile_keeps_the_virtual_robot_moving_at_v_srz() -> None:
+    from pi_runtime.merging import MergeController, zone_pos
+
+    cmap = load_map("merge")
+    zone = cmap.merging_zones[0]
+    entry = zone.entry_for("main").merge_start_m - zone.control_length_m
+    ctl = MergeController("m1", cmap, "main", 0, params())
+    queue = QueueSnapshot("merge1", 0.0, 1, (QueueEntry("m1", 1, 1, "main", 0.0),))
+    s, v, t, dt = entry, 0.2, 0.0, 0.02
+    ps = []
+    for _ in range(1500):
+        pos = zone_pos(cmap, "main", s)
+        lon = ctl.step(t, pos, v, pos.p_m if pos else -1.0, v, queue, {})
+        if lon.p_m is not None and pos is not None:
+            s, v = s + max(lon.p_m - pos.p_m, 0.0), lon.v_mps
+        else:
+            v = v + lon.u_mps2 * dt
+            s += v * dt
+        t += dt
+        ps.append(zone_pos(cmap, "main", s))
+    regions = [p.region if p else None for p in ps]
+    assert "merge" in regions  # it crossed into the merging zone ...
+    assert regions[-1] not in ("control", "merge")  # ... and out of it

@@ -1,0 +1,178 @@
+"""``python -m mainframe.bench``: how much of the PC the mainframe needs for a full city.
+
+1. pipeline: gate + coordinator + safety monitor for 35 cars at 100 Hz, in-process, CPU time only;
+2. end to end: the mainframe as its own process (router, sim pose source, wall clock) fed 35 cars
+   at 100 Hz by a client; reports the mainframe process's CPU share (from /proc) and the poses
+   that came out;
+3. recorder: samples/s a Recorder writes when a client publishes as fast as it can.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from mainframe.config import MainframeConfig, RouterConfig
+from mainframe.coordinator import Coordinator
+from mainframe.poses import PoseGates
+from mainframe.recorder import Recorder
+from mainframe.router import client_config, open_router
+from mainframe.safety import SafetyMonitor
+from protocol.citymap import load_map
+from protocol.zenoh_v1 import KEY_ALL_POSES, Pose, encode, key_liveliness, key_sim_pose_input
+
+CARS, RATE_HZ = 35, 100.0
+
+
+def _trajectories(n: int) -> list[tuple[str, float]]:
+    """Cars spread along both roads (road id, start station)."""
+    city = load_map("merge")
+    roads = sorted(city.roads)
+    return [(roads[k % 2], (k // 2) * city.road(roads[k % 2]).length_m / math.ceil(n / 2)) for k in range(n)]
+
+
+def _pose(city: Any, car: str, road: str, s: float, t: float) -> Pose:
+    pt = city.road(road).point_at(s)
+    return Pose(car, t, pt.x_m, pt.y_m, math.atan2(math.sin(pt.heading_rad), math.cos(pt.heading_rad)))
+
+
+def bench_pipeline(seconds: float = 10.0) -> dict[str, float]:
+    city = load_map("merge")
+    cfg = MainframeConfig()
+    coord = Coordinator(city, cfg.coordinator)
+    safety = SafetyMonitor(cfg.safety)
+    gates = PoseGates(cfg.poses)
+    cars = _trajectories(CARS)
+    for k in range(CARS):
+        coord.set_alive(f"c{k}", True)
+    steps = int(seconds * RATE_HZ)
+    frames = [[_pose(city, f"c{k}", r, s0 + 0.2 * n / RATE_HZ, n / RATE_HZ) for k, (r, s0) in enumerate(cars)]
+              for n in range(steps)]
+    t0 = time.process_time()
+    for n, frame in enumerate(frames):
+        t = n / RATE_HZ
+        out = [gates.from_input(p) for p in frame]
+        for p in out:
+            if p.valid:
+                coord.update_pose(p.car_id, p.x_m, p.y_m, p.yaw_rad)
+        coord.step(t)
+        safety.step(t, {p.car_id: (p.x_m, p.y_m) for p in out if p.valid})
+        for snap in coord.snapshots(t):
+            encode(snap)
+        for p in out:
+            encode(p)
+    cpu = time.process_time() - t0
+    return {"pipeline_poses_per_s_cpu": CARS * steps / cpu, "pipeline_cpu_share_at_35x100Hz": cpu / seconds}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_end_to_end(seconds: float = 10.0) -> dict[str, float]:
+    import zenoh
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    code = ("import sys; from mainframe.cli import main; sys.exit(main(['--listen', sys.argv[1], "
+            "'--pose-source', 'sim']))")
+    proc = subprocess.Popen([sys.executable, "-c", code, ep], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().startswith("mainframe listening")
+        city = load_map("merge")
+        cars = _trajectories(CARS)
+        received = 0
+        latencies: list[float] = []
+        lock = threading.Lock()
+
+        def on_pose(sample: Any) -> None:
+            nonlocal received
+            with lock:
+                received += 1
+                if received % 50 == 0:
+                    p = json.loads(sample.payload.to_bytes())
+                    latencies.append(time.time() - p["t_capture_s"])
+
+        with zenoh.open(client_config([ep])) as c:
+            tokens = [c.liveliness().declare_token(key_liveliness(f"c{k}")) for k in range(CARS)]
+            c.declare_subscriber(KEY_ALL_POSES, on_pose)
+            pubs = [c.declare_publisher(key_sim_pose_input(f"c{k}")) for k in range(CARS)]
+            ready = threading.Event()
+            while not all(p.matching_status.matching for p in pubs):
+                ready.wait(0.01)
+            ready.wait(0.5)  # let the mainframe's subscriber of our poses propagate
+            cpu0, t0 = _cpu_s(proc.pid), time.monotonic()
+            n = 0
+            tick = threading.Event()
+            while time.monotonic() - t0 < seconds:
+                t = time.time()
+                for k, (road, s0) in enumerate(cars):
+                    pubs[k].put(encode(_pose(city, f"c{k}", road, s0 + 0.2 * n / RATE_HZ, t)))
+                n += 1
+                tick.wait(max(t0 + n / RATE_HZ - time.monotonic(), 0.0))
+            elapsed = time.monotonic() - t0
+            cpu = _cpu_s(proc.pid) - cpu0
+            tick.wait(0.3)
+            del tokens
+        latencies.sort()
+        return {
+            "e2e_poses_in_per_s": n * CARS / elapsed,
+            "e2e_poses_out_per_s": received / elapsed,
+            "e2e_mainframe_cpu_share": cpu / elapsed,
+            "e2e_latency_median_ms": 1000 * latencies[len(latencies) // 2] if latencies else float("nan"),
+            "e2e_latency_p99_ms": 1000 * latencies[int(len(latencies) * 0.99)] if latencies else float("nan"),
+        }
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def bench_recorder(samples: int = 50_000) -> dict[str, float]:
+    import zenoh
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    payload = encode(Pose("c0", 1.0, 0.1, 0.2, 0.3))
+    with tempfile.TemporaryDirectory() as d, open_router(RouterConfig(listen=(ep,))) as router, \
+            zenoh.open(client_config([ep])) as c:
+        rec = Recorder(router, Path(d) / "bench.mcap").start()
+        pub = c.declare_publisher("udssc/v1/pose/c0", congestion_control=zenoh.CongestionControl.BLOCK)
+        ev = threading.Event()
+        while not pub.matching_status.matching:
+            ev.wait(0.01)
+        t0 = time.monotonic()
+        for _ in range(samples):
+            pub.put(payload)
+        rec.wait_received(samples, 60)
+        stats = rec.stop()
+        elapsed = time.monotonic() - t0
+        size = (Path(d) / "bench.mcap").stat().st_size
+    return {"recorder_samples_per_s": stats.written / elapsed, "recorder_written": stats.written,
+            "recorder_received": stats.received, "recorder_bytes_per_sample": size / max(stats.written, 1)}
+
+
+def main() -> None:
+    out: dict[str, float] = {"cars": CARS, "rate_hz": RATE_HZ}
+    out.update(bench_pipeline())
+    out.update(bench_end_to_end())
+    out.update(bench_recorder())
+    print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,227 @@
+"""Command-line entry points: ``udssc mainframe|estop|record|replay``.
+
+Argument parsing lives here and only here; each command calls a ``*_run(config, …)`` function
+that tests call in-process. Fleet commands are subcommands of ``udssc mainframe``::
+
+    udssc mainframe [run] --config mainframe.toml [--listen EP] [--map M] [--pose-source S]
+    udssc mainframe start [--scenario NAME] [--car ID] [--connect EP]
+    udssc mainframe stop  [--car ID] [--connect EP]
+    udssc mainframe status [--connect EP]          # print the next FleetStatus
+    udssc estop [--car ID] [--connect EP]          # = udssc mainframe estop
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from mainframe.config import DEV_ENDPOINT, ConfigError, MainframeConfig, load_config
+
+FLEET_SUBCOMMANDS = ("start", "stop", "estop", "status")
+
+
+def _install_stop_handlers(stop: Any) -> None:
+    """SIGINT/SIGTERM end the command cleanly (recordings are finished, sessions closed)."""
+    def handler(signum: int, _frame: Any) -> None:
+        stop()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+
+# ---------------------------------------------------------------------------- mainframe
+
+
+def mainframe_run(config: MainframeConfig, *, stop: threading.Event | None = None) -> int:
+    """Run the mainframe until ``stop`` is set (or SIGINT/SIGTERM)."""
+    from mainframe.app import Mainframe
+
+    stop = stop or threading.Event()
+    with Mainframe(config) as mf:
+        _install_stop_handlers(stop.set)
+        print(f"mainframe listening on {', '.join(config.router.listen)} (poses: {config.poses.source}, "
+              f"clock: {config.clock})", flush=True)
+        while not stop.wait(0.5):
+            if mf.wait(0):  # the loop crashed
+                return 1
+    return 0
+
+
+def fleet_command_run(cmd: str, *, car: str | None = None, scenario: str = "", reason: str = "",
+                      connect: Sequence[str] = (DEV_ENDPOINT,), repeat: int = 3,
+                      connect_timeout_s: float = 3.0) -> str:
+    """Publish start/stop/estop; returns the key it went to (raises zenoh.ZError without a router)."""
+    from mainframe.fleet import make_command, send_command
+    from mainframe.router import open_client
+
+    with open_client(list(connect), connect_timeout_ms=int(connect_timeout_s * 1000)) as session:
+        return send_command(session, make_command(cmd, scenario=scenario, reason=reason), car, repeat=repeat)
+
+
+def status_run(connect: Sequence[str] = (DEV_ENDPOINT,), timeout_s: float = 3.0,
+               connect_timeout_s: float = 3.0) -> Any:
+    """The next FleetStatus published by the mainframe, or None."""
+    from mainframe.router import open_client
+    from protocol.zenoh_v1 import KEY_FLEET_STATUS, DecodeStats, FleetStatus
+
+    stats = DecodeStats()
+    got: queue.Queue[Any] = queue.Queue()
+
+    def on_status(sample: Any) -> None:
+        st = stats.decode(FleetStatus, sample.payload.to_bytes())
+        if st is not None:
+            got.put(st)
+
+    with open_client(list(connect), connect_timeout_ms=int(connect_timeout_s * 1000)) as session:
+        sub = session.declare_subscriber(KEY_FLEET_STATUS, on_status)
+        try:
+            return got.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+        finally:
+            sub.undeclare()
+
+
+def main(argv: list[str]) -> int:
+    """``udssc mainframe ...``"""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if argv and argv[0] in FLEET_SUBCOMMANDS:
+        return _fleet_main(argv[0], argv[1:])
+    if argv and argv[0] == "run":
+        argv = argv[1:]
+    p = argparse.ArgumentParser(prog="udssc mainframe", description="Zenoh router, poses, coordinator, fleet. "
+                                f"Subcommands: run (default), {', '.join(FLEET_SUBCOMMANDS)}.")
+    p.add_argument("--config", type=Path, help="mainframe.toml (defaults are the development setup)")
+    p.add_argument("--listen", action="append",
+                   help="Zenoh endpoint to listen on (repeatable), overrides router.listen")
+    p.add_argument("--map", help="bundled map name or .json file, overrides map")
+    p.add_argument("--pose-source", choices=("mocap", "sim", "replay", "none"), help="overrides poses.source")
+    a = p.parse_args(argv)
+    try:
+        config = load_config(a.config) if a.config else MainframeConfig()
+        config = config.with_overrides(listen=a.listen, map=a.map, pose_source=a.pose_source)
+    except (ConfigError, OSError) as exc:
+        print(f"udssc mainframe: {exc}", file=sys.stderr)
+        return 2
+    return mainframe_run(config)
+
+
+def _fleet_main(cmd: str, argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog=f"udssc mainframe {cmd}")
+    p.add_argument("--connect", action="append", help=f"router endpoint (default {DEV_ENDPOINT})")
+    p.add_argument("--connect-timeout", type=float, default=3.0, help="seconds to reach the router")
+    if cmd != "status":
+        p.add_argument("--car", help="one car id (default: every car)")
+        p.add_argument("--reason", default="", help="free text carried in the command")
+    if cmd == "start":
+        p.add_argument("--scenario", default="", help="scenario name the cars should run")
+    a = p.parse_args(argv)
+    connect = a.connect or [DEV_ENDPOINT]
+    try:
+        if cmd == "status":
+            st = status_run(connect, connect_timeout_s=a.connect_timeout)
+            if st is None:
+                print("no FleetStatus within 3 s (is the mainframe running?)", file=sys.stderr)
+                return 1
+            for c in st.cars:
+                print(f"{c.car_id:<12} {'alive' if c.alive else 'gone ':<6} {c.state:<9} {c.battery_mv:>6} mV "
+                      f"fw {c.fw_version} sw {c.sw_version}")
+            return 0
+        key = fleet_command_run(cmd, car=a.car, scenario=getattr(a, "scenario", ""), reason=a.reason,
+                                connect=connect, connect_timeout_s=a.connect_timeout)
+    except Exception as exc:  # zenoh.ZError: no router
+        print(f"udssc {cmd}: {exc}", file=sys.stderr)
+        return 1
+    print(f"{cmd} sent on {key}")
+    return 0
+
+
+def estop_main(argv: list[str]) -> int:
+    """``udssc estop [--car ID] [--connect EP]``"""
+    return _fleet_main("estop", argv)
+
+
+# ---------------------------------------------------------------------------- record / replay
+
+
+def record_run(output: Path, *, connect: Sequence[str] = (DEV_ENDPOINT,), duration_s: float | None = None,
+               stop: threading.Event | None = None, progress_s: float = 0.0) -> Any:
+    """Record until ``duration_s`` elapses or ``stop`` is set; returns RecorderStats."""
+    from mainframe.recorder import Recorder
+    from mainframe.router import open_client
+
+    stop = stop or threading.Event()
+    with open_client(list(connect)) as session:
+        rec = Recorder(session, output).start()
+        print(f"recording udssc/v1/** to {output}", flush=True)
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while not stop.is_set():
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    break
+                wait = progress_s if progress_s > 0 else 0.5
+                stop.wait(wait if left is None else min(wait, left))
+                if progress_s > 0:
+                    print(f"progress: received {rec.received}", flush=True)
+        finally:
+            stats = rec.stop()
+    print(f"recorded {stats.written} samples (received {stats.received}) on {stats.channels} channels "
+          f"in {stats.duration_s:.1f} s to {stats.path}", flush=True)
+    return stats
+
+
+def record_main(argv: list[str]) -> int:
+    """``udssc record -o run.mcap [--connect EP] [--duration S]``"""
+    p = argparse.ArgumentParser(prog="udssc record", description="record every udssc/v1/** sample to MCAP")
+    p.add_argument("-o", "--output", type=Path, required=True)
+    p.add_argument("--connect", action="append")
+    p.add_argument("--duration", type=float, help="seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--progress", type=float, default=0.0, help="print the received count every S seconds")
+    a = p.parse_args(argv)
+    stop = threading.Event()
+    _install_stop_handlers(stop.set)
+    try:
+        stats = record_run(a.output, connect=a.connect or [DEV_ENDPOINT], duration_s=a.duration, stop=stop,
+                           progress_s=a.progress)
+    except Exception as exc:
+        print(f"udssc record: {exc}", file=sys.stderr)
+        return 1
+    return 0 if stats.written == stats.received else 1
+
+
+def replay_main(argv: list[str]) -> int:
+    """``udssc replay run.mcap [--connect EP] [--speed X] [--as-mocap] [--no-restamp]``"""
+    from mainframe.recorder import replay
+    from mainframe.router import open_client
+
+    p = argparse.ArgumentParser(prog="udssc replay", description="play recorded poses back with their timing")
+    p.add_argument("recording", type=Path)
+    p.add_argument("--connect", action="append")
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--as-mocap", action="store_true",
+                   help="publish pose/<id> as sim/mocap/<id> (input of a mainframe with poses.source = sim)")
+    p.add_argument("--no-restamp", action="store_true", help="keep the recorded capture times")
+    a = p.parse_args(argv)
+    if not a.speed > 0:
+        print("udssc replay: --speed must be > 0", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    _install_stop_handlers(stop.set)
+    try:
+        with open_client(a.connect or [DEV_ENDPOINT]) as session:
+            st = replay(session, a.recording, speed=a.speed, as_mocap=a.as_mocap, restamp=not a.no_restamp, stop=stop)
+    except Exception as exc:
+        print(f"udssc replay: {exc}", file=sys.stderr)
+        return 1
+    print(f"replayed {st.published} samples in {st.duration_s:.1f} s (skipped {st.skipped})")
+    return 0

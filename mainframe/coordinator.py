@@ -1,0 +1,245 @@
+"""The coordinator of seed §III.B: unique identities (i, j) in FIFO order, nothing more.
+
+It never computes a merge time, a speed or an order of passage for a car: it watches poses,
+notices when a car enters a control zone, gives it the next place in that zone's FIFO queue
+and says whether its predecessor is on the same road (j = 1, L_i) or on the conflicting road
+(j = 2, C_i). The information sets Y_i travel car to car on ``udssc/v1/car/<id>/info`` through
+the router; the queue snapshot tells each car whose Y to read (its predecessor i − 1).
+
+Both classes here are pure (no I/O, time passed in) so the FIFO, uniqueness and tie-breaking
+rules can be property-tested.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+from mainframe.config import CoordinatorConfig
+from protocol.citymap import CityMap, MapError, MergingZone
+from protocol.zenoh_v1 import QueueEntry, QueueSnapshot
+
+
+@dataclass
+class _Member:
+    car_id: str
+    road: str
+    t_entry_s: float
+
+
+class MergeQueue:
+    """The FIFO queue N(t) of one merging zone.
+
+    Cars admitted in the same :meth:`admit` call entered "at the same time": their order is
+    drawn from a seeded RNG (seed §III.B: "the coordinator selects randomly their position").
+    Positions i are renumbered after every removal (i = place in the current queue, from 1) and
+    j always refers to the current predecessor. ``seq`` is the queue's version: it grows by one
+    on every change and repeats unchanged when the same queue is republished.
+    """
+
+    def __init__(self, zone_id: str, rng: random.Random) -> None:
+        self.zone_id = zone_id
+        self._rng = rng
+        self._members: list[_Member] = []
+        self.seq = 0
+
+    def __contains__(self, car_id: object) -> bool:
+        return any(m.car_id == car_id for m in self._members)
+
+    def __len__(self) -> int:
+        return len(self._members)
+
+    @property
+    def car_ids(self) -> list[str]:
+        return [m.car_id for m in self._members]
+
+    def road_of(self, car_id: str) -> str | None:
+        return next((m.road for m in self._members if m.car_id == car_id), None)
+
+    def admit(self, t_s: float, arrivals: Iterable[tuple[str, str]]) -> list[str]:
+        """Append the cars (car id, road) that entered in this step; returns them in queue order."""
+        seen = set(self.car_ids)
+        fresh: dict[str, str] = {}
+        for car_id, road in arrivals:
+            if car_id not in seen and car_id not in fresh:
+                fresh[car_id] = road
+        if not fresh:
+            return []
+        order = sorted(fresh)  # a canonical order first, so the draw depends on the seed only
+        self._rng.shuffle(order)
+        self._members.extend(_Member(c, fresh[c], t_s) for c in order)
+        self.seq += 1
+        return order
+
+    def remove(self, car_ids: Iterable[str]) -> list[str]:
+        """Drop cars (left the merging zone, or lost liveliness); returns those that were queued."""
+        drop = set(car_ids)
+        gone = [m.car_id for m in self._members if m.car_id in drop]
+        if gone:
+            self._members = [m for m in self._members if m.car_id not in drop]
+            self.seq += 1
+        return gone
+
+    def entries(self) -> tuple[QueueEntry, ...]:
+        out = []
+        for k, m in enumerate(self._members):
+            j = 1 if k == 0 or self._members[k - 1].road == m.road else 2
+            out.append(QueueEntry(m.car_id, k + 1, j, m.road, m.t_entry_s))
+        return tuple(out)
+
+    def snapshot(self, t_s: float) -> QueueSnapshot:
+        return QueueSnapshot(self.zone_id, t_s, self.seq, self.entries())
+
+
+@dataclass
+class _Car:
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    has_pose: bool = False
+    fresh: bool = False  # a new valid pose since the last step
+    info_road: str | None = None
+    nearest_road: str | None = None
+    station: dict[str, float] = field(default_factory=dict)  # last station per road (projection window)
+
+
+class Coordinator:
+    """Detects control-zone entries and exits from poses and keeps one MergeQueue per zone.
+
+    The road of a car is, in order: the ``road`` of its latest InfoSet (the car knows its
+    route), the ``coordinator.roads`` table, or the nearest road of the map (sticky while the
+    car stays within half a lane width of it, so the shared merging zone does not flip it).
+    """
+
+    PROJECTION_WINDOW_M = 0.6
+
+    def __init__(self, city: CityMap, config: CoordinatorConfig) -> None:
+        for car, road in config.roads.items():
+            if road not in city.roads:
+                raise MapError(f"coordinator.roads.{car}: map {city.name!r} has no road {road!r} "
+                               f"(roads: {sorted(city.roads)})")
+        self.city = city
+        self.config = config
+        rng = random.Random(config.seed)
+        self.queues: dict[str, MergeQueue] = {
+            z.id: MergeQueue(z.id, random.Random(rng.getrandbits(64))) for z in city.merging_zones
+        }
+        self._zones = {z.id: z for z in city.merging_zones}
+        self._cars: dict[str, _Car] = {}
+        self._alive: set[str] = set()
+        self.rejected_roads = 0
+
+    def _car(self, car_id: str) -> _Car:
+        c = self._cars.get(car_id)
+        if c is None:
+            c = self._cars[car_id] = _Car()
+        return c
+
+    # ------------------------------------------------------------------ inputs
+
+    def update_pose(self, car_id: str, x: float, y: float, yaw: float) -> None:
+        """The latest valid pose of a car (invalid poses are never passed in)."""
+        c = self._car(car_id)
+        c.x, c.y, c.yaw, c.has_pose, c.fresh = x, y, yaw, True, True
+
+    def set_info_road(self, car_id: str, road: str) -> bool:
+        """The road named by the car's InfoSet; an unknown road is ignored (and counted)."""
+        if road not in self.city.roads:
+            self.rejected_roads += 1
+            return False
+        self._car(car_id).info_road = road
+        return True
+
+    def set_alive(self, car_id: str, alive: bool) -> list[str]:
+        """Liveliness token appeared or vanished; a vanished car leaves every queue at once."""
+        if alive:
+            self._alive.add(car_id)
+            return []
+        self._alive.discard(car_id)
+        return [zid for zid, q in self.queues.items() if q.remove([car_id])]
+
+    def forget(self, car_id: str) -> list[str]:
+        """Remove a car entirely (e.g. its pose source is gone for good)."""
+        self._cars.pop(car_id, None)
+        return [zid for zid, q in self.queues.items() if q.remove([car_id])]
+
+    # ------------------------------------------------------------------ step
+
+    def road_of(self, car_id: str) -> str | None:
+        c = self._cars.get(car_id)
+        if c is None:
+            return None
+        if c.info_road:
+            return c.info_road
+        if car_id in self.config.roads:
+            return self.config.roads[car_id]
+        return self._nearest_road(c) if c.has_pose else None
+
+    def _nearest_road(self, c: _Car) -> str:
+        half_lane = self.city.lane_width_m / 2
+        if c.nearest_road is not None:
+            pr = self._project(c, c.nearest_road)
+            if abs(pr) <= half_lane:
+                return c.nearest_road
+        best = min(self.city.roads, key=lambda r: abs(self._project(c, r)))
+        c.nearest_road = best
+        return best
+
+    def _project(self, c: _Car, road_id: str) -> float:
+        """Project the car onto a road; remembers the station; returns the lateral offset."""
+        road = self.city.roads[road_id]
+        near = c.station.get(road_id)
+        pr = road.project(c.x, c.y, c.yaw, near_s=near, window_m=self.PROJECTION_WINDOW_M if near is not None else None)
+        c.station[road_id] = pr.station_m
+        return pr.lateral_m
+
+    def _signed_p(self, zone: MergingZone, road_id: str, s: float) -> float | None:
+        """Distance past the control-zone entry (negative before it); None if the zone is not on the road."""
+        entry = zone.entry_for(road_id)
+        if entry is None:
+            return None
+        road = self.city.roads[road_id]
+        p = s - (entry.merge_start_m - zone.control_length_m)
+        if road.closed:
+            length = road.length_m
+            p = (p + length / 2) % length - length / 2
+        return p
+
+    def step(self, t_s: float) -> list[str]:
+        """One coordinator step at time t_s; returns the ids of the zones whose queue changed."""
+        arrivals: dict[str, list[tuple[str, str]]] = {zid: [] for zid in self.queues}
+        exits: dict[str, list[str]] = {zid: [] for zid in self.queues}
+        for car_id, c in self._cars.items():
+            if not c.fresh:
+                continue
+            c.fresh = False
+            road = self.road_of(car_id)
+            if road is None:
+                continue
+            self._project(c, road)
+            s = c.station[road]
+            queued_in = [zid for zid, q in self.queues.items() if car_id in q]
+            for zid in queued_in:
+                zone = self._zones[zid]
+                p = self._signed_p(zone, road, s)
+                if p is None or p >= zone.control_length_m + zone.length_m or p < -self.config.exit_margin_m:
+                    exits[zid].append(car_id)
+            if self.config.require_liveliness and car_id not in self._alive:
+                continue
+            where = self.city.zone_position(road, s)
+            if where is not None:
+                zone, _region, _p = where
+                if zone.id not in queued_in:
+                    arrivals[zone.id].append((car_id, road))
+        changed = []
+        for zid, q in self.queues.items():
+            removed = q.remove(exits[zid])
+            added = q.admit(t_s, arrivals[zid])
+            if removed or added:
+                changed.append(zid)
+        return changed
+
+    def snapshots(self, t_s: float, zone_ids: Sequence[str] | None = None) -> list[QueueSnapshot]:
+        ids = self.queues.keys() if zone_ids is None else zone_ids
+        return [self.queues[z].snapshot(t_s) for z in ids]
