@@ -215,11 +215,22 @@ def idm_accel(v_mps: float, v_desired_mps: float, gap_m: float | None, dv_mps: f
     return p.a_max_mps2 * (free - (s_star / gap) ** 2)
 
 
+def crossing_time(distance_m: float, v_mps: float, a_mps2: float, v_max_mps: float) -> float:
+    """Time to cover distance_m from speed v accelerating at a up to v_max (a car leaving a stop line)."""
+    v = max(v_mps, 0.0)
+    v_max = max(v_max_mps, v, 1e-3)
+    t_acc = (v_max - v) / a_mps2
+    d_acc = (v + v_max) / 2.0 * t_acc
+    if d_acc >= distance_m:
+        return (-v + math.sqrt(v * v + 2.0 * a_mps2 * distance_m)) / a_mps2
+    return t_acc + (distance_m - d_acc) / v_max
+
+
 def gap_accepted(p_self_m: float, v_self_mps: float, zone: MergingZone, others: list[InfoSet],
-                 priority_road: str, margin_s: float) -> bool:
+                 priority_road: str, margin_s: float, a_mps2: float = 0.3, v_cruise_mps: float = 0.2) -> bool:
     """Baseline yielding: cross only if the merging zone is empty and no priority-road car arrives
     at it before we have cleared it (plus a margin)."""
-    crossing_s = (zone.control_length_m + zone.length_m - p_self_m) / max(v_self_mps, 0.05)
+    crossing_s = crossing_time(zone.control_length_m + zone.length_m - p_self_m, v_self_mps, a_mps2, v_cruise_mps)
     for o in others:
         if o.zone_id != zone.id:
             continue
@@ -311,7 +322,6 @@ class MergeParams:
     controller: Literal["optimal", "baseline"] = "optimal"
     hold_margin_m: float = 0.2  # where a yielding car stops before the merging zone: > v_srz²/(2 u_max),
     #                             so that from standstill it can still reach v_srz at the zone
-    stop_line_margin_m: float = 0.05  # baseline: where a yielding car waits for its gap
     gap_margin_s: float = 0.5
     separation_margin_s: float = 0.0  # added to Delta in the merge-time recursion
     replan_tol_s: float = 1e-3
@@ -519,14 +529,18 @@ class MergeController:
         priority_road = pos.zone.entries[0].road
         stop_line = None
         # decide near the line (like a driver at a yield sign), with a fresh view of the other cars
-        decide_m = max(0.3, v_mps * v_mps / (2.0 * -prm.bounds.u_min_mps2) + prm.stop_line_margin_m)
+        # the map's stop line: closer to the merging zone the roads are less than a lane apart
+        entry = pos.zone.entry_for(self.road_id)
+        stop_margin_m = entry.stop_line_m if entry is not None else 0.05
+        # (IDM holds its standstill gap s0 short of the line, so the decision zone reaches past it)
+        decide_m = max(0.3, v_mps * v_mps / (2.0 * -prm.bounds.u_min_mps2)) + stop_margin_m + prm.idm.s0_m
         near_line = pos.p_m >= pos.zone.control_length_m - decide_m and now_s - st.t0_s >= 0.2
         if self.road_id != priority_road and not st.accepted_gap:
-            if near_line and gap_accepted(pos.p_m, max(v_mps, prm.v_cruise_mps * 0.5), pos.zone, others, priority_road,
-                            prm.gap_margin_s):
+            if near_line and gap_accepted(pos.p_m, v_mps, pos.zone, others, priority_road, prm.gap_margin_s,
+                                          prm.idm.a_max_mps2, prm.v_cruise_mps):
                 st.accepted_gap = True
             else:
-                stop_line = pos.zone.control_length_m - prm.stop_line_margin_m - pos.p_m
+                stop_line = pos.zone.control_length_m - stop_margin_m - pos.p_m
                 st.reason = "yielding to the main road"
         st.mode = "follow" if stop_line is None else "yield"
         return Longitudinal(self._idm(v_mps, prm.v_cruise_mps, lead, stop_line))

@@ -168,6 +168,9 @@ class Road:
 class ZoneEntry:
     road: str
     merge_start_m: float  # station where the merging zone begins on this road
+    # how far before the merging zone a car can wait without touching traffic on the other road
+    # (the roads converge: closer than this they are less than a lane width apart)
+    stop_line_m: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -273,7 +276,8 @@ def parse_map(data: dict) -> CityMap:
         roads[rid] = Road(rid, closed, tuple(segs), lanes)
     zones = []
     for z in data.get("merging_zones", []):
-        entries = tuple(ZoneEntry(e["road"], float(e["merge_start_m"])) for e in z["entries"])
+        entries = tuple(ZoneEntry(e["road"], float(e["merge_start_m"]), float(e.get("stop_line_m", 0.05)))
+                        for e in z["entries"])
         zone = MergingZone(z["id"], float(z["length_m"]), float(z["control_length_m"]), entries)
         if not 0 < zone.length_m < zone.control_length_m:
             raise MapError(f"merging zone {zone.id!r}: need 0 < S < L (seed §III.A)")

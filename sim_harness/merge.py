@@ -313,6 +313,7 @@ def _wait_matching(publishers: list[Any], processes: dict, timeout_s: float = 20
 def _attach_reference(car: SimCar, infos: list[z.InfoSet]) -> None:
     tr = car.trace
     seen: set[float] = set()
+    first_pass_done = False
     for info in infos:
         if info.t_s in seen:
             continue
@@ -324,8 +325,10 @@ def _attach_reference(car: SimCar, infos: list[z.InfoSet]) -> None:
             tr.ref_u.append(info.u_ref_mps2)
         if info.queue_i and not tr.queue_index:
             tr.queue_index = info.queue_i
-        if info.t_m_s and info.region == "control":
-            tr.planned_tm = info.t_m_s
+        if info.region == "merge":
+            first_pass_done = True
+        if info.t_m_s and info.region == "control" and not first_pass_done:
+            tr.planned_tm = info.t_m_s  # the last plan before the car first enters the merging zone
             tr.feasible = tr.feasible and info.feasible
 
 

@@ -38,6 +38,15 @@ def chain(start: tuple[float, float, float], parts: list[tuple]) -> list[dict]:
     return out
 
 
+def _separation_distance(r: float, a: float, leg: float, lane_width: float) -> float:
+    """Distance before the merging zone at which the secondary road is one lane width from the
+    main road's centre line (it joins along an arc of radius r and angle a after a straight leg)."""
+    arc = r * a
+    if r * (1 - math.cos(a)) >= lane_width:
+        return round(r * math.acos(1 - lane_width / r), 4)
+    return round(arc + (lane_width - r * (1 - math.cos(a))) / math.sin(a), 4)
+
+
 def build() -> dict:
     # main: bottom straight from x = -1.5 to 1.0 (merging zone at x in [0, 0.4]), radius 0.6 ends
     main = chain((-1.5, 0.0, 0.0), [("line", 2.5), ("arc", 0.6, 180), ("line", 2.5), ("arc", 0.6, 180)])
@@ -62,6 +71,7 @@ def build() -> dict:
         ],
     )
     sec_length = S_M + 2 * r * a + 2 * leg + 2 * r * (math.pi - a) + bottom
+    stop_line = _separation_distance(r, a, leg, lane_width=0.1524)
     return {
         "schema": "udssc.map/1",
         "name": "merge",
@@ -78,9 +88,9 @@ def build() -> dict:
                 "length_m": S_M,
                 "control_length_m": L_M,
                 "entries": [
-                    {"road": "main", "merge_start_m": 1.5},
+                    {"road": "main", "merge_start_m": 1.5, "stop_line_m": stop_line},
                     # the secondary road starts at the merging zone: its entry is station 0 (= length)
-                    {"road": "secondary", "merge_start_m": round(sec_length, 12)},
+                    {"road": "secondary", "merge_start_m": round(sec_length, 12), "stop_line_m": stop_line},
                 ],
             }
         ],

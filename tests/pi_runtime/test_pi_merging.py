@@ -264,3 +264,12 @@ def test_that_a_finished_profile_keeps_the_virtual_robot_moving_at_v_srz() -> No
     regions = [p.region if p else None for p in ps]
     assert "merge" in regions  # it crossed into the merging zone ...
     assert regions[-1] not in ("control", "merge")  # ... and out of it
+
+
+def test_crossing_time_from_a_stop_accelerates_then_cruises() -> None:
+    from pi_runtime.merging import crossing_time
+
+    # 0 -> 0.2 m/s at 0.3 m/s^2 takes 2/3 s over 1/15 m, the rest at 0.2 m/s
+    assert crossing_time(0.5, 0.0, 0.3, 0.2) == pytest.approx(2 / 3 + (0.5 - 1 / 15) / 0.2)
+    assert crossing_time(0.01, 0.0, 0.3, 0.2) == pytest.approx(math.sqrt(2 * 0.01 / 0.3))
+    assert crossing_time(0.4, 0.2, 0.3, 0.2) == pytest.approx(2.0)
