@@ -98,6 +98,7 @@ class Service:
         self._fleet: deque[z.FleetCommand] = deque(maxlen=16)
         self.queues: dict[str, z.QueueSnapshot] = {}
         self.infos: dict[str, z.InfoSet] = {}
+        self._older_infos: dict[str, z.InfoSet | None] = {}
         self._infos_lock = threading.Lock()
         self.sim_clocks: queue.Queue[z.SimClock] = queue.Queue()
         self._last_t: float | None = None
@@ -138,6 +139,9 @@ class Service:
         if info is None or info.car_id == self.cfg.id:
             return
         with self._infos_lock:
+            # keep the newest two: a tick at t uses the newest one published before t (see _fresh_infos)
+            prev = self.infos.get(info.car_id)
+            self._older_infos[info.car_id] = prev if prev is not None and prev.t_s < info.t_s else None
             self.infos[info.car_id] = info
 
     def on_fleet(self, payload: Any) -> None:
@@ -247,9 +251,21 @@ class Service:
         return s
 
     def _fresh_infos(self, now_s: float) -> dict[str, z.InfoSet]:
+        """The other cars' newest information sets published strictly before ``now_s``.
+
+        In lockstep every car ticks at the same t_k in parallel: a faster car's Y(t_k) may or may
+        not have arrived yet, so using it would make the run depend on process scheduling. Y(t_k-1)
+        has always arrived (it was published before that car's SimReady of step k-1)."""
         for cid in [c for c, i in self.infos.items() if now_s - i.t_s > 1.0]:
             del self.infos[cid]
-        return dict(self.infos)
+            self._older_infos.pop(cid, None)
+        out = {}
+        for cid, info in self.infos.items():
+            if info.t_s < now_s - 1e-9:
+                out[cid] = info
+            elif (older := self._older_infos.get(cid)) is not None:
+                out[cid] = older
+        return out
 
     def _track(self, est: Estimate) -> tuple[int, int]:
         pose = Pose2D(est.x_m, est.y_m, est.theta_rad)
