@@ -1,4 +1,5 @@
-# udssc -- the two commands a newcomer needs:
+# udssc -- the commands a newcomer needs:
+#   make demo    the seed's ten-car merging experiment, optimal vs baseline, with no cars (out/merge/)
 #   make test    install what is missing, build the firmware, check generated files, lint, run every test
 #   make bench   measure the stack against its physical limits (bench/results.json)
 SHELL := /bin/bash
@@ -10,7 +11,7 @@ PY := $(VENV)/bin/python
 APT_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev avrdude systemd
 SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
-.PHONY: test deps apt-deps venv firmware check-generated lint pytest bench clean
+.PHONY: test demo deps apt-deps venv firmware check-generated lint pytest bench clean
 
 test: deps firmware check-generated lint pytest
 
@@ -45,6 +46,9 @@ lint: venv
 
 pytest: venv firmware
 	$(VENV)/bin/pytest -q
+
+demo: deps firmware
+	$(VENV)/bin/udssc sim merge --compare --out out/merge
 
 bench: deps firmware
 	$(PY) -m bench.run

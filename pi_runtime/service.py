@@ -363,6 +363,11 @@ class Service:
             counters.update(self.link.stats())
         if tel is not None:
             counters["fw_watchdog_trips"] = tel.watchdog_trips
+        if self.compute_times_s:
+            # compute time of one tick (estimator + merging + tracking) over the last 500 ticks
+            recent = sorted(list(self.compute_times_s)[-500:])
+            counters["tick_compute_us_p50"] = round(1e6 * recent[len(recent) // 2])
+            counters["tick_compute_us_p99"] = round(1e6 * recent[min(len(recent) - 1, int(0.99 * len(recent)))])
         return z.CarTelemetry(
             car_id=self.cfg.id, t_s=max(now_s, 0.0), state=self.state,  # type: ignore[arg-type]
             stop_reason=self.stop_reason[:256], x_m=_clip(est.x_m, 100.0), y_m=_clip(est.y_m, 100.0),

@@ -25,6 +25,8 @@ def _merge_parser() -> argparse.ArgumentParser:
                    help="keep the cars looping for S simulated seconds (default: until all have merged)")
     p.add_argument("--cars-main", type=int, help="cars on the main road (default: scenario)")
     p.add_argument("--cars-secondary", type=int, help="cars on the secondary road (default: scenario)")
+    p.add_argument("--spacing", type=float, metavar="M",
+                   help="distance between consecutive cars on each road (default: scenario; scaling runs)")
     p.add_argument("--out", type=Path, default=Path("out/merge"), help="output folder (default: out/merge)")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -41,6 +43,9 @@ def merge_main(argv: list[str]) -> int:
         if args.seed is not None:
             sc = dataclasses.replace(sc, seed=args.seed)
         sc = sc.with_cars(args.cars_main, args.cars_secondary)
+        if args.spacing is not None:
+            sc = dataclasses.replace(sc, main=dataclasses.replace(sc.main, spacing_m=args.spacing),
+                                     secondary=dataclasses.replace(sc.secondary, spacing_m=args.spacing))
         sc.validate_against_map()
         if sc.main.cars + sc.secondary.cars > 35:
             raise ScenarioError("at most 35 cars (the UDSSC fleet)")
