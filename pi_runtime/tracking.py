@@ -10,10 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-
-def wrap_angle(a: float) -> float:
-    """Wrap to (-pi, pi]."""
-    return math.atan2(math.sin(a), math.cos(a))
+from protocol.citymap import wrap_angle
 
 
 @dataclass(frozen=True)
