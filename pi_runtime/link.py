@@ -210,6 +210,12 @@ class FirmwareLink:
 
     def send(self, msg: Any) -> int:
         """Send a command without waiting; returns its sequence number. Raises LinkError if down."""
+        return self._send(msg)[0]
+
+    def _send(self, msg: Any) -> tuple[int, _Pending | None]:
+        """Send; returns the sequence number and, for acked messages, the record its ack completes
+        (taken here: the reader may complete and drop it before the caller could look it up)."""
+        pending: _Pending | None = None
         with self._tx_lock:
             transport = self._transport
             if transport is None or self.state not in ("connected", "handshake"):
@@ -222,7 +228,7 @@ class FirmwareLink:
                     old = self._pending.pop(seq, None)
                     if old is not None and old.result is None:
                         self.counters["ack_lost"] += 1
-                    self._pending[seq] = _Pending(msg.ID, self._clock(), threading.Event())
+                    pending = self._pending[seq] = _Pending(msg.ID, self._clock(), threading.Event())
             frame = encode_frame(msg, seq)
             try:
                 written = transport.write(frame)
@@ -232,14 +238,12 @@ class FirmwareLink:
                 raise LinkError(f"write failed: {exc}") from exc
             self.bytes_written += written
             self.counters[f"tx_{msg.NAME}"] += 1
-            return seq
+            return seq, pending
 
     def command(self, msg: Any, timeout_s: float | None = None) -> Ack | Nack:
         """Send an acked command and wait for its ack or nack; raises LinkTimeout."""
-        seq = self.send(msg)
-        with self._lock:
-            pending = self._pending.get(seq)
-        if pending is None:  # pragma: no cover - only for messages without ack
+        seq, pending = self._send(msg)
+        if pending is None:
             raise LinkError(f"{msg.NAME} is not acknowledged by the protocol")
         if not pending.event.wait(self.params.ack_timeout_s if timeout_s is None else timeout_s):
             self.counters["ack_timeout"] += 1
