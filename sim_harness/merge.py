@@ -36,6 +36,7 @@ from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from sim_harness.report import CarTrace, build_report
 from sim_harness.scenario import Scenario
+from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
 
 SUBSTEP_S = 0.001  # body integration at 1 kHz
@@ -339,6 +340,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
     zone = city.merging_zones[0]
     exit_p = zone.control_length_m + zone.length_m
     bodies = [c.body for c in cars]
+    track_m = load_vehicle_model().track_m
     start_step = max(1, round(sc.settle_s / dt))
     max_steps = round(sc.max_duration_s / dt)
     all_done_step: int | None = None
@@ -354,7 +356,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
             ts = (step - 1) * dt + (k + 1) * SUBSTEP_S
             for c in cars:
                 gt = c.target.step(SUBSTEP_S, host_bytes=c.serial_bytes if k == 0 else None)
-                c.body.integrate(gt.speed_mps[0], gt.speed_mps[1], 0.09, SUBSTEP_S)
+                c.body.integrate(gt.speed_mps[0], gt.speed_mps[1], track_m, SUBSTEP_S)
                 c.battery.step(gt.pwm, gt.speed_mps, SUBSTEP_S)
             mocap.capture(ts, bodies)
         t = round(step * dt, 9)
