@@ -92,3 +92,15 @@ def test_report_has_the_required_fields() -> None:
     assert veh["t0"] == pytest.approx(1.0, abs=1e-5) and veh["tf"] == pytest.approx(8.0, abs=1e-5)
     assert rep["energy"]["sum_u2"] == pytest.approx(0.01 * 7.0, abs=0.01 * 0.021)  # u = 0.1 over [t0, tf], ±1 sample
     assert len(veh["measured"]["t"]) / 7.0 >= 20  # sampled at >= 20 Hz
+
+
+def test_that_the_progress_bar_draws_when_asked(monkeypatch, capsys) -> None:
+    from sim_harness.merge import _Progress
+
+    monkeypatch.setenv("UDSSC_PROGRESS", "1")
+    bar = _Progress(10, enabled=True)
+    bar.update(5, 0.1)
+    bar.close()
+    assert "sim" in capsys.readouterr().err
+    monkeypatch.delenv("UDSSC_PROGRESS")
+    assert _Progress(10, enabled=False)._bar is None
