@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
@@ -12,8 +11,6 @@ import serial
 from pi_runtime import flash as fl
 from sim_harness.caterina import BOOTLOADER_START, CaterinaBoard
 from sim_harness.target import TESTFW_HEX, ZUMO_HEX
-
-pytestmark = pytest.mark.skipif(shutil.which("avrdude") is None, reason="avrdude is not installed")
 
 
 @pytest.fixture
