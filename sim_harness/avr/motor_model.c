@@ -5,14 +5,15 @@
 
 #define TWO_PI 6.283185307179586
 
-void motor_params_default(motor_params_t *p) {
-    p->free_speed_mps = 0.72;
-    p->time_constant_s = 0.035;
-    p->stiction_mps = 0.015;
-    p->nominal_battery_mv = 7400.0;
-    p->gain = 1.0;
-    p->wheel_radius_m = 0.016;
-    p->counts_per_rev = 909.7;
+void motor_params_unset(motor_params_t *p) {
+    /* no built-in numbers: every parameter comes from sim_harness/vehicle_model.toml (NaN = not given) */
+    p->free_speed_mps = p->time_constant_s = p->stiction_mps = p->nominal_battery_mv = NAN;
+    p->gain = p->wheel_radius_m = p->counts_per_rev = NAN;
+}
+
+int motor_params_complete(const motor_params_t *p) {
+    return !(isnan(p->free_speed_mps) || isnan(p->time_constant_s) || isnan(p->stiction_mps) ||
+             isnan(p->nominal_battery_mv) || isnan(p->gain) || isnan(p->wheel_radius_m) || isnan(p->counts_per_rev));
 }
 
 void motor_init(motor_state_t *s) {

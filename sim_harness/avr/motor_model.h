@@ -29,8 +29,9 @@ typedef struct {
     int32_t count;      /* encoder count implied by angle_rad (floor) */
 } motor_state_t;
 
-/* sensible defaults (the values of vehicle_model.toml at the time of writing) */
-void motor_params_default(motor_params_t *p);
+/* all fields NaN; zumo_sim refuses to run until every one was given on its command line */
+void motor_params_unset(motor_params_t *p);
+int motor_params_complete(const motor_params_t *p);
 
 void motor_init(motor_state_t *s);
 

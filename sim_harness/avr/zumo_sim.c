@@ -514,7 +514,8 @@ static void usage(void) {
 int main(int argc, char **argv) {
     const char *hex = NULL, *link = NULL;
     motor_params_t p;
-    motor_params_default(&p);
+    motor_params_unset(&p);
+    p.gain = 1.0; /* per wheel: --left-gain / --right-gain */
     double left_gain = 1.0, right_gain = 1.0;
     S.battery_mv = 7400.0;
     for (int i = 1; i < argc; i++) {
@@ -536,6 +537,10 @@ int main(int argc, char **argv) {
         else usage();
     }
     if (!hex) usage();
+    if (!motor_params_complete(&p)) {
+        fprintf(stderr, "zumo_sim: give every vehicle-model argument (sim_harness.simavr passes vehicle_model.toml)\n");
+        usage();
+    }
     /* stdout is the command channel: keep a private copy and send every stray printf to stderr */
     ctl_out = fdopen(dup(1), "w");
     dup2(2, 1);
