@@ -294,8 +294,8 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
         wall_s=wall,
         extra={"sim_time_s": round(result["t_end"], 6), "steps": result["steps"],
                "counters": {"info_rejected": infos.stats.rejected_total,
-                            "ready_rejected": lockstep.stats.rejected_total,
-                            "recorded_samples": recorder.written if recorder else 0}},
+                            "ready_rejected": lockstep.stats.rejected_total},
+               "recording": {"samples": recorder.written if recorder else 0}},
     )
     return report
 

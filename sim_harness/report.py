@@ -231,4 +231,6 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
     return report
 
 
-WALL_CLOCK_FIELDS = ("realtime_factor", "wall_s")
+# fields that depend on the wall clock; "recording" counts every udssc/v1/** sample, including the
+# cars' "joined" announcements, which repeat every 0.5 s of wall time until the first step
+WALL_CLOCK_FIELDS = ("realtime_factor", "wall_s", "recording")

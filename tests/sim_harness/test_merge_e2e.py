@@ -63,7 +63,7 @@ def test_that_the_run_leaves_figures_and_a_readable_recording(compare) -> None:
         topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
     assert "udssc/v1/pose/m1" in topics and "udssc/v1/coord/merge1/queue" in topics
     assert "udssc/v1/car/s5/info" in topics
-    assert opt["counters"]["recorded_samples"] > 0
+    assert opt["recording"]["samples"] > 0
 
 
 def test_that_the_same_seed_gives_the_same_report(tmp_path: Path) -> None:
