@@ -418,7 +418,7 @@ class Service:
             if wd is not None and mono - last_wd >= wd:
                 notify("WATCHDOG=1")
                 last_wd = mono
-            if last_step < 0 and mono - joined_t > 0.5:
+            if last_step < 0 and mono - joined_t > 0.5 and self._ready_to_join():
                 publish_ready(z.SimReady(cfg.id, 0, 0.0, self._bytes_written()))  # step 0: "I have joined"
                 joined_t = mono
             try:
@@ -444,6 +444,15 @@ class Service:
                 self._fault(f"firmware time did not reach {target_ms} ms within {cfg.service.sim_timeout_s} s")
             self.tick(clk.t_s)
             publish_ready(z.SimReady(cfg.id, clk.step, clk.t_s, self._bytes_written()))
+
+    def _ready_to_join(self) -> bool:
+        """Lockstep: join only once the port is open and request_hello is written. Opening a port
+        flushes what it holds, so a port opened after the first step would lose the firmware's
+        first frames and the car would wait for telemetry that never comes; and the request's bytes
+        are then counted in the join, so the simulator delivers them before it steps the firmware."""
+        if self.link is None:
+            return True
+        return self.link.state in ("handshake", "connected") and self.link.bytes_written > 0
 
     def _bytes_written(self) -> int:
         return self.link.bytes_written if self.link is not None else 0
