@@ -17,7 +17,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from mainframe.config import CoordinatorConfig
-from protocol.citymap import CityMap, MapError, MergingZone
+from protocol.citymap import CityMap, MapError
 from protocol.zenoh_v1 import QueueEntry, QueueSnapshot
 
 
@@ -125,7 +125,6 @@ class Coordinator:
         self.queues: dict[str, MergeQueue] = {
             z.id: MergeQueue(z.id, random.Random(rng.getrandbits(64))) for z in city.merging_zones
         }
-        self._zones = {z.id: z for z in city.merging_zones}
         self._cars: dict[str, _Car] = {}
         self._alive: set[str] = set()
         self.rejected_roads = 0
@@ -194,18 +193,6 @@ class Coordinator:
         c.station[road_id] = pr.station_m
         return pr.lateral_m
 
-    def _signed_p(self, zone: MergingZone, road_id: str, s: float) -> float | None:
-        """Distance past the control-zone entry (negative before it); None if the zone is not on the road."""
-        entry = zone.entry_for(road_id)
-        if entry is None:
-            return None
-        road = self.city.roads[road_id]
-        p = s - (entry.merge_start_m - zone.control_length_m)
-        if road.closed:
-            length = road.length_m
-            p = (p + length / 2) % length - length / 2
-        return p
-
     def step(self, t_s: float) -> list[str]:
         """One coordinator step at time t_s; returns the ids of the zones whose queue changed."""
         arrivals: dict[str, list[tuple[str, str]]] = {zid: [] for zid in self.queues}
@@ -220,18 +207,15 @@ class Coordinator:
             self._project(c, road)
             s = c.station[road]
             queued_in = [zid for zid, q in self.queues.items() if car_id in q]
+            pos = self.city.zone_pos(road, s)
             for zid in queued_in:
-                zone = self._zones[zid]
-                p = self._signed_p(zone, road, s)
-                if p is None or p >= zone.control_length_m + zone.length_m or p < -self.config.exit_margin_m:
+                if (pos is None or pos.zone.id != zid or pos.region == "exit"
+                        or (pos.region == "approach" and pos.p_m < -self.config.exit_margin_m)):
                     exits[zid].append(car_id)
             if self.config.require_liveliness and car_id not in self._alive:
                 continue
-            where = self.city.zone_position(road, s)
-            if where is not None:
-                zone, _region, _p = where
-                if zone.id not in queued_in:
-                    arrivals[zone.id].append((car_id, road))
+            if pos is not None and pos.region in ("control", "merge") and pos.zone.id not in queued_in:
+                arrivals[pos.zone.id].append((car_id, road))
         changed = []
         for zid, q in self.queues.items():
             removed = q.remove(exits[zid])

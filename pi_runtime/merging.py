@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from protocol.citymap import CityMap, MergingZone
+from protocol.citymap import CityMap, MergingZone, Region, ZonePos
 from protocol.zenoh_v1 import InfoSet, QueueEntry, QueueSnapshot
 
 BOUND_TOL = 1e-9
@@ -244,45 +244,12 @@ def gap_accepted(p_self_m: float, v_self_mps: float, zone: MergingZone, others: 
 
 
 # --------------------------------------------------------------------------- zone geometry
-
-
-Region = Literal["approach", "control", "merge", "exit"]
-
-
-@dataclass(frozen=True)
-class ZonePos:
-    zone: MergingZone
-    region: Region
-    p_m: float  # from the control-zone entry; negative while approaching
-
-
-EXIT_LENGTH_M = 1.0
+# one definition, in the map: protocol.citymap.CityMap.zone_pos
 
 
 def zone_pos(cmap: CityMap, road_id: str, s_m: float) -> ZonePos | None:
-    """Where station s lies relative to the (first) merging zone of this road.
-
-    p = 0 at the control-zone entry, L at the merging zone, L + S at its exit (seed §III); a car
-    within EXIT_LENGTH_M after the exit is in "exit", elsewhere it is "approach" with p < 0.
-    """
-    road = cmap.road(road_id)
-    for zone in cmap.merging_zones:
-        entry = zone.entry_for(road_id)
-        if entry is None:
-            continue
-        big_l, big_s = zone.control_length_m, zone.length_m
-        start = entry.merge_start_m - big_l
-        p = road.advance(road.normalize(start), road.normalize(s_m)) if road.closed else s_m - start
-        if 0.0 <= p < big_l:
-            return ZonePos(zone, "control", p)
-        if big_l <= p < big_l + big_s:
-            return ZonePos(zone, "merge", p)
-        if big_l + big_s <= p < big_l + big_s + EXIT_LENGTH_M:
-            return ZonePos(zone, "exit", p)
-        if road.closed and p > 0:
-            p -= road.length_m
-        return ZonePos(zone, "approach" if p < 0 else "exit", p)
-    return None
+    """:meth:`CityMap.zone_pos` (kept as a function for the car's call sites)."""
+    return cmap.zone_pos(road_id, s_m)
 
 
 def leader_gap(own: InfoSet, others: list[InfoSet], road_length_m: float | None) -> tuple[InfoSet, float] | None:

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Literal
 
 MAX_GAP_M = 1e-3
 MAX_HEADING_JUMP_RAD = math.radians(0.1)
@@ -186,6 +187,19 @@ class MergingZone:
         return next((e for e in self.entries if e.road == road), None)
 
 
+Region = Literal["approach", "control", "merge", "exit"]
+EXIT_LENGTH_M = 1.0  # after the merging zone: the "exit" region, then "approach" again on a loop
+
+
+@dataclass(frozen=True)
+class ZonePos:
+    """A car's place relative to a merging zone (seed §III.A)."""
+
+    zone: MergingZone
+    region: Region
+    p_m: float  # from the control-zone entry; negative while approaching
+
+
 @dataclass(frozen=True)
 class CityMap:
     name: str
@@ -199,25 +213,51 @@ class CityMap:
         except KeyError:
             raise MapError(f"map {self.name!r} has no road {road_id!r} (roads: {sorted(self.roads)})") from None
 
-    def zone_position(self, road_id: str, s: float) -> tuple[MergingZone, str, float] | None:
-        """Where station s of a road lies relative to a merging zone.
+    def zone_pos(self, road_id: str, s_m: float) -> ZonePos | None:
+        """Where station s of a road lies relative to its (first) merging zone: the one zone geometry.
 
-        Returns (zone, region, p) with region "control" or "merge" and p the distance from the
-        control-zone entry (seed §III: p = 0 at entry, L at the merging zone, L + S at its exit),
-        or None when the station is in neither.
+        p = 0 at the control-zone entry, L at the merging zone, L + S at its exit (seed §III.A);
+        a car within EXIT_LENGTH_M after the exit is in "exit"; elsewhere on a loop it is
+        "approach" with p < 0 (the distance still to go, negative). None: the road has no zone.
+        Cars, coordinator, simulator and report all place a car with this function.
         """
         road = self.road(road_id)
         for zone in self.merging_zones:
             entry = zone.entry_for(road_id)
             if entry is None:
                 continue
-            start = entry.merge_start_m - zone.control_length_m
-            p = road.advance(road.normalize(start), road.normalize(s)) if road.closed else s - start
-            if 0.0 <= p < zone.control_length_m:
-                return zone, "control", p
-            if zone.control_length_m <= p < zone.control_length_m + zone.length_m:
-                return zone, "merge", p
+            big_l, big_s = zone.control_length_m, zone.length_m
+            start = entry.merge_start_m - big_l
+            p = road.advance(road.normalize(start), road.normalize(s_m)) if road.closed else s_m - start
+            if 0.0 <= p < big_l:
+                return ZonePos(zone, "control", p)
+            if big_l <= p < big_l + big_s:
+                return ZonePos(zone, "merge", p)
+            if big_l + big_s <= p < big_l + big_s + EXIT_LENGTH_M:
+                return ZonePos(zone, "exit", p)
+            if road.closed and p > 0:
+                p -= road.length_m
+            return ZonePos(zone, "approach" if p < 0 else "exit", p)
         return None
+
+    def zone_position(self, road_id: str, s: float) -> tuple[MergingZone, str, float] | None:
+        """(zone, region, p) while station s is in a control or merging zone, else None."""
+        pos = self.zone_pos(road_id, s)
+        if pos is None or pos.region not in ("control", "merge"):
+            return None
+        return pos.zone, pos.region, pos.p_m
+
+    def first_entry_station(self, road_id: str, s_start_m: float) -> float:
+        """Unwrapped station of the first control-zone entry at or after ``s_start_m`` (a run's
+        p = unwrapped station - this, for a car that started at ``s_start_m``)."""
+        road = self.road(road_id)
+        zone = self.merging_zones[0]
+        entry = zone.entry_for(road_id)
+        if entry is None:
+            raise MapError(f"road {road_id!r} has no merging zone")
+        start = entry.merge_start_m - zone.control_length_m
+        k = math.ceil((s_start_m - start) / road.length_m) if road.closed else 0
+        return start + k * road.length_m
 
 
 def _segment_from_json(road_id: str, index: int, d: dict) -> Segment:

@@ -376,7 +376,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
             c.serial_bytes = ready[c.car_id].serial_bytes_written
             _record(c, city, t)
             if entry[c.car_id] is None:
-                entry[c.car_id] = _entry_station(city, c)
+                entry[c.car_id] = city.first_entry_station(c.road, c.trace.station[0])
         done = all(c.trace.station[-1] - entry[c.car_id] >= exit_p + 0.05 for c in cars)
         if done and all_done_step is None:
             all_done_step = step
@@ -392,14 +392,6 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
             break
     bar.close()
     return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0}
-
-
-def _entry_station(city: CityMap, c: SimCar) -> float:
-    zone = city.merging_zones[0]
-    road = city.road(c.road)
-    start = zone.entry_for(c.road).merge_start_m - zone.control_length_m
-    s0 = c.trace.station[0]
-    return start + math.ceil((s0 - start) / road.length_m) * road.length_m
 
 
 def _record(c: SimCar, city: CityMap, t: float) -> None:

@@ -64,14 +64,9 @@ class VehicleResult:
 def analyse_vehicle(trace: CarTrace, city: CityMap) -> VehicleResult:
     """Find the first control-zone entry the car crosses and its t0, tm, tf (measured)."""
     zone = city.merging_zones[0]
-    entry = zone.entry_for(trace.road)
-    road = city.road(trace.road)
     t = np.asarray(trace.t)
     s = np.asarray(trace.station)
-    start = entry.merge_start_m - zone.control_length_m
-    # the first entry station (unwrapped) at or after the car's start station
-    k = math.ceil((s[0] - start) / road.length_m) if road.closed else 0
-    entry_station = start + k * road.length_m
+    entry_station = city.first_entry_station(trace.road, float(s[0]))
     p = s - entry_station
     t0 = _crossing(t, p, 0.0)
     if t0 is None and p[0] >= 0.0:
