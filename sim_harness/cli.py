@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -44,11 +45,10 @@ def merge_main(argv: list[str]) -> int:
             sc = dataclasses.replace(sc, seed=args.seed)
         sc = sc.with_cars(args.cars_main, args.cars_secondary)
         if args.spacing is not None:
-            sc = dataclasses.replace(sc, main=dataclasses.replace(sc.main, spacing_m=args.spacing),
-                                     secondary=dataclasses.replace(sc.secondary, spacing_m=args.spacing))
-        sc.validate_against_map()
-        if sc.main.cars + sc.secondary.cars > 35:
-            raise ScenarioError("at most 35 cars (the UDSSC fleet)")
+            sc = sc.with_spacing(args.spacing)
+        if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+            raise ScenarioError(f"--duration must be a number of seconds > 0, got {args.duration}")
+        sc.validate()
     except ScenarioError as exc:
         print(f"udssc sim merge: {exc}", file=sys.stderr)
         return 2

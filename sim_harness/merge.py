@@ -15,6 +15,7 @@ A step proceeds only when its inputs have arrived, so a seed fixes the whole run
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -35,7 +36,7 @@ import numpy as np
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from sim_harness.report import CarTrace, build_report
-from sim_harness.scenario import Scenario
+from sim_harness.scenario import Scenario, deep_merge
 from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
 
@@ -168,18 +169,15 @@ class InfoLog:
 
 
 def _car_config(sc: Scenario, car: SimCar, controller: str, endpoint: str) -> dict:
-    p = sc.params
-    return {
-        "id": car.car_id,
+    """The car's TOML: the scenario's [car] sections plus what the simulator owns (validated first)."""
+    own = {
         "serial": {"port": car.target.port},
         "zenoh": {"connect": [endpoint], "lease_ms": 10_000},
-        "map": {"name": sc.map_name, "road": car.road, "lane": 0,
-                "start_station_m": float(car.start_station_m)},
-        "limits": {"v_min_mps": p.v_min_mps, "v_max_mps": p.v_max_mps, "u_min_mps2": p.u_min_mps2,
-                   "u_max_mps2": p.u_max_mps2, "v_srz_mps": p.v_srz_mps, "v_cruise_mps": p.v_cruise_mps,
-                   "delta_m": p.delta_m},
+        "map": {"name": sc.map_name, "road": car.road, "lane": 0, "start_station_m": float(car.start_station_m)},
         "service": {"clock": "sim", "controller": controller, "rate_hz": sc.control_hz},
     }
+    sc.car_config(car.car_id, **own)  # fail here, with the key, rather than in a car process
+    return deep_merge(copy.deepcopy(sc.car), {"id": car.car_id, **own})
 
 
 def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str]) -> dict:

@@ -45,6 +45,8 @@ class VehicleModel:
     left: MotorModel
     right: MotorModel
     battery_mv: float
+    body_length_m: float = 0.13  # the footprint (collisions are overlapping footprints)
+    body_width_m: float = 0.105
 
     def __post_init__(self) -> None:
         if not 0.001 < self.wheel_radius_m < 0.2:
@@ -87,4 +89,6 @@ def load_vehicle_model(path: Path | str | None = None) -> VehicleModel:
         left=motor("left_gain"),
         right=motor("right_gain"),
         battery_mv=float(m["nominal_battery_mv"]),
+        body_length_m=float(g["body_length_m"]),
+        body_width_m=float(g["body_width_m"]),
     )
