@@ -56,9 +56,8 @@ def run(cfg: CarConfig, stop: threading.Event | None = None) -> int:
                 notify("STOPPING=1")
                 svc.shutdown()
                 est = svc.last_estimate
-                if est is not None:
-                    svc._put(z.key_telemetry(cfg.id), svc.telemetry(svc.clock() if cfg.service.clock == "wall"
-                                                                     else est.t_s, est, 0.0, False, False))
+                if est is not None:  # the final state (stopped: shutdown) for the fleet view
+                    svc.publish_telemetry(svc.clock() if cfg.service.clock == "wall" else est.t_s)
                 io.close()
             if svc.state == "fault":
                 code = 1

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from pi_runtime.config import CarConfig
 from protocol.citymap import CityMap, MergingZone, Region, ZonePos
 from protocol.zenoh_v1 import InfoSet, QueueEntry, QueueSnapshot
 
@@ -511,6 +512,17 @@ class MergeController:
                 st.reason = "yielding to the main road"
         st.mode = "follow" if stop_line is None else "yield"
         return Longitudinal(self._idm(v_mps, prm.v_cruise_mps, lead, stop_line))
+
+
+def merge_params(cfg: CarConfig) -> MergeParams:
+    """The merging parameters of a car, from its configuration (their one definition:
+    ``limits`` and ``idm`` of :class:`pi_runtime.config.CarConfig`)."""
+    lim, i = cfg.limits, cfg.idm
+    bounds = Bounds(lim.u_min_mps2, lim.u_max_mps2, lim.v_min_mps, lim.v_max_mps)
+    return MergeParams(v_srz_mps=lim.v_srz_mps, v_cruise_mps=lim.v_cruise_mps, delta_m=lim.delta_m, bounds=bounds,
+                       idm=IdmParams(i.a_max_mps2, i.b_mps2, i.headway_s, i.s0_m), car_length_m=cfg.vehicle.length_m,
+                       controller=cfg.service.controller, gap_margin_s=i.gap_margin_s,
+                       separation_margin_s=lim.separation_margin_s)
 
 
 def _own_entry(queue: QueueSnapshot | None, car_id: str, zone_id: str) -> QueueEntry | None:

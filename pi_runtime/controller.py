@@ -1,0 +1,333 @@
+"""The car's per-tick decision with no I/O: estimate -> safety -> merging -> virtual robot -> tracking.
+
+:class:`CarController` is what every engine runs: the ``udssc car`` service wraps it with Zenoh and
+the serial link; the in-process simulation engine calls it directly. Inputs are typed messages
+(:class:`CarInputs`: poses, other cars' information sets, queue snapshots, fleet commands and
+the firmware's status at a time), outputs are typed too (:class:`CarOutputs`: the serial command,
+the information set and telemetry to publish). Time is always passed in.
+
+Safety state machine: ``idle`` -> (start with a fresh pose and link) -> ``running``; a stale
+pose or a stop/estop brakes the virtual robot at u_min (``stopping``) and then sends Stop
+(``stopped``); a lost firmware link stops at once; an incompatible firmware is a ``fault``
+that no start clears. Only a ``start`` command with a fresh pose and link resumes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+
+from pi_runtime.config import CarConfig
+from pi_runtime.estimator import Estimate, PoseEstimator
+from pi_runtime.lane import Lane, LaneFieldParams, VirtualRobot, lane_follow
+from pi_runtime.merging import MergeController, merge_params
+from pi_runtime.tracking import Pose2D, TrackingGains, track, wheel_command_mmps
+from protocol import zenoh_v1 as z
+from protocol.citymap import CityMap, ZonePos, load_map
+from protocol.serial_messages import SetWheelSpeeds, Stop, Telemetry
+
+Command = SetWheelSpeeds | Stop
+
+
+@dataclass(frozen=True)
+class FirmwareStatus:
+    """What the car knows of its firmware this tick (from the link)."""
+
+    telemetry: Telemetry | None = None  # the newest telemetry frame received
+    link_ok: bool = False  # connected and telemetry fresh
+    incompatible: str = ""  # non-empty: the firmware speaks another protocol (a fault)
+    fw_version: str = ""
+
+
+@dataclass(frozen=True)
+class CarInputs:
+    """Everything that arrived since the previous tick, and the firmware's status, at ``t_s``."""
+
+    t_s: float
+    firmware: FirmwareStatus
+    poses: Sequence[z.Pose] = ()
+    infos: Sequence[z.InfoSet] = ()
+    queues: Sequence[z.QueueSnapshot] = ()
+    fleet: Sequence[z.FleetCommand] = ()
+
+
+@dataclass(frozen=True)
+class CarOutputs:
+    state: str
+    command: Command | None  # what to write to the firmware this tick (None: nothing)
+    info: z.InfoSet | None  # Y_i to publish this tick (None: not due)
+    telemetry_due: bool
+    tracking_error_m: float
+    compute_s: float
+    estimate: Estimate
+
+    @property
+    def wheels_mmps(self) -> tuple[int, int] | None:
+        c = self.command
+        return (c.left_mmps, c.right_mmps) if isinstance(c, SetWheelSpeeds) else None
+
+
+class CarController:
+    """One car's decision logic. Feed :class:`CarInputs` to :meth:`tick`; act on the outputs."""
+
+    def __init__(self, cfg: CarConfig, cmap: CityMap | None = None,
+                 perf_counter: Callable[[], float] = time.perf_counter) -> None:
+        self.cfg = cfg
+        self.cmap = cmap or load_map(cfg.map.name)
+        self.road = self.cmap.road(cfg.map.road)
+        self.lane = Lane(self.road, cfg.map.lane)
+        self.estimator = PoseEstimator(cfg.estimator)
+        self.vr = VirtualRobot(self.lane, cfg.map.start_station_m, 0.0)
+        self.params = merge_params(cfg)
+        self.bounds = self.params.bounds
+        self.merge = MergeController(cfg.id, self.cmap, cfg.map.road, cfg.map.lane, self.params)
+        t = cfg.tracking
+        self.gains = TrackingGains(t.zeta, t.a_radps, t.v_floor_mps)
+        self.field = LaneFieldParams(t.lane_gain_1pm)
+        self._perf = perf_counter
+        self.state = "idle"
+        self.stop_reason = "waiting for a start command"
+        self.counters: Counter[str] = Counter()
+        self.queues: dict[str, z.QueueSnapshot] = {}
+        self.infos: dict[str, z.InfoSet] = {}
+        self._older_infos: dict[str, z.InfoSet | None] = {}
+        self._pending_fleet: list[z.FleetCommand] = []
+        if cfg.service.autostart:
+            self._pending_fleet.append(z.FleetCommand("start", 0.0, "autostart"))
+        self._last_t: float | None = None
+        self._last_info_t = -math.inf
+        self._last_info_region = ""
+        self._last_tel_t = -math.inf
+        self._u_ref = 0.0
+        self.compute_times_s: deque[float] = deque(maxlen=5000)
+        self.last_estimate: Estimate | None = None
+        self.last_firmware = FirmwareStatus()
+
+    # ------------------------------------------------------------------ inputs
+
+    def _take_inputs(self, inp: CarInputs) -> None:
+        for q in inp.queues:
+            old = self.queues.get(q.zone_id)
+            if old is not None and q.seq < old.seq and q.t_s <= old.t_s:
+                self.counters["queue_out_of_order"] += 1
+                continue
+            self.queues[q.zone_id] = q
+        for info in inp.infos:
+            if info.car_id == self.cfg.id:
+                continue
+            # keep the newest two: a tick at t uses the newest one published before t (see _fresh_infos)
+            prev = self.infos.get(info.car_id)
+            self._older_infos[info.car_id] = prev if prev is not None and prev.t_s < info.t_s else None
+            self.infos[info.car_id] = info
+        for p in inp.poses:
+            if p.car_id != self.cfg.id:
+                self.counters["pose_wrong_car"] += 1
+                continue
+            if not p.valid:
+                self.counters["pose_invalid"] += 1
+                continue
+            self.counters[f"pose_{self.estimator.add_pose(p.t_capture_s, p.x_m, p.y_m, p.yaw_rad, inp.t_s)}"] += 1
+
+    def _fresh_infos(self, now_s: float) -> dict[str, z.InfoSet]:
+        """The other cars' newest information sets published strictly before ``now_s``.
+
+        In lockstep every car ticks at the same t_k in parallel: a faster car's Y(t_k) may or may
+        not have arrived yet, so using it would make the run depend on process scheduling. Y(t_k-1)
+        has always arrived (it was published before that car's SimReady of step k-1)."""
+        for cid in [c for c, i in self.infos.items() if now_s - i.t_s > 1.0]:
+            del self.infos[cid]
+            self._older_infos.pop(cid, None)
+        out = {}
+        for cid, info in self.infos.items():
+            if info.t_s < now_s - 1e-9:
+                out[cid] = info
+            elif (older := self._older_infos.get(cid)) is not None:
+                out[cid] = older
+        return out
+
+    # ------------------------------------------------------------------ the tick
+
+    def tick(self, inp: CarInputs) -> CarOutputs:
+        """One control step at ``inp.t_s`` (wall or simulated)."""
+        t_start = self._perf()
+        now_s = inp.t_s
+        fw = self.last_firmware = inp.firmware
+        dt = 0.0 if self._last_t is None else min(max(now_s - self._last_t, 0.0), 0.1)
+        self._last_t = now_s
+        self.counters["ticks"] += 1
+        self._take_inputs(inp)
+        if fw.telemetry is not None:
+            v, w = _odometry(fw.telemetry.speed_left_mmps, fw.telemetry.speed_right_mmps, self.cfg.vehicle.track_m)
+            self.estimator.add_odometry(now_s, v, w)
+        est = self.estimator.estimate(now_s)
+        self.last_estimate = est
+        pose_fresh = est.initialized and not est.stale
+        command: Command | None = None
+        if fw.incompatible and self.state != "fault":
+            command = self.fault(fw.incompatible)
+        self._handle_fleet(inp.fleet, pose_fresh, fw.link_ok)
+
+        if self.state in ("running", "stopping") and not fw.link_ok:
+            command = self._enter_stopped("firmware link lost")
+        elif self.state == "running" and not pose_fresh:
+            self._begin_stop("pose stale" if est.initialized else "no pose")
+
+        s_est = self._station_of(est)
+        if self.state == "running":
+            pos = self.cmap.zone_pos(self.cfg.map.road, self.vr.s_m)
+            pos_est = self.cmap.zone_pos(self.cfg.map.road, s_est)
+            zone_queue = self.queues.get(pos.zone.id) if pos else None
+            lc = self.merge.step(now_s, pos, self.vr.v_mps, _p(pos_est), est.v_mps, zone_queue,
+                                 self._fresh_infos(now_s))
+            if lc.p_m is not None and pos is not None:
+                self.vr.set_state(max(lc.p_m - pos.p_m, 0.0), max(lc.v_mps or 0.0, 0.0))
+            else:
+                self.vr.step(dt, lc.u_mps2, 0.0, max(self.bounds.v_max_mps, self.cfg.limits.v_srz_mps))
+            self._u_ref = lc.u_mps2
+            command = SetWheelSpeeds(*self._track(est))
+        elif self.state == "stopping":
+            self._u_ref = self.bounds.u_min_mps2
+            self.vr.step(dt, self.bounds.u_min_mps2, 0.0)
+            command = SetWheelSpeeds(*self._track(est))
+            if self.vr.v_mps <= 0.0:
+                command = self._enter_stopped(self.stop_reason)
+        else:
+            # not driving: keep the virtual robot on the car so a start begins where the car is
+            self._u_ref = 0.0
+            if est.initialized:
+                self.vr.s_m, self.vr.v_mps = s_est, 0.0
+        ref = self.vr.reference()
+        err = math.hypot(ref.x_m - est.x_m, ref.y_m - est.y_m) if est.initialized else 0.0
+        info = self._info_due(now_s, est, s_est)
+        tel_due = now_s - self._last_tel_t >= 1.0 / self.cfg.service.telemetry_pub_hz - 1e-9
+        if tel_due:
+            self._last_tel_t = now_s
+        compute_s = self._perf() - t_start
+        self.compute_times_s.append(compute_s)
+        return CarOutputs(self.state, command, info, tel_due, err, compute_s, est)
+
+    # ------------------------------------------------------------------ pieces of the tick
+
+    def _station_of(self, est: Estimate) -> float:
+        if not est.initialized:
+            return self.vr.s_m
+        s, _, _ = self.lane.project(est.x_m, est.y_m, est.theta_rad, near_s_m=self.vr.s_m)
+        return s
+
+    def _track(self, est: Estimate) -> tuple[int, int]:
+        pose = Pose2D(est.x_m, est.y_m, est.theta_rad)
+        ref = self.vr.reference()
+        if math.hypot(ref.x_m - pose.x_m, ref.y_m - pose.y_m) > self.cfg.tracking.recover_distance_m:
+            # far from the reference: steer back with the lane's potential field, re-seat the virtual robot
+            self.counters["lane_recovery"] += 1
+            self.vr.s_m = self._station_of(est)
+            self.merge.state.plan = None
+            v, w = lane_follow(pose, min(self.vr.v_mps, self.cfg.limits.v_cruise_mps), self.lane, self.field,
+                               near_s_m=self.vr.s_m)
+        else:
+            v, w = track(pose, ref, self.gains)
+        return wheel_command_mmps(v, w, self.cfg.vehicle.track_m, self.cfg.vehicle.max_wheel_speed_mps)
+
+    def _handle_fleet(self, fleet: Sequence[z.FleetCommand], pose_fresh: bool, link_ok: bool) -> None:
+        cmds, self._pending_fleet = [*self._pending_fleet, *fleet], []
+        for cmd in cmds:
+            self.counters[f"fleet_{cmd.cmd}"] += 1
+            if cmd.cmd in ("stop", "estop"):
+                if self.state in ("running", "stopping"):
+                    self._begin_stop(f"{cmd.cmd}: {cmd.reason}" if cmd.reason else cmd.cmd)
+                elif self.state in ("idle", "stopped"):
+                    self.stop_reason = f"{cmd.cmd}: {cmd.reason}" if cmd.reason else cmd.cmd
+            elif cmd.cmd == "start":
+                if self.state == "fault":
+                    self.counters["start_refused"] += 1
+                elif self.state in ("idle", "stopped"):
+                    if pose_fresh and link_ok:
+                        self.state, self.stop_reason = "running", ""
+                        self.vr.v_mps = 0.0
+                        self.merge.state.plan = None
+                    else:
+                        self.counters["start_refused"] += 1
+                        checks = (("no fresh pose", pose_fresh), ("firmware link down", link_ok))
+                        why = [w for w, ok in checks if not ok]
+                        self.stop_reason = "start refused: " + ", ".join(why)
+
+    def _begin_stop(self, reason: str) -> None:
+        if self.state == "running":
+            self.state, self.stop_reason = "stopping", reason
+            self.counters["stops"] += 1
+
+    def _enter_stopped(self, reason: str) -> Stop:
+        self.state, self.stop_reason = "stopped", reason
+        self.vr.v_mps = 0.0
+        return Stop()
+
+    def fault(self, reason: str) -> Stop:
+        """A fault no start clears (incompatible firmware, lockstep timeout): stop the motors."""
+        self.state, self.stop_reason = "fault", reason
+        self.vr.v_mps = 0.0
+        return Stop()
+
+    def shutdown(self) -> None:
+        self.state, self.stop_reason = "stopped", "shutdown"
+
+    def _info_due(self, now_s: float, est: Estimate, s_est: float) -> z.InfoSet | None:
+        """Y_i at 50 Hz in the zone, 1 Hz outside, and at once on every region change."""
+        cfg = self.cfg
+        pos_est = self.cmap.zone_pos(cfg.map.road, s_est)
+        in_zone = pos_est is not None and pos_est.region in ("control", "merge")
+        period = 0.0 if in_zone else 1.0 / cfg.service.info_outside_hz
+        region = pos_est.region if pos_est else ""
+        if not (now_s - self._last_info_t >= period - 1e-9 or region != self._last_info_region):
+            return None
+        self._last_info_t, self._last_info_region = now_s, region
+        pos_ref = self.cmap.zone_pos(cfg.map.road, self.vr.s_m)
+        info = self.merge.info(now_s, pos_est, _p(pos_est), est.v_mps)
+        return replace(info, p_ref_m=_clip(_p(pos_ref), 1e3), v_ref_mps=_clip(self.vr.v_mps, 2.0),
+                       u_ref_mps2=_clip(self._u_ref, 20.0), controller=cfg.service.controller)
+
+    def telemetry(self, now_s: float, extra_counters: Mapping[str, int] | None = None,
+                  sw_version: str = "") -> z.CarTelemetry:
+        """CarTelemetry of the last tick; ``extra_counters`` adds the I/O's (link, Zenoh decoding)."""
+        est = self.last_estimate or self.estimator.estimate(now_s)
+        fw = self.last_firmware
+        ref = self.vr.reference()
+        err = math.hypot(ref.x_m - est.x_m, ref.y_m - est.y_m) if est.initialized else 0.0
+        counters: dict[str, int] = {k: int(v) for k, v in self.counters.items()}
+        counters.update({f"est_{k}": int(v) for k, v in self.estimator.counters.items()})
+        counters.update({f"merge_{k}": int(v) for k, v in self.merge.state.counters.items()})
+        counters.update(extra_counters or {})
+        if fw.telemetry is not None:
+            counters["fw_watchdog_trips"] = fw.telemetry.watchdog_trips
+        if self.compute_times_s:
+            # compute time of one tick (estimator + merging + tracking) over the last 500 ticks
+            recent = sorted(list(self.compute_times_s)[-500:])
+            counters["tick_compute_us_p50"] = round(1e6 * recent[len(recent) // 2])
+            counters["tick_compute_us_p99"] = round(1e6 * recent[min(len(recent) - 1, int(0.99 * len(recent)))])
+        pose_fresh = est.initialized and not est.stale
+        return z.CarTelemetry(
+            car_id=self.cfg.id, t_s=max(now_s, 0.0), state=self.state,  # type: ignore[arg-type]
+            stop_reason=self.stop_reason[:256], x_m=_clip(est.x_m, 100.0), y_m=_clip(est.y_m, 100.0),
+            yaw_rad=_clip(est.theta_rad, 4.0), v_mps=_clip(est.v_mps, 2.0), pose_fresh=pose_fresh,
+            link_ok=fw.link_ok, battery_mv=fw.telemetry.battery_mv if fw.telemetry else 0,
+            fw_version=fw.fw_version, sw_version=sw_version, tracking_error_m=min(err, 100.0), counters=counters)
+
+
+# ---------------------------------------------------------------------- small helpers
+
+
+def _odometry(left_mmps: int, right_mmps: int, track_m: float) -> tuple[float, float]:
+    """Wheel surface speeds -> (v, omega) with the track width (REFERENCE §1 erratum)."""
+    left, right = left_mmps / 1000.0, right_mmps / 1000.0
+    return 0.5 * (left + right), (right - left) / track_m
+
+
+def _p(pos: ZonePos | None) -> float:
+    """p (from the control-zone entry) of a ZonePos, 0 off every zone."""
+    return 0.0 if pos is None else float(pos.p_m)
+
+
+def _clip(v: float, lim: float) -> float:
+    return max(-lim, min(lim, v)) if math.isfinite(v) else 0.0
