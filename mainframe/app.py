@@ -1,7 +1,8 @@
 """The mainframe process: router + pose pipeline + coordinator + safety monitor + fleet view.
 
-Threads: Zenoh callbacks and pose-source readers only decode and enqueue; one loop thread owns
-all state (gates, coordinator, safety, fleet) and does all publishing, so nothing is shared and
+The logic is :class:`mainframe.core.MainframeCore` (gates, coordinator, safety, fleet; no I/O);
+this module is its I/O. Threads: Zenoh callbacks and pose-source readers only decode and enqueue;
+one loop thread owns the core and does all publishing, so nothing is shared and
 no callback ever blocks or calls Zenoh.
 
 Clock: ``clock = "wall"`` processes poses as they come and republishes queues at
@@ -18,17 +19,14 @@ import logging
 import queue
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
 from mainframe.config import MainframeConfig
-from mainframe.coordinator import Coordinator
-from mainframe.fleet import FleetTracker
-from mainframe.poses import MocapFrame, MocapPoseMapper, MocapStream, PoseGates
+from mainframe.core import MainframeCore, Output
+from mainframe.poses import MocapStream
 from mainframe.recorder import Pacer, iter_recorded_poses
 from mainframe.router import open_router
-from mainframe.safety import SafetyMonitor
 from protocol.citymap import CityMap, load_map
 from protocol.zenoh_v1 import (
     KEY_ALL_INFO,
@@ -44,6 +42,7 @@ from protocol.zenoh_v1 import (
     PayloadError,
     Pose,
     QueueSnapshot,
+    SafetyEvent,
     SimClock,
     SimReady,
     car_id_from_key,
@@ -70,12 +69,9 @@ class Mainframe:
                  clock: Callable[[], float] = time.time) -> None:
         self.config = config
         self.city = city or load_map(config.map)
-        self.coordinator = Coordinator(self.city, config.coordinator)
-        self.safety = SafetyMonitor(config.safety)
-        self.fleet = FleetTracker()
-        self.gates = PoseGates(config.poses)
+        self.core = MainframeCore(config, self.city)
         self.decode_stats = DecodeStats()
-        self.counters: Counter[str] = Counter()
+        self.counters = self.core.counters
         self._session = session
         self._owns_session = session is None
         self._mocap_connect = mocap_connect
@@ -86,14 +82,7 @@ class Mainframe:
         self._subs: list[Any] = []
         self._pubs: dict[str, Any] = {}
         self._mocap: MocapStream | None = None
-        self._mapper = MocapPoseMapper(config.poses.mocap, self.gates) if config.poses.source == "mocap" else None
-        self._pending_poses: list[Pose] = []  # lockstep: inputs of the current step
-        self._changed: set[str] = set()
-        self._latest: dict[str, Pose] = {}
         self._t_sim = 0.0
-        self._next_queue = 0.0
-        self._next_fleet = 0.0
-        self.step_count = 0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -245,7 +234,7 @@ class Mainframe:
         period = 1.0 / self.config.coordinator.queue_rate_hz
         wall = self.config.clock == "wall"
         while not self._stop.is_set():
-            timeout = max(self._next_queue - self.now(), 0.0) if wall else 0.2
+            timeout = max(self.core.next_queue_s - self.now(), 0.0) if wall else 0.2
             try:
                 batch = [self._q.get(timeout=min(timeout, period))]
             except queue.Empty:
@@ -259,88 +248,48 @@ class Mainframe:
                 self._handle(ev)
             if wall:
                 now = self.now()
-                self._process_poses(now)
                 self._step(now)
-                self._periodic(now)
 
     def _handle(self, ev: tuple) -> None:
         kind = ev[0]
         if kind == "pose":
-            self.counters["poses_in"] += 1
-            self._pending_poses.append(self.gates.from_input(ev[1]))
+            self.core.on_pose(ev[1])
         elif kind == "frame":
-            frame: MocapFrame = ev[1]
-            self.counters["frames_in"] += 1
-            assert self._mapper is not None
-            self._pending_poses.extend(self._mapper.poses(frame))
+            self.core.on_frame(ev[1])
         elif kind == "clock":
             self._lockstep(ev[1])
         elif kind == "info":
-            info: InfoSet = ev[1]
-            self.coordinator.set_info_road(info.car_id, info.road)
+            self.core.on_info(ev[1])
         elif kind == "telemetry":
-            self.fleet.on_telemetry(ev[1], self.now())
+            self.core.on_telemetry(ev[1], self.now())
         elif kind == "alive":
             _, car, alive = ev
-            self.counters["liveliness_" + ("up" if alive else "down")] += 1
-            self.fleet.on_liveliness(car, alive, self.now())
-            self._changed.update(self.coordinator.set_alive(car, alive))
+            self.core.on_liveliness(car, alive, self.now())
             if not alive:
                 log.info("car %s lost liveliness", car)
 
     def _lockstep(self, clk: SimClock) -> None:
         self._t_sim = clk.t_s
-        self._process_poses(clk.t_s)
         self._step(clk.t_s)
-        self._periodic(clk.t_s)
+        self.counters["sim_steps"] += 1  # before the ready: whoever it wakes may read the counter
         self._put(key_sim_ready(PARTICIPANT), SimReady(PARTICIPANT, clk.step, clk.t_s))
-        self.counters["sim_steps"] += 1
-
-    def _process_poses(self, now: float) -> None:
-        poses, self._pending_poses = self._pending_poses, []
-        for pose in poses:
-            out = Pose(pose.car_id, pose.t_capture_s, pose.x_m, pose.y_m, pose.yaw_rad, pose.valid, pose.flags,
-                       max(now, 0.0))
-            self._put(key_pose(pose.car_id), out)
-            self.counters["poses_out"] += 1
-            if pose.valid:
-                self._latest[pose.car_id] = pose
-                self.coordinator.update_pose(pose.car_id, pose.x_m, pose.y_m, pose.yaw_rad)
-            else:
-                self.counters["poses_flagged"] += 1
 
     def _step(self, now: float) -> None:
-        self._changed.update(self.coordinator.step(now))
-        self.step_count += 1
-        fresh = {c: (p.x_m, p.y_m) for c, p in self._latest.items()
-                 if not self.gates.gate(c).stale(now)}
-        for ev in self.safety.step(now, fresh):
-            self._put(KEY_SAFETY_EVENTS, ev)
-        if self._changed:
-            for snap in self.coordinator.snapshots(now, sorted(self._changed)):
-                self._publish_queue(snap)
-            self._changed.clear()
-
-    def _periodic(self, now: float) -> None:
-        if now >= self._next_queue:
-            period = 1.0 / self.config.coordinator.queue_rate_hz
-            self._next_queue = max(self._next_queue + period, now) if self._next_queue else now + period
-            for snap in self.coordinator.snapshots(now):
-                self._publish_queue(snap)
-            for pose in self.gates.stale(now):
-                self._put(key_pose(pose.car_id), pose)
-                self.counters["poses_flagged"] += 1
-        if now >= self._next_fleet:
-            period = 1.0 / self.config.fleet.status_rate_hz
-            self._next_fleet = max(self._next_fleet + period, now) if self._next_fleet else now + period
-            self._put(KEY_FLEET_STATUS, self.fleet.status(max(now, 0.0)))
-
-    def _publish_queue(self, snap: QueueSnapshot) -> None:
-        self._put(key_queue(snap.zone_id), snap)
-        self.counters["queue_snapshots"] += 1
+        for msg in self.core.step(now):
+            self._put(_key_of(msg), msg)
 
     def _put(self, key: str, payload: Any) -> None:
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self._session.declare_publisher(key)
         pub.put(encode(payload))
+
+
+def _key_of(msg: Output) -> str:
+    if isinstance(msg, Pose):
+        return key_pose(msg.car_id)
+    if isinstance(msg, QueueSnapshot):
+        return key_queue(msg.zone_id)
+    if isinstance(msg, SafetyEvent):
+        return KEY_SAFETY_EVENTS
+    return KEY_FLEET_STATUS

@@ -1,0 +1,115 @@
+"""The mainframe's logic with no I/O: pose gates + coordinator + safety monitor + fleet view.
+
+:class:`MainframeCore` is what both engines run: :class:`mainframe.app.Mainframe` wraps it with
+the Zenoh router, pose sources and threads; the in-process simulation engine calls it directly.
+Inputs are typed messages and time; :meth:`MainframeCore.step` returns the typed messages to
+publish, in the order the mainframe publishes them (poses, safety events, changed queues, then
+the periodic queue snapshots, stale-pose flags and fleet status). It relays and assigns queue
+identities; it never decides anything for a car.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterable
+
+from mainframe.config import MainframeConfig
+from mainframe.coordinator import Coordinator
+from mainframe.fleet import FleetTracker
+from mainframe.poses import MocapFrame, MocapPoseMapper, PoseGates
+from mainframe.safety import SafetyMonitor
+from protocol.citymap import CityMap
+from protocol.zenoh_v1 import CarTelemetry, FleetStatus, InfoSet, Pose, QueueSnapshot, SafetyEvent
+
+Output = Pose | SafetyEvent | QueueSnapshot | FleetStatus
+
+
+class MainframeCore:
+    def __init__(self, config: MainframeConfig, city: CityMap) -> None:
+        self.config = config
+        self.city = city
+        self.coordinator = Coordinator(city, config.coordinator)
+        self.safety = SafetyMonitor(config.safety)
+        self.fleet = FleetTracker()
+        self.gates = PoseGates(config.poses)
+        self.mapper = MocapPoseMapper(config.poses.mocap, self.gates) if config.poses.source == "mocap" else None
+        self.counters: Counter[str] = Counter()
+        self._pending_poses: list[Pose] = []
+        self._changed: set[str] = set()
+        self._latest: dict[str, Pose] = {}
+        self._next_queue = 0.0
+        self._next_fleet = 0.0
+        self.step_count = 0
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_pose(self, pose: Pose) -> None:
+        """A pose from the simulated motion capture or a replay: through its gate."""
+        self.counters["poses_in"] += 1
+        self._pending_poses.append(self.gates.from_input(pose))
+
+    def on_frame(self, frame: MocapFrame) -> None:
+        """A motion-capture frame: each configured rigid body through its gate."""
+        self.counters["frames_in"] += 1
+        assert self.mapper is not None, "poses.source is not mocap"
+        self._pending_poses.extend(self.mapper.poses(frame))
+
+    def on_info(self, info: InfoSet) -> None:
+        self.coordinator.set_info_road(info.car_id, info.road)
+
+    def on_telemetry(self, tel: CarTelemetry, now_s: float) -> None:
+        self.fleet.on_telemetry(tel, now_s)
+
+    def on_liveliness(self, car_id: str, alive: bool, now_s: float) -> None:
+        self.counters["liveliness_" + ("up" if alive else "down")] += 1
+        self.fleet.on_liveliness(car_id, alive, now_s)
+        self._changed.update(self.coordinator.set_alive(car_id, alive))
+
+    @property
+    def next_queue_s(self) -> float:
+        """When the next periodic queue snapshot is due (the wall-clock loop sleeps until then)."""
+        return self._next_queue
+
+    # ------------------------------------------------------------------ the step
+
+    def step(self, now_s: float) -> list[Output]:
+        """Process what arrived, run coordinator and safety at ``now_s``; the messages to publish."""
+        out: list[Output] = []
+        out.extend(self._process_poses(now_s))
+        self._changed.update(self.coordinator.step(now_s))
+        self.step_count += 1
+        fresh = {c: (p.x_m, p.y_m) for c, p in self._latest.items() if not self.gates.gate(c).stale(now_s)}
+        out.extend(self.safety.step(now_s, fresh))
+        if self._changed:
+            out.extend(self.coordinator.snapshots(now_s, sorted(self._changed)))
+            self._changed.clear()
+        out.extend(self._periodic(now_s))
+        self.counters["queue_snapshots"] += sum(isinstance(m, QueueSnapshot) for m in out)
+        return out
+
+    def _process_poses(self, now_s: float) -> Iterable[Pose]:
+        poses, self._pending_poses = self._pending_poses, []
+        for pose in poses:
+            yield Pose(pose.car_id, pose.t_capture_s, pose.x_m, pose.y_m, pose.yaw_rad, pose.valid, pose.flags,
+                       max(now_s, 0.0))
+            self.counters["poses_out"] += 1
+            if pose.valid:
+                self._latest[pose.car_id] = pose
+                self.coordinator.update_pose(pose.car_id, pose.x_m, pose.y_m, pose.yaw_rad)
+            else:
+                self.counters["poses_flagged"] += 1
+
+    def _periodic(self, now_s: float) -> list[Output]:
+        out: list[Output] = []
+        if now_s >= self._next_queue:
+            period = 1.0 / self.config.coordinator.queue_rate_hz
+            self._next_queue = max(self._next_queue + period, now_s) if self._next_queue else now_s + period
+            out.extend(self.coordinator.snapshots(now_s))
+            for pose in self.gates.stale(now_s):
+                out.append(pose)
+                self.counters["poses_flagged"] += 1
+        if now_s >= self._next_fleet:
+            period = 1.0 / self.config.fleet.status_rate_hz
+            self._next_fleet = max(self._next_fleet + period, now_s) if self._next_fleet else now_s + period
+            out.append(self.fleet.status(max(now_s, 0.0)))
+        return out
