@@ -87,8 +87,10 @@ class EmulatedFirmware:
         emu_so: Path | str = ZUMO_EMU_SO,
         build_id: int = 0,
         realtime_period_s: float = 0.005,
+        pty: bool = True,
     ) -> None:
         self.realtime = realtime
+        self.use_pty = pty  # False: bytes in and out through feed() / read_output() (in-process engine)
         self.model = model or load_vehicle_model()
         self._core_so, self._emu_so = Path(core_so), Path(emu_so)
         self.build_id = build_id
@@ -118,6 +120,8 @@ class EmulatedFirmware:
         if not self._emu:
             raise TargetError("emu_new failed")
         self._gt_buf = (ctypes.c_double * lib.emu_ground_truth_len())()
+        if not self.use_pty:
+            return ""
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)  # the slave stays open here: no EIO on the master when a host closes
         os.set_blocking(self._master, False)
@@ -190,8 +194,28 @@ class EmulatedFirmware:
         if not self._emu:
             raise TargetError("the emulator is not running (call start())")
 
+    def feed(self, data: bytes) -> None:
+        """Host bytes straight into the core's receive queue (no pty; the core still takes them
+        at line rate, one byte time each)."""
+        with self._lock:
+            self._check()
+            assert self._lib
+            self._rx_total += len(data)
+            if data and self._lib.emu_feed(self._emu, data, len(data)) != len(data):
+                raise TargetError("emulator receive queue overflowed (64 KiB)")
+
+    def read_output(self) -> bytes:
+        """The bytes the firmware has finished sending since the last call (no pty)."""
+        with self._lock:
+            out = bytes(self._pending)
+            self._tx_written += len(out)
+            self._pending.clear()
+            return out
+
     def _pull(self) -> None:
         assert self._lib
+        if not self.use_pty:
+            return
         while True:
             try:
                 data = os.read(self._master, 4096)
@@ -232,7 +256,7 @@ class EmulatedFirmware:
         return self.ground_truth()
 
     def _flush(self) -> None:
-        while self._pending:
+        while self.use_pty and self._pending:
             try:
                 n = os.write(self._master, self._pending)
             except BlockingIOError:

@@ -1,0 +1,253 @@
+"""``udssc sim merge --engine fast``: the whole experiment in one process, no Zenoh, no pty.
+
+The same parts as the full stack, called directly: every car's
+:class:`pi_runtime.controller.CarController`, the :class:`mainframe.core.MainframeCore`, the
+firmware's own C core with the motor model (``libzumo_emu.so`` through ctypes, bytes handed
+over in memory, still taken at line rate by the simulated UART), the world and the virtual
+motion capture. Typed messages are handed over in the order the lockstep run delivers them
+(:mod:`sim_harness.merge`):
+
+    step k:  firmware + bodies advance dt (1 kHz substeps), the cars' step k-1 serial bytes first
+             -> mocap poses, the cars' step k-1 InfoSets/telemetry -> mainframe core at t_k
+             -> its poses and queue snapshots -> every car's tick at t_k (InfoSets of step k-1)
+             -> serial commands, InfoSets
+
+so a seed fixes the run, and the full stack stays the reference it is compared with (tests).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mainframe.config import config_from_dict as mainframe_config_from_dict
+from mainframe.core import MainframeCore
+from pi_runtime.config import CarConfig
+from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
+from protocol import zenoh_v1 as z
+from protocol.citymap import CityMap
+from protocol.serial import PROTOCOL_VERSION, StreamDecoder, encode_frame
+from protocol.serial_messages import Ack, Configure, Hello, Nack, Ping, RequestHello, Telemetry
+from sim_harness.firmware import EmulatedFirmware
+from sim_harness.merge import SUBSTEP_S, _attach_reference, _mainframe_config, _Progress, _record
+from sim_harness.report import CarTrace, build_report
+from sim_harness.scenario import Scenario
+from sim_harness.vehicle_model import load_vehicle_model
+from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
+
+
+class MemoryLink:
+    """The car's side of the serial link, in memory: the handshake of :class:`pi_runtime.link.FirmwareLink`
+    (request_hello -> hello -> configure acked -> connected), sequence numbers, telemetry."""
+
+    def __init__(self, cfg: CarConfig, firmware: EmulatedFirmware) -> None:
+        self.cfg = cfg
+        self.fw = firmware
+        self.decoder = StreamDecoder()
+        self.state = "handshake"
+        self.telemetry: Telemetry | None = None
+        self.hello: Hello | None = None
+        self.incompatible_message = ""
+        self._seq = 0
+        self._configure_seq: int | None = None
+        self._ping_token = 0
+        self.bytes_written = 0
+
+    @property
+    def connected(self) -> bool:
+        return self.state == "connected"
+
+    @property
+    def fw_version(self) -> str:
+        h = self.hello
+        return f"{h.fw_major}.{h.fw_minor}.{h.fw_patch}+{h.build_id:08x}" if h else ""
+
+    def send(self, msg: object) -> int:
+        self._seq = (self._seq + 1) & 0xFF
+        frame = encode_frame(msg, self._seq)
+        self.fw.feed(frame)
+        self.bytes_written += len(frame)
+        return self._seq
+
+    def send_ping(self) -> int:
+        self._ping_token = (self._ping_token + 1) & 0xFFFFFFFF
+        return self.send(Ping(self._ping_token))
+
+    def receive(self) -> None:
+        """Decode what the firmware sent; answer the hello with Configure (as the link does)."""
+        for dec in self.decoder.feed(self.fw.read_output()):
+            msg = dec.msg
+            if isinstance(msg, Telemetry):
+                self.telemetry = msg
+            elif isinstance(msg, Hello):
+                self.hello = msg
+                if msg.protocol_version != PROTOCOL_VERSION:
+                    self.state = "incompatible"
+                    self.incompatible_message = f"incompatible firmware: serial protocol v{msg.protocol_version}"
+                elif self.state == "handshake" and self._configure_seq is None:
+                    s = self.cfg.serial
+                    self._configure_seq = self.send(Configure(s.kp_milli, s.watchdog_ms, s.telemetry_hz))
+            elif isinstance(msg, Ack | Nack) and self.state == "handshake":
+                seq = msg.acked_seq if isinstance(msg, Ack) else msg.nacked_seq
+                if seq == self._configure_seq:
+                    if isinstance(msg, Ack):
+                        self.state = "connected"
+                    else:
+                        self._configure_seq = None
+
+
+@dataclass
+class FastCar:
+    car_id: str
+    road: str
+    start_station_m: float
+    cfg: CarConfig
+    body: Body
+    battery: Battery
+    firmware: EmulatedFirmware
+    link: MemoryLink
+    controller: CarController
+    trace: CarTrace
+    last_station: float = 0.0
+    inbox_poses: list[z.Pose] = field(default_factory=list)
+    published: list[z.InfoSet] = field(default_factory=list)
+    last_ping_t: float = -1e9
+
+
+def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float | None = None,
+             progress: bool = False, record: bool = False, record_name: str | None = None,
+             firmware: str = "emulator") -> dict:
+    """Run one controller on the scenario in this process; returns the report (same schema as
+    :func:`sim_harness.merge.run_merge`). Nothing is recorded (no MCAP): the traces are the output."""
+    if firmware != "emulator":
+        raise ValueError("the fast engine runs the firmware's C core only (use --engine full for simavr)")
+    del record, record_name
+    city: CityMap = sc.city()
+    t_wall0 = time.perf_counter()
+    rng = np.random.default_rng(sc.seed)
+    battery_params = BatteryParams.load()
+    model = load_vehicle_model()
+    mocap = VirtualMocap(MocapParams(sc.mocap_rate_hz, sc.mocap_noise_pos_m, sc.mocap_noise_yaw_rad,
+                                     sc.mocap_latency_s), rng)
+    dt = 1.0 / sc.control_hz
+    substeps = round(dt / SUBSTEP_S)
+    duration = duration_s if duration_s is not None else sc.duration_s
+    cars: list[FastCar] = []
+    for cid, road_id, s0 in sc.placements():
+        pt = city.road(road_id).point_at(s0)
+        cfg = sc.car_config(cid, map={"name": sc.map_name, "road": road_id, "lane": 0, "start_station_m": s0},
+                            service={"clock": "sim", "controller": controller, "rate_hz": sc.control_hz})
+        fw = EmulatedFirmware(pty=False, model=model)
+        fw.start()
+        cars.append(FastCar(cid, road_id, s0, cfg, Body(pt.x_m, pt.y_m, pt.heading_rad), Battery(battery_params),
+                            fw, MemoryLink(cfg, fw), CarController(cfg, city), CarTrace(cid, road_id),
+                            last_station=s0))
+    core = MainframeCore(mainframe_config_from_dict(_mainframe_config(sc, "tcp/127.0.0.1:0",
+                                                                     {c.car_id: c.road for c in cars})), city)
+    try:
+        for c in cars:  # joining: liveliness tokens, and the handshake's first request
+            core.on_liveliness(c.car_id, True, 0.0)
+            c.link.send(RequestHello())
+        result = _loop(sc, city, cars, core, mocap, dt=dt, substeps=substeps, duration=duration,
+                       track_m=model.track_m, progress=progress)
+    finally:
+        for c in cars:
+            c.firmware.stop()
+    for c in cars:
+        _attach_reference(c, c.published)  # type: ignore[arg-type]
+    return build_report(
+        controller=controller, seed=sc.seed, firmware="emulator", params=sc.report_params(),
+        traces=[c.trace for c in cars], city=city,
+        realtime_factor=result["t_end"] / max(result["loop_wall_s"], 1e-9), wall_s=time.perf_counter() - t_wall0,
+        extra={"engine": "fast", "sim_time_s": round(result["t_end"], 6), "steps": result["steps"],
+               "counters": {"info_rejected": 0, "ready_rejected": 0}, "recording": {"samples": 0}},
+    )
+
+
+def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore, mocap: VirtualMocap, *,
+          dt: float, substeps: int, duration: float, track_m: float, progress: bool) -> dict:
+    zone = city.merging_zones[0]
+    exit_p = zone.control_length_m + zone.length_m
+    bodies = [c.body for c in cars]
+    by_id = {c.car_id: c for c in cars}
+    start_step = max(1, round(sc.settle_s / dt))
+    max_steps = round(sc.max_duration_s / dt)
+    entry = {c.car_id: city.first_entry_station(c.road, c.start_station_m) for c in cars}
+    telemetry_ms = {c.car_id: 1000 // c.cfg.serial.telemetry_hz for c in cars}
+    infos_prev: list[z.InfoSet] = []
+    telemetry_prev: list[z.CarTelemetry] = []
+    all_done_step: int | None = None
+    t = 0.0
+    step = 0
+    wall0 = time.perf_counter()
+    bar = _Progress(max_steps if duration <= 0 else round(duration / dt), enabled=progress)
+    while step < max_steps:
+        step += 1
+        # 1. firmware + bodies, 1 kHz substeps
+        for k in range(substeps):
+            ts = (step - 1) * dt + (k + 1) * SUBSTEP_S
+            for c in cars:
+                gt = c.firmware.step(SUBSTEP_S)
+                c.body.integrate(gt.speed_mps[0], gt.speed_mps[1], track_m, SUBSTEP_S)
+                c.battery.step(gt.pwm, gt.speed_mps, SUBSTEP_S)
+            mocap.capture(ts, bodies)
+        t = round(step * dt, 9)
+        for c in cars:
+            c.link.receive()
+        # 2. the mainframe: mocap poses, then what the cars published in the previous step
+        for frame in mocap.deliver(t):
+            c = cars[frame.car_index]
+            core.on_pose(z.Pose(c.car_id, frame.t_capture_s, frame.x_m, frame.y_m, frame.yaw_rad, t_publish_s=t))
+        for info in infos_prev:
+            core.on_info(info)
+        for tel in telemetry_prev:
+            core.on_telemetry(tel, t)
+        queues: list[z.QueueSnapshot] = []
+        for msg in core.step(t):
+            if isinstance(msg, z.Pose):
+                target = by_id.get(msg.car_id)
+                if target is not None:
+                    target.inbox_poses.append(msg)
+            elif isinstance(msg, z.QueueSnapshot):
+                queues.append(msg)
+        fleet = (z.FleetCommand("start", t, "scenario start", sc.name),) if step == start_step else ()
+        # 3. the cars, each with the others' information sets of the previous step
+        infos_now: list[z.InfoSet] = []
+        telemetry_now: list[z.CarTelemetry] = []
+        for c in cars:
+            link = c.link
+            target_ms = round(t * 1000) - telemetry_ms[c.car_id]
+            fresh = link.telemetry is not None and link.telemetry.fw_time_ms >= target_ms
+            status = FirmwareStatus(link.telemetry, link.connected and (fresh or target_ms <= 0),
+                                    link.incompatible_message, link.fw_version)
+            if target_ms > 0 and not fresh and c.controller.state != "fault":
+                link.send(c.controller.fault(f"firmware time did not reach {target_ms} ms"))
+            out = c.controller.tick(CarInputs(t, status, c.inbox_poses, infos_prev, queues, fleet))
+            c.inbox_poses = []
+            if link.connected:
+                if out.command is not None:
+                    link.send(out.command)
+                if t - c.last_ping_t >= c.cfg.service.ping_period_s:
+                    c.last_ping_t = t
+                    link.send_ping()
+            if out.info is not None:
+                infos_now.append(out.info)
+                c.published.append(out.info)
+            if out.telemetry_due:
+                telemetry_now.append(c.controller.telemetry(t))
+            _record(c, city, t)  # type: ignore[arg-type]
+        infos_prev, telemetry_prev = infos_now, telemetry_now
+        done = all(c.trace.station[-1] - entry[c.car_id] >= exit_p + 0.05 for c in cars)
+        if done and all_done_step is None:
+            all_done_step = step
+        bar.update(step, t)
+        if duration > 0:
+            if t >= duration - 1e-9:
+                break
+        elif all_done_step is not None and step >= all_done_step + round(0.5 / dt):
+            break
+    bar.close()
+    return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0}
