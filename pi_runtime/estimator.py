@@ -18,7 +18,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
+from filterpy.kalman import update as kf_update
 
 from pi_runtime.config import EstimatorConfig
 
@@ -31,23 +31,15 @@ _H_POSE = np.array([[1.0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0], [0, 0, 1.0, 0, 0]])
 _H_ODOM = np.array([[0, 0, 0, 1.0, 0], [0, 0, 0, 0, 1.0]])
 
 
-def _pose_residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    y = np.array(a - b, dtype=float)
-    flat = y.reshape(-1)
-    flat[2] = _wrap(float(flat[2]))
-    return y
+class _Ekf:
+    """State and covariance of the unicycle EKF. The measurement updates are filterpy's
+    (``filterpy.kalman.update``, Joseph form); the prediction is the unicycle model with its
+    Jacobian F (P = F P F^T + Q). filterpy's functional API, not its filter class: the class
+    costs ~5x more per update on a 5-state filter, and every car runs ~4 updates per tick."""
 
-
-class _UnicycleEKF(ExtendedKalmanFilter):
-    """filterpy EKF whose prediction is the unicycle model (F and Q are set per step)."""
-
-    def predict_x(self, u: object = 0) -> None:
-        dt = self._dt
-        x, y, th, v, w = (float(c) for c in self.x[:, 0])
-        th_mid = th + 0.5 * w * dt  # midpoint rule: exact enough for 20 ms steps
-        self.x = np.array([[x + v * dt * math.cos(th_mid)], [y + v * dt * math.sin(th_mid)],
-                           [_wrap(th + w * dt)], [v], [w]])
-
+    def __init__(self) -> None:
+        self.x = np.zeros((5, 1))
+        self.P = np.eye(5)
 
 @dataclass(frozen=True)
 class Estimate:
@@ -76,8 +68,7 @@ class PoseEstimator:
 
     def __init__(self, cfg: EstimatorConfig | None = None) -> None:
         self.cfg = cfg or EstimatorConfig()
-        self.ekf = _UnicycleEKF(dim_x=5, dim_z=3)
-        self.ekf._dt = 0.0
+        self.ekf = _Ekf()
         self.ekf.P = np.diag([1.0, 1.0, 10.0, 1.0, 1.0])
         self.t_s = 0.0
         self.initialized = False
@@ -105,8 +96,10 @@ class PoseEstimator:
         f[2, 4] = dt
         qa, qw = self.cfg.accel_sigma_mps2**2, self.cfg.alpha_sigma_radps2**2
         q = np.diag([1e-7 * dt, 1e-7 * dt, 1e-6 * dt, qa * dt, qw * dt])
-        ekf.F, ekf.Q, ekf._dt = f, q, dt
-        ekf.predict()
+        x, y = float(ekf.x[0, 0]), float(ekf.x[1, 0])
+        # the unicycle with the midpoint rule (exact enough for 20 ms steps), its Jacobian for P
+        ekf.x = np.array([[x + v * dt * c], [y + v * dt * s], [_wrap(th + w * dt)], [v], [w]])
+        ekf.P = f @ ekf.P @ f.T + q
         self.t_s = t_s
 
     def _apply(self, ev: _Event) -> bool:
@@ -114,16 +107,18 @@ class PoseEstimator:
         self._predict(ev.t_s)
         ekf = self.ekf
         if ev.kind == "odom":
-            ekf.update(ev.z.reshape(2, 1), lambda _x: _H_ODOM, lambda x: _H_ODOM @ x, R=self._r_odom)
+            ekf.x, ekf.P = kf_update(ekf.x, ekf.P, ev.z.reshape(2, 1), self._r_odom, _H_ODOM)
         else:
-            z = ev.z.reshape(3, 1)
-            y = _pose_residual(z, _H_POSE @ ekf.x)
-            s = _H_POSE @ ekf.P @ _H_POSE.T + self._r_pose
+            z = ev.z.reshape(3, 1).copy()
+            # the yaw measurement moved next to the state's yaw: the residual is the wrapped angle
+            z[2, 0] = float(ekf.x[2, 0]) + _wrap(float(z[2, 0]) - float(ekf.x[2, 0]))
+            y = z - _H_POSE @ ekf.x
+            s = ekf.P[:3, :3] + self._r_pose
             d2 = float((y.T @ np.linalg.solve(s, y)).item())
             self.last_mahalanobis2 = d2
             if d2 > self.cfg.gate_chi2:
                 return False
-            ekf.update(z, lambda _x: _H_POSE, lambda x: _H_POSE @ x, R=self._r_pose, residual=_pose_residual)
+            ekf.x, ekf.P = kf_update(ekf.x, ekf.P, z, self._r_pose, _H_POSE)
         ekf.x[2, 0] = _wrap(float(ekf.x[2, 0]))
         ev.x, ev.p = ekf.x.copy(), ekf.P.copy()
         return True

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Literal
@@ -103,11 +104,16 @@ class Road:
     segments: tuple[Segment, ...]
     lanes: tuple[float, ...] = (0.0,)  # lateral offsets of lane centres, m
 
-    @property
+    @cached_property
     def length_m(self) -> float:
         return sum(seg.length_m for seg in self.segments)
 
     def _starts(self) -> list[float]:
+        return self._segment_starts
+
+    @cached_property
+    def _segment_starts(self) -> list[float]:
+        # computed once: a road is immutable, and every car projects onto it at every tick
         out, acc = [], 0.0
         for seg in self.segments:
             out.append(acc)

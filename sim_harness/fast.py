@@ -190,9 +190,9 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         for k in range(substeps):
             ts = (step - 1) * dt + (k + 1) * SUBSTEP_S
             for c in cars:
-                gt = c.firmware.step(SUBSTEP_S)
-                c.body.integrate(gt.speed_mps[0], gt.speed_mps[1], track_m, SUBSTEP_S)
-                c.battery.step(gt.pwm, gt.speed_mps, SUBSTEP_S)
+                vl, vr, pwm_l, pwm_r = c.firmware.step_wheels(SUBSTEP_S)
+                c.body.integrate(vl, vr, track_m, SUBSTEP_S)
+                c.battery.step((pwm_l, pwm_r), (vl, vr), SUBSTEP_S)
             mocap.capture(ts, bodies)
         t = round(step * dt, 9)
         for c in cars:

@@ -169,7 +169,9 @@ class EmulatedFirmware:
             raise TargetError("step() needs a lockstep target (realtime=False)")
         if host_bytes is not None:
             self._wait_rx(host_bytes)
-        return self._advance(dt_s)
+        gt = self._advance(dt_s)
+        assert gt is not None
+        return gt
 
     def ground_truth(self) -> GroundTruth:
         with self._lock:
@@ -239,7 +241,16 @@ class EmulatedFirmware:
                 select.select([self._master], [], [], left)
                 self._pull()
 
-    def _advance(self, dt_s: float) -> GroundTruth:
+    def step_wheels(self, dt_s: float) -> tuple[float, float, int, int]:
+        """Lockstep step without a host-bytes wait, returning only (speed left, right, pwm left,
+        right): what the world integrates at every substep, without building a GroundTruth."""
+        self._advance(dt_s, truth=False)
+        assert self._lib and self._gt_buf is not None
+        self._lib.emu_ground_truth(self._emu, self._gt_buf)
+        g = self._gt_buf
+        return g[3], g[4], int(g[5]), int(g[6])
+
+    def _advance(self, dt_s: float, truth: bool = True) -> GroundTruth | None:
         with self._lock:
             self._check()
             assert self._lib
@@ -250,10 +261,11 @@ class EmulatedFirmware:
             while ticks > 0:
                 n = min(ticks, 1000)  # 13 bytes per tick at most: fits the 16 KiB buffer
                 got = self._lib.emu_step(self._emu, n, self._tx_buf, len(self._tx_buf))
-                self._pending += self._tx_buf.raw[:got]
+                if got:
+                    self._pending += self._tx_buf[:got]  # (.raw would copy the whole 16 KiB buffer)
                 ticks -= n
             self._flush()
-        return self.ground_truth()
+        return self.ground_truth() if truth else None
 
     def _flush(self) -> None:
         while self.use_pty and self._pending:
