@@ -9,6 +9,7 @@ import math
 import sys
 from pathlib import Path
 
+from sim_harness.engines import ENGINES
 from sim_harness.report import WALL_CLOCK_FIELDS
 
 
@@ -20,6 +21,9 @@ def _merge_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", action="store_true", help="run both controllers with the same seed")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--firmware", choices=("emulator", "simavr"), default="emulator")
+    p.add_argument("--engine", choices=ENGINES, default="full",
+                   help="full: car and mainframe processes over Zenoh and ptys (the reference, default); "
+                        "fast: the same controllers, mainframe core and firmware core in this process")
     p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--realtime", action="store_true", help="run at wall-clock speed (default: as fast as possible)")
     p.add_argument("--duration", type=float, metavar="S",
@@ -35,7 +39,8 @@ def _merge_parser() -> argparse.ArgumentParser:
 
 def merge_main(argv: list[str]) -> int:
     from sim_harness import figures
-    from sim_harness.merge import SimError, run_merge, summary_table
+    from sim_harness.engines import run_scenario
+    from sim_harness.merge import SimError, summary_table
     from sim_harness.scenario import ScenarioError, load_scenario
 
     args = _merge_parser().parse_args(argv)
@@ -56,11 +61,12 @@ def merge_main(argv: list[str]) -> int:
     reports = []
     for controller in controllers:
         try:
-            rep = run_merge(sc, controller=controller, firmware=args.firmware, out_dir=args.out,
-                            zenoh_listen=args.zenoh_listen, realtime=args.realtime, duration_s=args.duration,
-                            progress=not args.no_progress,
-                            record_name=f"run-{controller}.mcap" if args.compare else "run.mcap")
-        except SimError as exc:
+            kw = {} if args.engine == "fast" else {"zenoh_listen": args.zenoh_listen, "realtime": args.realtime}
+            args.out.mkdir(parents=True, exist_ok=True)
+            rep = run_scenario(sc, controller=controller, engine=args.engine, firmware=args.firmware,
+                               out_dir=args.out, duration_s=args.duration, progress=not args.no_progress,
+                               record_name=f"run-{controller}.mcap" if args.compare else "run.mcap", **kw)
+        except (SimError, ValueError) as exc:
             print(f"udssc sim merge ({controller}): {exc}", file=sys.stderr)
             return 1
         name = f"report-{controller}.json" if args.compare else "report.json"
@@ -78,9 +84,13 @@ def merge_main(argv: list[str]) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: udssc sim merge [options]   (udssc sim merge --help)")
+        print("usage: udssc sim merge|sweep [options]   (udssc sim merge --help, udssc sim sweep --help)")
         return 0 if argv else 2
     if argv[0] == "merge":
         return merge_main(argv[1:])
-    print(f"udssc sim: unknown command {argv[0]!r} (known: merge)", file=sys.stderr)
+    if argv[0] == "sweep":
+        from sim_harness.sweep import sweep_main
+
+        return sweep_main(argv[1:])
+    print(f"udssc sim: unknown command {argv[0]!r} (known: merge, sweep)", file=sys.stderr)
     return 2

@@ -40,6 +40,7 @@ from sim_harness.scenario import Scenario, deep_merge
 from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
 
+SEED_OPTIMAL_S, SEED_BASELINE_S = 16.5, 20.3  # the seed's ten real cars (§IV): 18.7 % saving
 SUBSTEP_S = 0.001  # body integration at 1 kHz
 READY_TIMEOUT_S = 20.0
 
@@ -407,6 +408,7 @@ def _record(c: SimCar, city: CityMap, t: float) -> None:
     tr.t.append(t)
     tr.x.append(c.body.x_m)
     tr.y.append(c.body.y_m)
+    tr.yaw.append(c.body.yaw_rad)
     tr.v.append(c.body.v_mps)
     tr.station.append(s)
     tr.soc.append(c.battery.soc)
@@ -447,6 +449,11 @@ def summary_table(reports: list[dict]) -> str:
                      _f(r["energy"]["battery_mAh"], 2), str(r["collisions"]), str(r["lateral_conflicts"]),
                      _f(r["min_rear_gap_m"], 3), _f(1000 * max(rms), 2) if rms else "-",
                      _f(r["realtime_factor"], 2)))
+    if base is not None and len(reports) > 1:
+        # the seed's measurement on real cars (§IV), for comparison: the other columns were not reported
+        rows.append(("seed: baseline", _f(SEED_BASELINE_S), "", "-", "-", "-", "-", "-", "-", "-"))
+        rows.append(("seed: optimal", _f(SEED_OPTIMAL_S), f"{100 * (1 - SEED_OPTIMAL_S / SEED_BASELINE_S):.1f} %",
+                     "-", "-", "-", "-", "-", "-", "-"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)) for row in rows)
 

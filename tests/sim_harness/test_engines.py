@@ -1,0 +1,47 @@
+"""The in-process engine against the full stack (the reference), and determinism of a seed."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from sim_harness.engines import run_scenario
+from sim_harness.report import WALL_CLOCK_FIELDS
+from sim_harness.scenario import load_scenario
+
+TICK_S = 0.02  # the cars' 50 Hz step
+
+
+def _strip(report: dict) -> dict:
+    return {k: v for k, v in report.items() if k not in WALL_CLOCK_FIELDS}
+
+
+def test_that_the_fast_engine_gives_the_identical_report_twice_for_a_seed(tmp_path: Path) -> None:
+    sc = dataclasses.replace(load_scenario("merge").with_cars(2, 2), seed=7)
+    a = run_scenario(sc, controller="optimal", engine="fast", out_dir=tmp_path, duration_s=8.0)
+    b = run_scenario(sc, controller="optimal", engine="fast", out_dir=tmp_path, duration_s=8.0)
+    assert _strip(a) == _strip(b)  # battery and state-of-charge series included
+    assert a["vehicles"][0]["battery_mAh"] > 0
+    assert any(v["planned_tm"] for v in a["vehicles"])  # the run got as far as planning
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("controller", "seed"), [("optimal", 1), ("optimal", 2), ("optimal", 3), ("baseline", 1)])
+def test_that_both_engines_agree_on_the_demo_scenario(tmp_path: Path, controller: str, seed: int) -> None:
+    sc = dataclasses.replace(load_scenario("merge"), seed=seed)
+    full = run_scenario(sc, controller=controller, engine="full", out_dir=tmp_path / "full", record=False)
+    fast = run_scenario(sc, controller=controller, engine="fast", out_dir=tmp_path / "fast")
+    assert full["all_merged"] and fast["all_merged"]
+    vf = {v["id"]: v for v in full["vehicles"]}
+    vq = {v["id"]: v for v in fast["vehicles"]}
+    assert vf.keys() == vq.keys()
+    # the same queue order and, per car, t_m within one tick
+    assert sorted(vf, key=lambda c: vf[c]["tm"]) == sorted(vq, key=lambda c: vq[c]["tm"])
+    for cid in vf:
+        assert vf[cid]["queue_index"] == vq[cid]["queue_index"], cid
+        assert abs(vf[cid]["planned_tm"] - vq[cid]["planned_tm"]) <= TICK_S, cid
+        assert abs(vf[cid]["tm"] - vq[cid]["tm"]) <= TICK_S, cid
+    assert full["collisions"] == fast["collisions"]
+    assert abs(full["merge_completion_s"] - fast["merge_completion_s"]) <= 0.1
