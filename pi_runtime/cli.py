@@ -24,7 +24,11 @@ log = logging.getLogger("udssc.car")
 def make_link(cfg: CarConfig) -> FirmwareLink:
     s = cfg.serial
     params = LinkParams(kp_milli=s.kp_milli, watchdog_ms=s.watchdog_ms, telemetry_hz=s.telemetry_hz,
-                        ack_timeout_s=s.ack_timeout_s, hello_timeout_s=s.hello_timeout_s,
+                        ack_timeout_s=s.ack_timeout_s,
+                        # lockstep: one request only (the firmware cannot answer before every car has
+                        # joined, and a resend on a wall-clock timeout would make the byte stream vary)
+                        hello_timeout_s=cfg.service.sim_timeout_s * 12 if cfg.service.clock == "sim"
+                        else s.hello_timeout_s,
                         hello_attempts=0 if cfg.service.clock == "sim" else 4,
                         reconnect_period_s=s.reconnect_period_s)
     return FirmwareLink(lambda: PySerialTransport(s.port, s.baud), params)

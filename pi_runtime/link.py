@@ -137,6 +137,7 @@ class FirmwareLink:
         self.connected_event = threading.Event()
         self.last_nack: Nack | None = None
         self.bytes_written = 0  # over the link's life (the lockstep simulator waits for them)
+        self.configure_end_bytes: int | None = None  # bytes_written just after the handshake's Configure
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -206,6 +207,33 @@ class FirmwareLink:
                 self._cond.wait(left)
             return self.telemetry
 
+    def wait_handshake_settled(self, delivered_bytes: int, timeout_s: float) -> bool:
+        """Lockstep: block until the handshake has reacted to everything the firmware must have
+        answered, so that what the link writes in a step never depends on thread scheduling.
+
+        ``delivered_bytes`` is how many of our bytes the simulator had delivered to the firmware
+        before the step that just ran (what the previous SimReady reported). After a step the
+        hello to a delivered request_hello has arrived, the Configure that answers it is written,
+        and the ack of a delivered Configure has arrived. False on timeout."""
+        deadline = time.monotonic() + timeout_s
+
+        def settled() -> bool:
+            if self.state != "handshake":
+                return True
+            if self.hello is None:
+                return delivered_bytes == 0  # the request has not reached the firmware yet
+            if self.configure_end_bytes is None:
+                return False  # the handshake thread is about to write Configure
+            return self.configure_end_bytes > delivered_bytes  # delivered: its ack must come
+
+        with self._cond:
+            while not settled():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
     # ------------------------------------------------------------------ commands
 
     def send(self, msg: Any) -> int:
@@ -238,6 +266,10 @@ class FirmwareLink:
                 raise LinkError(f"write failed: {exc}") from exc
             self.bytes_written += written
             self.counters[f"tx_{msg.NAME}"] += 1
+            if isinstance(msg, Configure):
+                with self._cond:
+                    self.configure_end_bytes = self.bytes_written
+                    self._cond.notify_all()
             return seq, pending
 
     def command(self, msg: Any, timeout_s: float | None = None) -> Ack | Nack:
@@ -333,6 +365,7 @@ class FirmwareLink:
                 return
             with self._lock:
                 self.hello = None
+                self.configure_end_bytes = None
             try:
                 self.send(RequestHello())
             except LinkError:

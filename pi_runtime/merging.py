@@ -50,7 +50,7 @@ class MergeTime:
 
 def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, v_min_mps: float,
                v_max_mps: float, *, pred_t_m_s: float | None, same_road: bool, delta_m: float,
-               zone_length_m: float, margin_s: float = 0.0) -> MergeTime:
+               zone_length_m: float, margin_s: float = 0.0, u_max_mps2: float | None = None) -> MergeTime:
     """Corrected recursion (REFERENCE §6, seed eqs. condition1a/1b).
 
     t_i^m = max{ min{t_{i-1}^m + Delta, t0 + L/v_min}, t0 + L/v_i(t0), t0 + L/v_max },
@@ -61,9 +61,16 @@ def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, 
     ``distance_m`` is L at entry (or L - p when re-planning from p). ``margin_s`` widens Delta:
     the seed's separation is exact, so a car tracking its profile a few millimetres late would
     share the merging zone with its conflicting predecessor for a few milliseconds.
+
+    A pass that begins below v_min (a car started at rest inside the control zone) would make the
+    cruise term t0 + L/v0 meaningless (L/v_min = 20 s of crawling, and every follower behind it):
+    with ``u_max_mps2`` given, its earliest arrival is then accelerating at u_max to v_srz instead
+    (a documented deviation from the seed, which only has cars entering at road speed).
     """
     v0 = min(max(v0_mps, v_min_mps, 1e-3), v_max_mps)
     t_cruise = t0_s + distance_m / v0
+    if u_max_mps2 is not None and v0_mps < v_min_mps:
+        t_cruise = t0_s + crossing_time(distance_m, max(v0_mps, 0.0), u_max_mps2, v_srz_mps)
     t_fastest = t0_s + distance_m / v_max_mps
     if pred_t_m_s is None:
         return MergeTime(max(t_cruise, t_fastest), True)
@@ -314,6 +321,7 @@ class MergeState:
     planned_pred_t_m_s: float | None = None
     planned_pred_car_id: str = ""
     v0_mps: float = 0.0  # v_i(t_i^0), the speed at the control-zone entry
+    p0_m: float = 0.0  # p_i(t_i^0): 0, or more for a pass that began inside the zone (a start there)
     accepted_gap: bool = False
     in_pass: bool = False
     counters: dict[str, int] = field(default_factory=lambda: {"plans": 0, "retimed": 0, "infeasible": 0,
@@ -366,7 +374,7 @@ class MergeController:
             # a new pass through this zone starts at the control-zone entry: t_i^0
             self._reset(pos.zone.id)
             st = self.state
-            st.in_pass, st.t0_s, st.v0_mps = True, now_s, max(v_ref_mps, 0.0)
+            st.in_pass, st.t0_s, st.v0_mps, st.p0_m = True, now_s, max(v_ref_mps, 0.0), pos.p_m
         elif pos.region in ("approach", "exit"):
             st.in_pass = False
             if prev_region == "merge":
@@ -458,9 +466,10 @@ class MergeController:
         b = prm.bounds
         # the recursion uses the entry conditions t_i^0, v_i(t_i^0) and L (seed eqs. condition1a/1b),
         # whatever the car's state now: re-planning from a slowed state must not push t_m later
-        mt = merge_time(st.t0_s, st.v0_mps, pos.zone.control_length_m, prm.v_srz_mps, b.v_min_mps, b.v_max_mps,
-                        pred_t_m_s=pred_t_m, same_road=entry.j == 1, delta_m=prm.delta_m,
-                        zone_length_m=pos.zone.length_m, margin_s=prm.separation_margin_s)
+        mt = merge_time(st.t0_s, st.v0_mps, pos.zone.control_length_m - st.p0_m, prm.v_srz_mps, b.v_min_mps,
+                        b.v_max_mps, pred_t_m_s=pred_t_m, same_road=entry.j == 1, delta_m=prm.delta_m,
+                        zone_length_m=pos.zone.length_m, margin_s=prm.separation_margin_s,
+                        u_max_mps2=b.u_max_mps2)
         st.feasible = mt.feasible
         if not mt.feasible:
             st.counters["infeasible"] += 1

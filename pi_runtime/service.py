@@ -275,6 +275,7 @@ class Service:
         last_wd = -math.inf
         last_step = -1
         joined_t = -math.inf
+        delivered = 0  # our bytes the simulator delivers before the next step (the last SimReady's)
         notify("READY=1\nSTATUS=lockstep")
         while not stop.is_set():
             mono = time.monotonic()
@@ -282,7 +283,8 @@ class Service:
                 notify("WATCHDOG=1")
                 last_wd = mono
             if last_step < 0 and mono - joined_t > 0.5 and self._ready_to_join():
-                publish_ready(z.SimReady(cfg.id, 0, 0.0, self._bytes_written()))  # step 0: "I have joined"
+                delivered = self._bytes_written()
+                publish_ready(z.SimReady(cfg.id, 0, 0.0, delivered))  # step 0: "I have joined"
                 joined_t = mono
             try:
                 clk = self.sim_clocks.get(timeout=0.1)
@@ -299,14 +301,20 @@ class Service:
             # 250 kbaud, and the firmware only advances inside the world's step), so the newest frame that
             # can have arrived is the one of the previous telemetry period: wait for that one.
             target_ms = round(clk.t_s * 1000) - math.ceil(1000 / cfg.serial.telemetry_hz)
-            ok = True
-            if self.link is not None and target_ms > 0:
-                ok = self.link.wait_fw_time(target_ms, cfg.service.sim_timeout_s) is not None
-            self._sim_link_fresh = ok
-            if not ok and self.state != "fault":
-                self._fault(f"firmware time did not reach {target_ms} ms within {cfg.service.sim_timeout_s} s")
+            why = ""
+            if self.link is not None and target_ms > 0 and self.link.wait_fw_time(
+                    target_ms, cfg.service.sim_timeout_s) is None:
+                why = f"firmware time did not reach {target_ms} ms within {cfg.service.sim_timeout_s} s"
+            if self.link is not None and not why and not self.link.wait_handshake_settled(
+                    delivered, cfg.service.sim_timeout_s):
+                # (the handshake's writes must land in a fixed step, whatever the threads' timing)
+                why = f"the firmware handshake did not progress within {cfg.service.sim_timeout_s} s"
+            self._sim_link_fresh = not why
+            if why and self.state != "fault":
+                self._fault(why)
             self.tick(clk.t_s)
-            publish_ready(z.SimReady(cfg.id, clk.step, clk.t_s, self._bytes_written()))
+            delivered = self._bytes_written()
+            publish_ready(z.SimReady(cfg.id, clk.step, clk.t_s, delivered))
 
     def _ready_to_join(self) -> bool:
         """Lockstep: join only once the port is open and request_hello is written. Opening a port
