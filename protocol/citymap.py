@@ -3,8 +3,11 @@
 One JSON format (``schema: udssc.map/1``), loaded by every component. Each segment stores
 its absolute start pose, so a map that was drawn or edited by hand is checked for continuity:
 a gap over 1 mm or a heading jump over 0.1° between consecutive segments is rejected,
-naming the segment. Stations ``s`` run along a road from its first segment; a closed road
-wraps at its length.
+naming the segment. Two roads whose centre lines come closer than ``car_width_m`` (optional
+top-level field, default 0.105 m, the car's body width) outside a merging zone both take part in
+are rejected too, naming the roads and stations: there, cars on the two roads could touch without
+the merging controller knowing they conflict. Stations ``s`` run along a road from its first
+segment; a closed road wraps at its length.
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ from typing import Literal
 
 MAX_GAP_M = 1e-3
 MAX_HEADING_JUMP_RAD = math.radians(0.1)
+DEFAULT_CAR_WIDTH_M = 0.105  # body width of a car (sim_harness/vehicle_model.toml)
+CLEARANCE_STEP_M = 0.0025  # sampling step of the clearance check (misses at most half of it)
 
 
 class MapError(ValueError):
@@ -307,7 +312,75 @@ def _check_continuity(road_id: str, segs: list[Segment], closed: bool) -> None:
             )
 
 
+def _segment_bbox(seg: Segment) -> tuple[float, float, float, float]:
+    """(x_min, y_min, x_max, y_max) of a segment: its ends, plus an arc's axis-extreme points."""
+    pts = [seg.point_at(0.0), seg.end()]
+    k = seg.curvature_1pm
+    if k != 0.0:
+        h0, h1 = seg.heading0_rad, seg.heading0_rad + k * seg.length_m
+        lo, hi = min(h0, h1), max(h0, h1)
+        n = math.ceil(lo / (math.pi / 2))
+        while n * math.pi / 2 <= hi:
+            pts.append(seg.point_at((n * math.pi / 2 - h0) / k))
+            n += 1
+    xs, ys = [p.x_m for p in pts], [p.y_m for p in pts]
+    return min(xs), min(ys), max(xs), max(ys)
+
+
+def _boxes_near(a: tuple[float, float, float, float], b: tuple[float, float, float, float], d: float) -> bool:
+    return a[0] - d <= b[2] and b[0] - d <= a[2] and a[1] - d <= b[3] and b[1] - d <= a[3]
+
+
+def _in_shared_zone(road: Road, s: float, spans: list[tuple[float, float]]) -> bool:
+    """Whether station s lies in one of the (merge_start, S) spans of this road (wrapping if closed)."""
+    for start, length in spans:
+        if road.closed:
+            if road.advance(road.normalize(start), road.normalize(s)) <= length + 1e-9:
+                return True
+        elif start - 1e-9 <= s <= start + length + 1e-9:
+            return True
+    return False
+
+
+def _widest_lane(road: Road) -> float:
+    return max((abs(v) for v in road.lanes), default=0.0)
+
+
+def _check_clearance(roads: dict[str, Road], zones: list[MergingZone], car_width_m: float) -> None:
+    """Reject two roads closer than a car's width (plus their lanes' offsets) outside a merging zone
+    of both: every point of each road, sampled every CLEARANCE_STEP_M, against the other's segments."""
+    ids = sorted(roads)
+    for i, here_id in enumerate(ids):
+        for there_id in ids[i + 1:]:
+            for a_id, b_id in ((here_id, there_id), (there_id, here_id)):
+                a, b = roads[a_id], roads[b_id]
+                limit = car_width_m + _widest_lane(a) + _widest_lane(b)
+                spans = []
+                for z in zones:
+                    ea, eb = z.entry_for(a_id), z.entry_for(b_id)
+                    if ea is not None and eb is not None:
+                        spans.append((ea.merge_start_m, z.length_m))
+                b_boxes = [(seg, s0, _segment_bbox(seg)) for seg, s0 in zip(b.segments, b._starts(), strict=True)]
+                for seg, s0 in zip(a.segments, a._starts(), strict=True):
+                    box = _segment_bbox(seg)
+                    near = [(sb, s0b) for sb, s0b, bb in b_boxes if _boxes_near(box, bb, limit)]
+                    if not near:
+                        continue
+                    steps = max(1, math.ceil(seg.length_m / CLEARANCE_STEP_M))
+                    for j in range(steps + 1):
+                        ds = seg.length_m * j / steps
+                        p = seg.point_at(ds)
+                        dist, s_b = min((c[2], s0b + c[0]) for sb, s0b in near for c in [sb.closest(p.x_m, p.y_m)])
+                        if dist < limit and not _in_shared_zone(a, s0 + ds, spans):
+                            raise MapError(
+                                f"roads {a_id!r} and {b_id!r} come {dist:.4f} m apart (closer than car_width_m "
+                                f"{car_width_m} m plus lane offsets) outside a merging zone of both: {a_id!r} "
+                                f"station {s0 + ds:.4f} m, {b_id!r} station {s_b:.4f} m")
+
+
 def parse_map(data: dict) -> CityMap:
+    """Build a CityMap from ``udssc.map/1`` data, refusing what would mislead a car: gaps, heading
+    jumps, zones that do not fit, and roads closer than a car's width outside a merging zone."""
     if data.get("schema") != "udssc.map/1":
         raise MapError(f"unsupported map schema {data.get('schema')!r} (expected 'udssc.map/1')")
     roads: dict[str, Road] = {}
@@ -334,6 +407,13 @@ def parse_map(data: dict) -> CityMap:
             if not road.closed and e.merge_start_m < zone.control_length_m:
                 raise MapError(f"merging zone {zone.id!r}: control zone on {e.road!r} starts before the road")
         zones.append(zone)
+    try:
+        car_width_m = float(data.get("car_width_m", DEFAULT_CAR_WIDTH_M))
+    except (TypeError, ValueError):
+        raise MapError(f"car_width_m must be a number, got {data.get('car_width_m')!r}") from None
+    if not (math.isfinite(car_width_m) and car_width_m > 0):
+        raise MapError(f"car_width_m must be > 0, got {car_width_m}")
+    _check_clearance(roads, zones, car_width_m)
     return CityMap(data.get("name", "unnamed"), float(data.get("lane_width_m", 0.1524)), roads, tuple(zones))
 
 

@@ -32,6 +32,8 @@ def _merge_parser() -> argparse.ArgumentParser:
     p.add_argument("--cars-secondary", type=int, help="cars on the secondary road (default: scenario)")
     p.add_argument("--spacing", type=float, metavar="M",
                    help="distance between consecutive cars on each road (default: scenario; scaling runs)")
+    p.add_argument("--lead-stations", type=float, nargs=2, metavar=("MAIN", "SECONDARY"),
+                   help="station of the lead car on each road (default: scenario)")
     p.add_argument("--out", type=Path, default=Path("out/merge"), help="output folder (default: out/merge)")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -51,6 +53,10 @@ def merge_main(argv: list[str]) -> int:
         sc = sc.with_cars(args.cars_main, args.cars_secondary)
         if args.spacing is not None:
             sc = sc.with_spacing(args.spacing)
+        if args.lead_stations is not None:
+            sc = dataclasses.replace(
+                sc, main=dataclasses.replace(sc.main, lead_station_m=args.lead_stations[0], stations_m=None),
+                secondary=dataclasses.replace(sc.secondary, lead_station_m=args.lead_stations[1], stations_m=None))
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise ScenarioError(f"--duration must be a number of seconds > 0, got {args.duration}")
         sc.validate()

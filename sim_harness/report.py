@@ -3,6 +3,35 @@
 Positions ``p`` are distances along a car's road from its control-zone entry (seed §III.A:
 p = 0 at the entry, L at the merging zone, L + S at its exit), computed from ground truth for
 the measured series and taken from the car's published virtual robot for the reference.
+"In the control zone" means 0 <= p < L on any lap (p taken modulo the loop's length).
+
+Safety and sweep fields of the report (top level, SI units):
+
+- ``collisions``: episodes (per pair of cars, a run of consecutive samples) in which the two
+  footprints (oriented rectangles body_length_m x body_width_m of the vehicle model, at the ground
+  truth pose) overlap. Centre distances are not enough: cars are longer than wide.
+- ``near_misses``: episodes in which two footprints come closer than ``near_miss_m`` (0.02 m)
+  without overlapping at any sample of the episode (an approach that ends in overlap is a collision).
+- ``lateral_conflicts``: episodes of two cars *of different roads* inside the merging zone at once
+  (seed eq. lateral; same-road cars delta apart may share it), first pass.
+- ``min_rear_gap_m``: smallest centre-to-centre distance along the lane to a car ahead (same road,
+  or anywhere in the shared merging zone) while the follower is in a zone, first pass (seed eq. rearend).
+- ``stalls``: cars that stood still (|v| < 0.01 m/s) in the control zone for more than 5 s in a row:
+  a deadlock or a car waiting for a gap that never comes.
+- ``bound_violations``: per car, episodes of consecutive reference samples in which the commanded
+  ref_v leaves [v_min - 1e-3, v_max + 1e-3] or ref_u leaves [u_min - 1e-3, u_max + 1e-3] while the car
+  is in the control zone (params v_min, v_max, u_min, u_max), summed over cars. The seed's problem has
+  these as hard constraints; a violation means the controller left its own model.
+- ``zone_throughput_cps``: cars that left the merging zone (first pass) divided by (last exit time -
+  first merging-zone entry time); None with fewer than 2 such cars. ``zone_throughput_bound_cps`` =
+  v_srz / S is its bound for alternating roads (consecutive entries at least Delta = S / v_srz apart),
+  so a sweep can say how close a controller comes to the zone's capacity.
+
+Per vehicle, ``optimum_max_err_p_m`` / ``optimum_max_err_v_mps``: the largest deviation of the
+reference (ref_p, ref_v) over [t0, planned_tm] from the unconstrained energy-optimal profile of eq.
+(decentral) (REFERENCE §6, ``pi_runtime.merging.unconstrained_profile``) from (t0, v0 = ref_v(t0), p = 0)
+to (planned_tm, v_srz, p = L); None without a planned_tm. Near zero: the car drove the closed form;
+large: it was re-planned, constrained or yielded.
 """
 
 from __future__ import annotations
@@ -12,9 +41,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pi_runtime.merging import unconstrained_profile
 from protocol.citymap import CityMap
+from sim_harness.footprint import separations_m
+from sim_harness.vehicle_model import load_vehicle_model
 
 REPORT_SCHEMA = "udssc.merge.report/1"
+NEAR_MISS_M = 0.02  # footprints closer than this (without overlapping) are a near miss
+STALL_SPEED_MPS = 0.01
+STALL_S = 5.0
+BOUND_TOL = 1e-3
+_PAIR_CHUNK = 256  # pairs per block in the pairwise arrays (bounds the memory to a few MB)
 
 
 @dataclass
@@ -28,6 +65,7 @@ class CarTrace:
     y: list[float] = field(default_factory=list)
     v: list[float] = field(default_factory=list)
     station: list[float] = field(default_factory=list)  # unwrapped station on its road
+    yaw: list[float] = field(default_factory=list)  # ground-truth heading, rad (empty: the lane's)
     soc: list[float] = field(default_factory=list)
     drawn_mah: list[float] = field(default_factory=list)
     # the car's own InfoSets: (t, p_ref, v_ref, u_ref, queue_i, t_m, feasible)
@@ -100,43 +138,167 @@ def tracking_rms(vr: VehicleResult, city: CityMap) -> float:
     return float(math.sqrt(np.mean(np.square(errs)))) if errs else math.nan
 
 
-def pairwise_metrics(results: list[VehicleResult], city: CityMap, collision_m: float) -> dict:
-    """Collisions (episodes of centre distance < collision_m), lateral conflicts (two cars of
-    different roads inside the merging zone at once, seed eq. lateral), and the minimum rear gap
-    (centre to centre along the lane, seed eq. rearend) while the follower is in a zone."""
+def _episodes(mask: np.ndarray) -> int:
+    """Runs of consecutive True along the last axis, summed over the other axes."""
+    if mask.shape[-1] == 0:
+        return 0
+    return int(np.sum(mask[..., 1:] & ~mask[..., :-1]) + np.sum(mask[..., 0]))
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) index of each run of True in a 1-D mask."""
+    m = np.concatenate([[False], mask, [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def _yaw(trace: CarTrace, city: CityMap) -> np.ndarray:
+    """The recorded heading, or (traces without yaw) the lane heading at each station."""
+    if trace.yaw:
+        if len(trace.yaw) != len(trace.t):
+            raise ValueError(f"car {trace.car_id}: {len(trace.yaw)} yaw samples for {len(trace.t)} times")
+        return np.asarray(trace.yaw, dtype=float)
+    road = city.road(trace.road)
+    return np.array([road.point_at(s).heading_rad for s in trace.station])
+
+
+def footprint_episodes(results: list[VehicleResult], city: CityMap, length_m: float, width_m: float,
+                       near_miss_m: float = NEAR_MISS_M) -> dict:
+    """Collision and near-miss episodes of every pair of footprints (see the module docstring).
+
+    Only the samples whose centres are within the footprint diagonal + near_miss_m get the exact
+    separation: farther apart two rectangles cannot come that close."""
+    n = len(results)
+    if n < 2:
+        return {"collisions": 0, "near_misses": 0}
+    xs = np.array([r.trace.x for r in results], dtype=float)
+    ys = np.array([r.trace.y for r in results], dtype=float)
+    yaws = np.array([_yaw(r.trace, city) for r in results])
+    ia, ib = np.triu_indices(n, 1)
+    reach2 = (math.hypot(length_m, width_m) + near_miss_m) ** 2
+    collisions = near = 0
+    for c0 in range(0, len(ia), _PAIR_CHUNK):
+        a, b = ia[c0:c0 + _PAIR_CHUNK], ib[c0:c0 + _PAIR_CHUNK]
+        cand = (xs[a] - xs[b]) ** 2 + (ys[a] - ys[b]) ** 2 <= reach2  # (pairs, samples)
+        pi, k = np.nonzero(cand)
+        if len(pi) == 0:
+            continue
+        rows, row = np.unique(pi, return_inverse=True)  # only the pairs that ever come close
+        ga, gb = a[pi], b[pi]
+        sep = separations_m(np.stack([xs[ga, k], ys[ga, k], yaws[ga, k]], -1),
+                            np.stack([xs[gb, k], ys[gb, k], yaws[gb, k]], -1), length_m, width_m)
+        shape = (len(rows), cand.shape[1])
+        overlap = np.zeros(shape, bool)
+        close = np.zeros(shape, bool)
+        overlap[row, k] = sep < 0.0
+        close[row, k] = sep < near_miss_m
+        collisions += _episodes(overlap)
+        # number the close episodes; those containing an overlapping sample are collisions
+        starts = close.copy()
+        starts[:, 1:] &= ~close[:, :-1]
+        label = np.cumsum(starts, axis=1) + (np.arange(len(rows)) * (shape[1] + 1))[:, None]
+        near += int(starts.sum()) - len(np.unique(label[overlap]))
+    return {"collisions": collisions, "near_misses": near}
+
+
+def pairwise_metrics(results: list[VehicleResult], city: CityMap, length_m: float, width_m: float,
+                     near_miss_m: float = NEAR_MISS_M) -> dict:
+    """Footprint collisions and near misses, lateral conflicts (two cars of different roads inside
+    the merging zone at once, seed eq. lateral), and the minimum rear gap (centre to centre along the
+    lane, seed eq. rearend) while the follower is in a zone (first pass, measured p)."""
     zone = city.merging_zones[0]
     L, S = zone.control_length_m, zone.length_m
     n = len(results)
-    t = np.asarray(results[0].trace.t)
-    xs = np.array([r.trace.x for r in results])
-    ys = np.array([r.trace.y for r in results])
-    ps = np.array([r.p for r in results])
-    roads = [r.trace.road for r in results]
-    collisions = 0
-    conflicts = 0
+    out = footprint_episodes(results, city, length_m, width_m, near_miss_m)
+    if n == 0:
+        return {**out, "lateral_conflicts": 0, "min_rear_gap_m": None}
+    ps = np.array([r.p for r in results], dtype=float)
+    roads = np.array([r.trace.road for r in results])
+    in_merge = (ps >= L) & (ps < L + S)
+    ia, ib = np.triu_indices(n, 1)
+    other = roads[ia] != roads[ib]
+    conflicts = _episodes(in_merge[ia[other]] & in_merge[ib[other]])
     min_gap = math.inf
-    for a in range(n):
-        for b in range(a + 1, n):
-            d = np.hypot(xs[a] - xs[b], ys[a] - ys[b])
-            close = d < collision_m
-            collisions += int(np.sum(close[1:] & ~close[:-1]) + close[0])
-            if roads[a] != roads[b]:
-                both = (ps[a] >= L) & (ps[a] < L + S) & (ps[b] >= L) & (ps[b] < L + S)
-                conflicts += int(np.sum(both[1:] & ~both[:-1]) + both[0])
-    for k in range(len(t)):
-        for f in range(n):
-            pf = ps[f, k]
-            if not 0.0 <= pf < L + S:
-                continue  # the follower is outside the control and merging zones
-            for lead in range(n):
-                pl = ps[lead, k]
-                if lead == f or pl < pf:
-                    continue
-                # ahead on the same road, or ahead inside the shared merging zone
-                if roads[lead] == roads[f] or L <= pl < L + S:
-                    min_gap = min(min_gap, pl - pf)
-    return {"collisions": collisions, "lateral_conflicts": conflicts,
+    for f in range(n):
+        follower_in = (ps[f] >= 0.0) & (ps[f] < L + S)  # in the control or merging zone
+        if not follower_in.any():
+            continue
+        gap = ps - ps[f]  # (leaders, samples)
+        # ahead on the same road, or ahead inside the shared merging zone
+        ok = (gap >= 0.0) & follower_in & ((roads == roads[f])[:, None] | in_merge)
+        ok[f] = False
+        if ok.any():
+            min_gap = min(min_gap, float(gap[ok].min()))
+    return {**out, "lateral_conflicts": conflicts,
             "min_rear_gap_m": (None if math.isinf(min_gap) else float(min_gap))}
+
+
+def _lap_p(vr: VehicleResult, city: CityMap) -> np.ndarray:
+    """p on the current lap: modulo the loop length on a closed road (negative p stays outside)."""
+    road = city.road(vr.trace.road)
+    return np.mod(vr.p, road.length_m) if road.closed else vr.p
+
+
+def stalls(results: list[VehicleResult], city: CityMap, speed_mps: float = STALL_SPEED_MPS,
+           min_s: float = STALL_S) -> int:
+    """Cars that stood still in the control zone for more than ``min_s`` without a break."""
+    big_l = city.merging_zones[0].control_length_m
+    count = 0
+    for r in results:
+        t = np.asarray(r.trace.t, dtype=float)
+        p = _lap_p(r, city)
+        still = (np.abs(np.asarray(r.trace.v, dtype=float)) < speed_mps) & (p >= 0.0) & (p < big_l)
+        if any(t[b] - t[a] > min_s for a, b in _runs(still)):
+            count += 1
+    return count
+
+
+def bound_violations(results: list[VehicleResult], city: CityMap, params: dict, tol: float = BOUND_TOL) -> int:
+    """Episodes of commanded ref_v / ref_u outside the bounds while in the control zone, over all cars."""
+    big_l = city.merging_zones[0].control_length_m
+    v_lo, v_hi = params["v_min"] - tol, params["v_max"] + tol
+    u_lo, u_hi = params["u_min"] - tol, params["u_max"] + tol
+    total = 0
+    for r in results:
+        tr = r.trace
+        if not tr.ref_t:
+            continue
+        rt = np.asarray(tr.ref_t, dtype=float)
+        # the car's place at each reference sample: the last ground-truth sample at or before it
+        # (no interpolation: p jumps back by a loop length at each lap)
+        idx = np.clip(np.searchsorted(np.asarray(tr.t, dtype=float), rt + 1e-9, side="right") - 1, 0, len(tr.t) - 1)
+        p_at = _lap_p(r, city)[idx]
+        rv, ru = np.asarray(tr.ref_v, dtype=float), np.asarray(tr.ref_u, dtype=float)
+        bad = ((rv < v_lo) | (rv > v_hi) | (ru < u_lo) | (ru > u_hi)) & (p_at >= 0.0) & (p_at < big_l)
+        total += _episodes(bad)
+    return total
+
+
+def zone_throughput(results: list[VehicleResult]) -> float | None:
+    """Cars out of the merging zone per second, from the first entry to the last exit (first pass)."""
+    tfs = [r.tf for r in results if r.tf is not None]
+    tms = [r.tm for r in results if r.tm is not None]
+    if len(tfs) < 2 or not tms or max(tfs) <= min(tms):
+        return None
+    return len(tfs) / (max(tfs) - min(tms))
+
+
+def optimum_errors(vr: VehicleResult, city: CityMap, v_srz_mps: float) -> tuple[float | None, float | None]:
+    """Largest |ref_p - P(t)| and |ref_v - V(t)| over [t0, planned_tm] against eq. (decentral)'s
+    closed form from (t0, ref_v(t0)) to (planned_tm, v_srz) over D = L; (None, None) without a plan."""
+    tr = vr.trace
+    if vr.t0 is None or not tr.planned_tm or tr.planned_tm <= vr.t0 or len(tr.ref_t) < 2:
+        return None, None
+    rt = np.asarray(tr.ref_t, dtype=float)
+    rv = np.asarray(tr.ref_v, dtype=float)
+    m = _window(rt, vr.t0, tr.planned_tm)
+    if not m.any():
+        return None, None
+    big_l = city.merging_zones[0].control_length_m
+    prof = unconstrained_profile(big_l, float(np.interp(vr.t0, rt, rv)), v_srz_mps, tr.planned_tm - vr.t0)
+    tau = rt[m] - vr.t0
+    return (float(np.max(np.abs(np.asarray(tr.ref_p, dtype=float)[m] - prof.p(tau)))),
+            float(np.max(np.abs(rv[m] - prof.v(tau)))))
 
 
 def sum_u2(results: list[VehicleResult]) -> float:
@@ -186,9 +348,21 @@ def _round(v: float | None, nd: int = 6) -> float | None:
 
 
 def build_report(*, controller: str, seed: int, firmware: str, params: dict, traces: list[CarTrace],
-                 city: CityMap, realtime_factor: float, wall_s: float, collision_m: float = 0.10,
+                 city: CityMap, realtime_factor: float, wall_s: float, body_length_m: float | None = None,
+                 body_width_m: float | None = None, near_miss_m: float = NEAR_MISS_M,
                  extra: dict | None = None) -> dict:
+    """The run's ``report.json`` (fields in the module docstring); footprints default to the vehicle model.
+
+    ``params`` must hold v_min, v_max, u_min, u_max and v_srz (``Scenario.report_params``)."""
+    if body_length_m is None or body_width_m is None:
+        model = load_vehicle_model()
+        body_length_m = model.body_length_m if body_length_m is None else body_length_m
+        body_width_m = model.body_width_m if body_width_m is None else body_width_m
+    lengths = {len(tr.t) for tr in traces}
+    if len(lengths) > 1:
+        raise ValueError(f"traces of different lengths {sorted(lengths)}: the report needs lockstep samples")
     results = [analyse_vehicle(tr, city) for tr in traces]
+    zone = city.merging_zones[0]
     t0s = [r.t0 for r in results if r.t0 is not None]
     tfs = [r.tf for r in results if r.tf is not None]
     all_merged = len(tfs) == len(results)
@@ -196,11 +370,13 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
     vehicles = []
     for r in results:
         reference, measured = series(r, city)
+        err_p, err_v = optimum_errors(r, city, params["v_srz"])
         vehicles.append({
             "id": r.trace.car_id, "road": r.trace.road, "queue_index": r.trace.queue_index,
             "t0": _round(r.t0), "v0": _round(r.v0), "tm": _round(r.tm), "tf": _round(r.tf),
             "planned_tm": _round(r.trace.planned_tm), "feasible": r.trace.feasible,
             "tracking_rms_m": _round(tracking_rms(r, city), 7),
+            "optimum_max_err_p_m": _round(err_p, 7), "optimum_max_err_v_mps": _round(err_v, 7),
             "battery_mAh": _round(r.trace.drawn_mah[-1] if r.trace.drawn_mah else 0.0),
             "final_soc": _round(r.trace.soc[-1] if r.trace.soc else 1.0),
             "reference": reference, "measured": measured,
@@ -214,7 +390,11 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
         "params": params,
         "merge_completion_s": _round(completion),
         "all_merged": all_merged,
-        **pairwise_metrics(results, city, collision_m),
+        **pairwise_metrics(results, city, body_length_m, body_width_m, near_miss_m),
+        "stalls": stalls(results, city),
+        "bound_violations": bound_violations(results, city, params),
+        "zone_throughput_cps": _round(zone_throughput(results)),
+        "zone_throughput_bound_cps": _round(params["v_srz"] / zone.length_m),
         "energy": {"sum_u2": _round(sum_u2(results), 9),
                    "battery_mAh": _round(sum(tr.drawn_mah[-1] for tr in traces if tr.drawn_mah))},
         "realtime_factor": round(realtime_factor, 3),

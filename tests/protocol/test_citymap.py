@@ -55,11 +55,125 @@ def test_the_merge_map_matches_the_seed_experiment() -> None:
     assert zone.length_m == 0.4 and zone.control_length_m == 1.0
     main, sec = MERGE.road("main"), MERGE.road("secondary")
     assert main.closed and sec.closed
-    # both roads reach the same merging-zone entry point with the same heading
-    a = main.point_at(zone.entry_for("main").merge_start_m)
-    b = sec.point_at(zone.entry_for("secondary").merge_start_m)
+    # the roads touch at the middle of both merging zones (the merge point), with the same heading
+    a = main.point_at(zone.entry_for("main").merge_start_m + zone.length_m / 2)
+    b = sec.point_at(zone.entry_for("secondary").merge_start_m + zone.length_m / 2)
     assert math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) < 1e-9
     assert abs(citymap.wrap_angle(a.heading_rad - b.heading_rad)) < 1e-9
+    # the stations the scenario and the tests rely on: main zone at 1.5 m, secondary control zone at 3.3375 m
+    assert zone.entry_for("main").merge_start_m == 1.5
+    assert sec.length_m == pytest.approx(4.3375, abs=1e-9)
+    assert MERGE.first_entry_station("secondary", 0.0) == pytest.approx(3.3375, abs=1e-9)
+
+
+def test_the_generator_is_the_one_source_of_merge_json() -> None:
+    from protocol.maps import make_merge_map
+
+    assert json.loads(json.dumps(make_merge_map.build())) == RAW
+
+
+def _distance_to(road, x: float, y: float) -> float:
+    q = road.point_at(road.project(x, y).station_m)
+    return math.hypot(x - q.x_m, y - q.y_m)
+
+
+def test_outside_the_merging_zone_the_merge_roads_are_a_car_width_apart_with_margin() -> None:
+    # the loader's own check at 0.115 m (0.105 + 1 cm) accepts the bundled map ...
+    parse_map({**RAW, "car_width_m": 0.115})
+    # ... and the closest approach outside the zones, sampled independently every 5 mm, agrees
+    zone = MERGE.merging_zones[0]
+    for here, there in (("main", "secondary"), ("secondary", "main")):
+        road, other = MERGE.road(here), MERGE.road(there)
+        start = zone.entry_for(here).merge_start_m
+        gaps = []
+        for i in range(int(road.length_m / 0.005)):
+            s = i * 0.005
+            if road.advance(road.normalize(start), s) <= zone.length_m:
+                continue
+            p = road.point_at(s)
+            gaps.append(_distance_to(other, p.x_m, p.y_m))
+        assert min(gaps) >= 0.115
+    # and somewhere inside the zone they are closer than a car width (the zone is needed)
+    mid = MERGE.road("main").point_at(zone.entry_for("main").merge_start_m + 0.2)
+    assert _distance_to(MERGE.road("secondary"), mid.x_m, mid.y_m) < 1e-6
+
+
+def test_stop_lines_lie_outside_the_conflict() -> None:
+    zone = MERGE.merging_zones[0]
+    for here, there in (("main", "secondary"), ("secondary", "main")):
+        entry = zone.entry_for(here)
+        assert 0.05 <= entry.stop_line_m < zone.control_length_m
+        # a car waiting at the stop line, or anywhere before it in the control zone, is clear of the
+        # other road by a car width + 2 cm; the optimal controller's hold point (0.2 m) too
+        for back in (entry.stop_line_m, 0.2, 0.5, 1.0):
+            p = MERGE.road(here).point_at(entry.merge_start_m - back)
+            assert _distance_to(MERGE.road(there), p.x_m, p.y_m) >= 0.105 + 0.02
+
+
+def _line(x: float, y: float, heading_deg: float, length_m: float) -> dict:
+    return {"type": "line", "start": [x, y], "heading_deg": heading_deg, "length_m": length_m}
+
+
+def _two_parallel_roads(gap_m: float, zone_start_m: float | None = None, **top) -> dict:
+    """Two straight 2 m roads along x, gap_m apart, optionally with a merging zone."""
+    data = {
+        "schema": "udssc.map/1", "name": "parallel", **top,
+        "roads": [
+            {"id": "north", "segments": [_line(0.0, gap_m, 0.0, 2.0)]},
+            {"id": "south", "segments": [_line(0.0, 0.0, 0.0, 2.0)]},
+        ],
+        "merging_zones": [],
+    }
+    if zone_start_m is not None:
+        data["merging_zones"].append({"id": "z", "length_m": 0.4, "control_length_m": 1.0, "entries": [
+            {"road": "north", "merge_start_m": zone_start_m}, {"road": "south", "merge_start_m": zone_start_m}]})
+    return data
+
+
+def test_two_roads_closer_than_a_car_width_are_rejected_naming_roads_and_stations() -> None:
+    with pytest.raises(MapError, match=r"roads 'north' and 'south' come 0\.1000 m apart .* 'north' station 0\.0000 m, "
+                                       r"'south' station 0\.0000 m"):
+        parse_map(_two_parallel_roads(0.10))
+    assert set(parse_map(_two_parallel_roads(0.106)).roads) == {"north", "south"}
+    # car_width_m is the map's: narrower cars may drive closer lanes
+    assert parse_map(_two_parallel_roads(0.10, car_width_m=0.09)).name == "parallel"
+    with pytest.raises(MapError, match="car_width_m"):
+        parse_map(_two_parallel_roads(0.5, car_width_m=-0.1))
+    with pytest.raises(MapError, match="car_width_m"):
+        parse_map(_two_parallel_roads(0.5, car_width_m="wide"))
+
+
+def _crossing_roads(zone_start_m: float) -> dict:
+    """South runs along x, north along y, crossing at station 1.2 of south and 1.201 of north."""
+    return {
+        "schema": "udssc.map/1", "name": "crossing",
+        "roads": [
+            {"id": "north", "segments": [_line(1.2, -1.201, 90.0, 2.4)]},
+            {"id": "south", "segments": [_line(0.0, 0.0, 0.0, 2.4)]},
+        ],
+        "merging_zones": [{"id": "z", "length_m": 0.4, "control_length_m": 1.0, "entries": [
+            {"road": "north", "merge_start_m": zone_start_m}, {"road": "south", "merge_start_m": zone_start_m}]}],
+    }
+
+
+def test_closeness_inside_a_merging_zone_is_allowed_and_only_there() -> None:
+    # within 0.105 m of the crossing (north 1.096 .. 1.306) the roads are closer than a car width
+    assert parse_map(_crossing_roads(1.0)).name == "crossing"  # zone [1.0, 1.4] covers it
+    with pytest.raises(MapError, match=r"'north' station 1\.0975 m, 'south' station 1\.2000 m"):
+        parse_map(_crossing_roads(1.1))  # zone [1.1, 1.5] leaves north 1.096 .. 1.1 uncovered
+    # a zone only counts for the roads that take part in it
+    data = _crossing_roads(1.0)
+    data["merging_zones"][0]["entries"].pop()
+    with pytest.raises(MapError, match="roads 'north' and 'south'"):
+        parse_map(data)
+
+
+def test_lane_offsets_count_in_the_clearance() -> None:
+    data = _two_parallel_roads(0.2)
+    assert parse_map(data).name == "parallel"
+    data["roads"][0]["lane_offsets_m"] = [0.0, -0.1]  # a second lane 0.1 m towards the other road
+    with pytest.raises(MapError, match="plus lane offsets"):
+        parse_map(data)
 
 
 def test_zone_position_reports_control_and_merge_regions() -> None:
@@ -91,7 +205,7 @@ def test_a_heading_jump_is_rejected_naming_the_segment() -> None:
 
 def test_small_numerical_noise_within_tolerance_is_accepted() -> None:
     data = copy.deepcopy(RAW)
-    # 0.5 mm and 0.05° on the 45° arc of the secondary road: its end moves < 0.8 mm, < 0.1°
+    # 0.5 mm and 0.05° on the flare arc of the secondary road: its end moves < 0.8 mm, < 0.1°
     data["roads"][1]["segments"][1]["start"][1] += 0.0005
     data["roads"][1]["segments"][1]["heading_deg"] += 0.05
     assert parse_map(data).road("secondary").length_m == pytest.approx(MERGE.road("secondary").length_m)
