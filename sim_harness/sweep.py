@@ -1,0 +1,742 @@
+"""``udssc sim sweep``: randomized merge scenarios, run in parallel, one table, figures, and
+every failure written as a scenario file that reproduces it.
+
+Scenario k of a sweep is a pure function of (master seed, k) and the ranges file
+(``sweeps/default.toml``): ``--runs 1000`` is reproducible, and ``--only K`` regenerates run K
+alone. Draws that :meth:`Scenario.validate` refuses are re-drawn from the same generator, never run.
+
+Each (scenario, controller) is one call of :func:`run_task` (``engines.run_scenario``, no
+recording, until every car has merged). Locally a ``ProcessPoolExecutor`` runs them on the
+cores (``--jobs``); a run that raises is a row with an ``error``, and a worker that dies (a
+crash in the C core) costs only the runs it had in flight, which are re-run one by one.
+
+``--backend dask`` sends the same function to a Dask cluster (``--scheduler ADDRESS``, or a
+local one). Dask rather than Ray: Dask and ``distributed`` are pure Python wheels (nothing to
+build, nothing to pin against our numpy), and ``distributed`` gives both a ``LocalCluster`` on
+one machine and a scheduler address that workers on many machines join, with the same API.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import hashlib
+import logging
+import math
+import multiprocessing
+import os
+import random
+import sys
+import tempfile
+import time
+import tomllib
+import uuid
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from sim_harness.scenario import MAX_CARS, RoadGroup, Scenario, ScenarioError, load_scenario
+
+SWEEP_SCHEMA = "udssc.sweep/1"
+SWEEP_DIR = Path(__file__).resolve().parent / "sweeps"
+DEFAULT_RANGES = SWEEP_DIR / "default.toml"
+CONTROLLERS = ("optimal", "baseline")
+DEFAULT_ENGINE = "fast"
+SEED_SAVING = 0.187  # the seed's measured travel-time saving on real cars (16.5 s vs 20.3 s)
+MAX_ATTEMPTS = 1000  # re-draws of one scenario before the ranges are declared unsatisfiable
+COLUMNS = ("run", "controller", "cars", "cars_main", "cars_secondary", "spacing_m", "jitter_m", "v_cruise_mps",
+           "v_srz_mps", "seed", "merge_completion_s", "saving", "sum_u2", "battery_mAh", "collisions",
+           "near_misses", "lateral_conflicts", "min_rear_gap_m", "stalls", "bound_violations",
+           "zone_throughput_cps", "zone_throughput_bound_cps", "all_merged", "wall_s", "error")
+
+
+class SweepError(ValueError):
+    """The ranges file or the sweep's arguments are invalid; the message names the key."""
+
+
+# --------------------------------------------------------------------------- ranges
+
+
+@dataclass(frozen=True)
+class Ranges:
+    """The sweep's ranges file (``sweeps/default.toml``), validated."""
+
+    base: str
+    master_seed: int
+    runs: int
+    controllers: tuple[str, ...]
+    cars_total: tuple[int, int]
+    main_min: int
+    secondary_min: int
+    spacing_m: tuple[float, float]
+    jitter_m: tuple[float, float]
+    lead_gap_m: tuple[float, float]
+    v_cruise_mps: tuple[float, float]
+    v_srz_mps: tuple[float, float]
+    seed: tuple[int, int]
+    duration_min_s: float
+    duration_factor: float
+    duration_per_car_s: float
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        """The ranges as a TOML document (:func:`ranges_from_dict` reads it back)."""
+        return {"schema": SWEEP_SCHEMA, "base": self.base, "master_seed": self.master_seed, "runs": self.runs,
+                "controllers": list(self.controllers),
+                "cars": {"total": list(self.cars_total), "main_min": self.main_min,
+                         "secondary_min": self.secondary_min},
+                "placement": {"spacing_m": list(self.spacing_m), "jitter_m": list(self.jitter_m),
+                              "lead_gap_m": list(self.lead_gap_m)},
+                "limits": {"v_cruise_mps": list(self.v_cruise_mps), "v_srz_mps": list(self.v_srz_mps)},
+                "seed": {"range": list(self.seed)},
+                "duration": {"min_s": self.duration_min_s, "factor": self.duration_factor,
+                             "per_car_s": self.duration_per_car_s}}
+
+
+def _range(d: dict, key: str, where: str, *, integer: bool = False, lo_min: float = 0.0) -> tuple:
+    v = d.get(key)
+    if not (isinstance(v, list) and len(v) == 2):
+        raise SweepError(f"{where}.{key} must be a [low, high] pair, got {v!r}")
+    kind = int if integer else (int, float)
+    if not all(isinstance(x, kind) and not isinstance(x, bool) for x in v):
+        raise SweepError(f"{where}.{key} must hold {'integers' if integer else 'numbers'}, got {v!r}")
+    lo, hi = (int(x) for x in v) if integer else (float(x) for x in v)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo_min <= lo <= hi):
+        raise SweepError(f"{where}.{key} must satisfy {lo_min} <= low <= high, got {v!r}")
+    return lo, hi
+
+
+def _number(d: dict, key: str, where: str, *, positive: bool = False) -> float:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+        raise SweepError(f"{where}.{key} must be a number {'>' if positive else '>='} 0, got {v!r}")
+    return float(v)
+
+
+def ranges_from_dict(d: dict[str, Any], where: str = "ranges") -> Ranges:
+    """Validate a parsed ranges file (errors name the key)."""
+    if d.get("schema") != SWEEP_SCHEMA:
+        raise SweepError(f"{where}: schema must be {SWEEP_SCHEMA!r}")
+    for table in ("cars", "placement", "limits", "seed", "duration"):
+        if not isinstance(d.get(table), dict):
+            raise SweepError(f"{where}: missing table [{table}]")
+    controllers = d.get("controllers", list(CONTROLLERS))
+    if not (isinstance(controllers, list) and controllers and set(controllers) <= set(CONTROLLERS)
+            and len(set(controllers)) == len(controllers)):
+        raise SweepError(f"{where}.controllers must be distinct names from {CONTROLLERS}, got {controllers!r}")
+    cars, pl, lim = d["cars"], d["placement"], d["limits"]
+    total = _range(cars, "total", f"{where}.cars", integer=True, lo_min=1)
+    if total[1] > MAX_CARS:
+        raise SweepError(f"{where}.cars.total: at most {MAX_CARS} cars (the UDSSC fleet), got {total[1]}")
+    mins = []
+    for key in ("main_min", "secondary_min"):
+        v = cars.get(key, 0)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise SweepError(f"{where}.cars.{key} must be an integer >= 0, got {v!r}")
+        mins.append(v)
+    if sum(mins) > total[1]:
+        raise SweepError(f"{where}.cars: main_min + secondary_min = {sum(mins)} exceeds total high {total[1]}")
+    for key in ("master_seed", "runs"):
+        v = d.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "runs" else 0):
+            raise SweepError(f"{where}.{key} must be an integer >= {1 if key == 'runs' else 0}, got {v!r}")
+    base = d.get("base", "merge")
+    if not isinstance(base, str):
+        raise SweepError(f"{where}.base must be a scenario name or path, got {base!r}")
+    spacing = _range(pl, "spacing_m", f"{where}.placement")
+    if spacing[1] <= 0:
+        raise SweepError(f"{where}.placement.spacing_m must reach above 0, got {list(spacing)}")
+    dur = d["duration"]
+    return Ranges(
+        base=base, master_seed=d["master_seed"], runs=d["runs"], controllers=tuple(controllers),
+        cars_total=total, main_min=mins[0], secondary_min=mins[1], spacing_m=spacing,
+        jitter_m=_range(pl, "jitter_m", f"{where}.placement"),
+        lead_gap_m=_range(pl, "lead_gap_m", f"{where}.placement"),
+        v_cruise_mps=_range(lim, "v_cruise_mps", f"{where}.limits", lo_min=1e-9),
+        v_srz_mps=_range(lim, "v_srz_mps", f"{where}.limits", lo_min=1e-9),
+        seed=_range(d["seed"], "range", f"{where}.seed", integer=True),
+        duration_min_s=_number(dur, "min_s", f"{where}.duration", positive=True),
+        duration_factor=_number(dur, "factor", f"{where}.duration"),
+        duration_per_car_s=_number(dur, "per_car_s", f"{where}.duration"))
+
+
+def load_ranges(path: str | Path = DEFAULT_RANGES) -> Ranges:
+    """Read a ranges file: a path, or a name in ``sim_harness/sweeps/``."""
+    p = Path(path)
+    if not p.exists():
+        p = SWEEP_DIR / f"{path}.toml"
+    try:
+        d = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise SweepError(f"no ranges file {str(path)!r} (looked for {p})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(f"{p}: not valid TOML ({exc})") from None
+    return ranges_from_dict(d, str(p))
+
+
+# --------------------------------------------------------------------------- generation
+
+
+class _Rng:
+    """Draws from a generator seeded by (master seed, k) alone; only ``random()`` is used, whose
+    stream the standard library keeps stable, so a sweep regenerates identically later."""
+
+    def __init__(self, master_seed: int, k: int) -> None:
+        digest = hashlib.sha256(f"{SWEEP_SCHEMA}:{master_seed}:{k}".encode()).digest()
+        self._r = random.Random(int.from_bytes(digest[:16], "big"))
+
+    def uniform(self, lo: float, hi: float) -> float:
+        return lo + (hi - lo) * self._r.random()
+
+    def integer(self, lo: int, hi: int) -> int:
+        return min(hi, lo + int(self._r.random() * (hi - lo + 1)))
+
+
+@dataclass(frozen=True)
+class Draw:
+    """One generated scenario and the parameters it was drawn with."""
+
+    run: int
+    scenario: Scenario
+    spacing_m: float
+    jitter_m: float
+    lead_gap_main_m: float
+    lead_gap_secondary_m: float
+    v_cruise_mps: float
+    v_srz_mps: float
+    attempts: int  # draws until one validated (1: the first)
+
+    @property
+    def cars(self) -> int:
+        return self.scenario.main.cars + self.scenario.secondary.cars
+
+    def params(self) -> dict[str, Any]:
+        """The row's scenario columns."""
+        sc = self.scenario
+        return {"cars": self.cars, "cars_main": sc.main.cars, "cars_secondary": sc.secondary.cars,
+                "spacing_m": self.spacing_m, "jitter_m": self.jitter_m, "v_cruise_mps": self.v_cruise_mps,
+                "v_srz_mps": self.v_srz_mps, "seed": sc.seed}
+
+
+@dataclass(frozen=True)
+class _Approach:
+    """Where a road's cars may start: behind its control-zone entry, clear of the merging zone."""
+
+    entry_m: float  # control-zone entry station
+    exit_m: float  # merging-zone exit station
+    arc_m: float  # approach length (exit to entry, along the loop)
+    length_m: float  # the loop
+
+
+def _approaches(base: Scenario) -> dict[str, _Approach]:
+    from sim_harness.vehicle_model import load_vehicle_model
+
+    city = base.city()
+    zone = city.merging_zones[0]
+    tail = load_vehicle_model().body_length_m / 2 + 0.01  # the last car's footprint clear of the zone
+    out = {}
+    for group in (base.main, base.secondary):
+        road = city.road(group.road)
+        entry = zone.entry_for(group.road)
+        if entry is None or not road.closed:
+            raise SweepError(f"base scenario: road {group.road!r} must be a loop through the merging zone")
+        arc = road.length_m - zone.control_length_m - zone.length_m
+        out[group.road] = _Approach(road.normalize(entry.merge_start_m - zone.control_length_m),
+                                    road.normalize(entry.merge_start_m + zone.length_m), arc - tail, road.length_m)
+    return out
+
+
+def road_capacity(approach_m: float, lead_gap_m: float, delta_m: float) -> int:
+    """Cars that fit an approach at the minimum gap delta behind a lead ``lead_gap_m`` from the entry."""
+    room = approach_m - lead_gap_m
+    return 0 if room < 0 else 1 + math.floor(room / delta_m + 1e-9)
+
+
+def _draw_once(r: Ranges, base: Scenario, ap: dict[str, _Approach], rng: _Rng, k: int, attempt: int) -> Draw | None:
+    delta = base.limits.delta_m
+    main, sec = base.main.road, base.secondary.road
+    cap = {road: road_capacity(ap[road].arc_m, r.lead_gap_m[0], delta) for road in (main, sec)}
+    total = rng.integer(*r.cars_total)
+    n_sec_lo = max(r.secondary_min, total - cap[main])
+    n_sec_hi = min(cap[sec], total - r.main_min)
+    if n_sec_lo > n_sec_hi:
+        return None  # this total fits no split
+    counts = {sec: rng.integer(n_sec_lo, n_sec_hi)}
+    counts[main] = total - counts[sec]
+    s_lo = max(r.spacing_m[0], delta)
+    lead_gap = {}
+    for road in (main, sec):  # as far back as leaves room for the road's cars at the minimum spacing
+        room = ap[road].arc_m - max(counts[road] - 1, 0) * s_lo
+        lead_gap[road] = round(rng.uniform(r.lead_gap_m[0], max(r.lead_gap_m[0], min(r.lead_gap_m[1], room))), 4)
+    fit = min([(ap[road].arc_m - lead_gap[road]) / (counts[road] - 1) for road in (main, sec) if counts[road] > 1],
+              default=math.inf)
+    s_hi = min(r.spacing_m[1], fit)
+    if s_hi < s_lo:
+        return None
+    spacing = round(rng.uniform(s_lo, s_hi), 4)
+    jitter = round(min(rng.uniform(*r.jitter_m), max(0.0, spacing - delta), max(0.0, fit - spacing)), 4)
+    groups = {}
+    for g in (base.main, base.secondary):
+        a = ap[g.road]
+        station = round(a.entry_m - lead_gap[g.road], 4)
+        stations = []
+        for i in range(counts[g.road]):
+            if i:
+                station = round(station - max(delta, round(spacing + jitter * rng.uniform(-1.0, 1.0), 4)), 4)
+            stations.append(station)
+        groups[g.road] = RoadGroup(g.road, counts[g.road], lead_station_m=stations[0] if stations else 0.0,
+                                   spacing_m=spacing, stations_m=tuple(stations))
+    v_cruise = round(rng.uniform(*r.v_cruise_mps), 4)
+    v_srz = round(rng.uniform(*r.v_srz_mps), 4)
+    seed = rng.integer(*r.seed)
+    far = max((ap[g.road].length_m + ap[g.road].exit_m - s) % ap[g.road].length_m
+              for g in groups.values() for s in g.stations())
+    max_dur = max(r.duration_min_s, r.duration_factor * far / min(v_cruise, v_srz) + r.duration_per_car_s * total)
+    sc = replace(base, name=f"sweep-{r.master_seed}-{k}", seed=seed, duration_s=0.0,
+                 max_duration_s=round(max_dur, 1), main=groups[main], secondary=groups[sec])
+    sc = sc.with_car("limits", v_cruise_mps=v_cruise, v_srz_mps=v_srz)
+    try:
+        sc.validate()
+    except ScenarioError:
+        return None
+    return Draw(k, sc, spacing, jitter, lead_gap[main], lead_gap[sec], v_cruise, v_srz, attempt)
+
+
+def generate(ranges: Ranges, k: int) -> Draw:
+    """Scenario k of the sweep: a pure function of (ranges, k), re-drawn until it validates."""
+    base = _load_base(ranges.base)
+    return _generate(ranges, k, base, _approaches(base))
+
+
+def _generate(ranges: Ranges, k: int, base: Scenario, ap: dict[str, _Approach]) -> Draw:
+    if k < 0:
+        raise SweepError(f"run index must be >= 0, got {k}")
+    rng = _Rng(ranges.master_seed, k)
+    for attempt in range(1, MAX_ATTEMPTS + 1):
+        draw = _draw_once(ranges, base, ap, rng, k, attempt)
+        if draw is not None:
+            return draw
+    raise SweepError(f"run {k}: no valid scenario in {MAX_ATTEMPTS} draws: the ranges cannot be satisfied")
+
+
+def generate_all(ranges: Ranges, runs: Iterable[int]) -> list[Draw]:
+    """The draws of the given run indices (the base scenario is loaded once)."""
+    base = _load_base(ranges.base)
+    ap = _approaches(base)
+    return [_generate(ranges, k, base, ap) for k in runs]
+
+
+def _load_base(name: str) -> Scenario:
+    try:
+        return load_scenario(name)
+    except ScenarioError as exc:
+        raise SweepError(f"base scenario: {exc}") from None
+
+
+# --------------------------------------------------------------------------- running
+
+
+@dataclass(frozen=True)
+class Task:
+    run: int
+    controller: str
+    engine: str
+    scenario: Scenario
+
+
+def _count(v: Any) -> int | None:
+    """A report counter, whether the report gives a number, a list of episodes or a summary table."""
+    if v is None or isinstance(v, bool):
+        return None if v is None else int(v)
+    if isinstance(v, int | float):
+        return int(v)
+    if isinstance(v, dict):
+        for key in ("count", "total", "episodes"):
+            if key in v:
+                return _count(v[key])
+        return None
+    if isinstance(v, list | tuple):
+        return len(v)
+    return None
+
+
+def report_metrics(rep: dict) -> dict[str, Any]:
+    """The row's result columns from a report (fields a report lacks stay empty)."""
+    energy = rep.get("energy") or {}
+    return {"merge_completion_s": rep.get("merge_completion_s"), "sum_u2": energy.get("sum_u2"),
+            "battery_mAh": energy.get("battery_mAh"), "collisions": _count(rep.get("collisions")),
+            "near_misses": _count(rep.get("near_misses")),
+            "lateral_conflicts": _count(rep.get("lateral_conflicts")), "min_rear_gap_m": rep.get("min_rear_gap_m"),
+            "stalls": _count(rep.get("stalls")), "bound_violations": _count(rep.get("bound_violations")),
+            "zone_throughput_cps": rep.get("zone_throughput_cps"),
+            "zone_throughput_bound_cps": rep.get("zone_throughput_bound_cps"),
+            "all_merged": rep.get("all_merged")}
+
+
+def run_task(task: Task) -> dict[str, Any]:
+    """One (scenario, controller): the worker function of both backends. Never raises for a run
+    that fails: the exception becomes the result's ``error``."""
+    from sim_harness.engines import run_scenario
+
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {"run": task.run, "controller": task.controller, "error": "", "metrics": {}}
+    # the run's log warnings (the safety monitor's collisions, ...) are counted in its report; printed,
+    # a thousand runs would bury the progress bar
+    quiet = logging.NullHandler()
+    logging.getLogger().addHandler(quiet)
+    try:
+        with tempfile.TemporaryDirectory(prefix=f"udssc-sweep-{task.run}-") as tmp:
+            rep = run_scenario(task.scenario, controller=task.controller, engine=task.engine, out_dir=Path(tmp),
+                               duration_s=None, progress=False, record=False)
+        out["metrics"] = report_metrics(rep)
+    except Exception as exc:
+        out["error"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")[:500]
+    finally:
+        logging.getLogger().removeHandler(quiet)
+    out["wall_s"] = round(time.perf_counter() - t0, 3)
+    return out
+
+
+def _died(task: Task, why: str) -> dict[str, Any]:
+    return {"run": task.run, "controller": task.controller, "error": why, "metrics": {}, "wall_s": None}
+
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+def run_local(tasks: Sequence[Task], jobs: int, on_result: Progress, fn: Callable[[Task], dict] = run_task
+              ) -> list[dict[str, Any]]:
+    """Run tasks on a process pool, at most ``jobs`` in flight. When a worker dies, the pool is
+    replaced and the runs that were in flight are re-run alone (one of them killed it)."""
+    ctx = multiprocessing.get_context("spawn")  # no inherited threads or C state in the workers
+    results: dict[int, dict[str, Any]] = {}
+    suspects: list[int] = []
+
+    def deliver(i: int, res: dict[str, Any]) -> None:
+        results[i] = res
+        on_result(res)
+
+    todo = list(range(len(tasks)))[::-1]
+    while todo:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            flight: dict[Future, int] = {}
+            broken = False
+            while (todo or flight) and not broken:
+                while todo and len(flight) < jobs:
+                    i = todo.pop()
+                    flight[pool.submit(fn, tasks[i])] = i
+                done, _ = wait(flight, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = flight.pop(fut)
+                    try:
+                        deliver(i, fut.result())
+                    except BrokenProcessPool:
+                        broken = True
+                        suspects.append(i)
+                    except Exception as exc:  # the result did not come back (e.g. unpicklable)
+                        deliver(i, _died(tasks[i], f"{type(exc).__name__}: {exc}"[:500]))
+            if broken:
+                suspects.extend(flight.values())
+    for i in suspects:
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            try:
+                deliver(i, pool.submit(fn, tasks[i]).result())
+            except BrokenProcessPool:
+                deliver(i, _died(tasks[i], "worker process died (crash in the run)"))
+            except Exception as exc:
+                deliver(i, _died(tasks[i], f"{type(exc).__name__}: {exc}"[:500]))
+    return [results[i] for i in range(len(tasks))]
+
+
+def run_dask(tasks: Sequence[Task], scheduler: str | None, jobs: int, on_result: Progress,
+             fn: Callable[[Task], dict] = run_task) -> list[dict[str, Any]]:
+    """Run tasks on a Dask cluster: ``scheduler`` (an address), or a local one of ``jobs`` worker
+    processes with one thread each. A run whose worker keeps dying is a failed row."""
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise SweepError("--backend dask needs Dask: pip install 'udssc[sweep-dask]'") from None
+    with contextlib.ExitStack() as stack:
+        if scheduler:
+            client = stack.enter_context(Client(scheduler))
+        else:
+            cluster = stack.enter_context(LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
+                                                       dashboard_address=None))
+            client = stack.enter_context(Client(cluster))
+        token = uuid.uuid4().hex[:8]  # keys unique on a scheduler that several sweeps share
+        futures = {client.submit(fn, t, pure=False, key=f"udssc-sweep-{token}-{t.run}-{t.controller}"): i
+                   for i, t in enumerate(tasks)}
+        results: dict[int, dict[str, Any]] = {}
+        for fut in as_completed(list(futures), raise_errors=False):
+            i = futures[fut]
+            try:
+                results[i] = fut.result()
+            except Exception as exc:  # KilledWorker, lost connection: the run failed, the sweep goes on
+                results[i] = _died(tasks[i], f"{type(exc).__name__}: {exc}"[:500])
+            on_result(results[i])
+        return [results[i] for i in range(len(tasks))]
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def failure_reasons(row: dict[str, Any]) -> list[str]:
+    """Why a run counts as failed (empty: it passed). Bound violations count for the optimal
+    controller only: the baseline makes no promise about the bounds."""
+    if row.get("error"):
+        return ["error"]
+    why = [name for name in ("collisions", "lateral_conflicts", "stalls") if (row.get(name) or 0) > 0]
+    if row.get("all_merged") is not True:
+        why.append("not all merged")
+    if row["controller"] == "optimal" and (row.get("bound_violations") or 0) > 0:
+        why.append("bound_violations")
+    return why
+
+
+def build_rows(draws: Sequence[Draw], results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (scenario, controller), with the optimal row's saving against the same run's baseline."""
+    by_run = {d.run: d for d in draws}
+    rows = []
+    for res in results:
+        row: dict[str, Any] = dict.fromkeys(COLUMNS)
+        row.update(run=res["run"], controller=res["controller"], **by_run[res["run"]].params())
+        row.update(res.get("metrics") or {})
+        row["wall_s"], row["error"] = res.get("wall_s"), res.get("error", "")
+        rows.append(row)
+    base = {r["run"]: r for r in rows if r["controller"] == "baseline"}
+    for r in rows:
+        b = base.get(r["run"])
+        if r["controller"] == "optimal" and b and r["merge_completion_s"] and b["merge_completion_s"]:
+            r["saving"] = round(1 - r["merge_completion_s"] / b["merge_completion_s"], 6)
+    order = {c: i for i, c in enumerate(CONTROLLERS)}
+    rows.sort(key=lambda r: (r["run"], order.get(r["controller"], 99)))
+    return rows
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return str(v)
+
+
+def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """``sweep.csv``: the columns of :data:`COLUMNS`, empty cells for missing values."""
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(COLUMNS)
+        for r in rows:
+            w.writerow([_cell(r.get(c)) for c in COLUMNS])
+
+
+def write_failure(folder: Path, draw: Draw, controller: str, reasons: Sequence[str], *, engine: str,
+                  error: str = "") -> Path:
+    """``failures/run-<k>-<controller>.toml``: the scenario, loadable by ``udssc sim merge --scenario``;
+    checked to load back to the very scenario that failed."""
+    from sim_harness.merge import write_toml
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"run-{draw.run}-{controller}.toml"
+    write_toml(path, draw.scenario.to_toml_dict())
+    engine_flag = "" if engine == "full" else f" --engine {engine}"
+    header = [f"# udssc sim sweep: run {draw.run} ({draw.scenario.name}), controller {controller}: "
+              f"{', '.join(reasons)}",
+              f"# reproduce: udssc sim merge --scenario {path} --controller {controller}{engine_flag}"]
+    if error:
+        header.append(f"# error: {error}")
+    path.write_text("\n".join(header) + "\n" + path.read_text())
+    if load_scenario(path) != draw.scenario:
+        raise SweepError(f"{path}: does not load back to the scenario of run {draw.run}")
+    return path
+
+
+def density(row: dict[str, Any], road_length_m: float) -> float:
+    """Cars per metre of road (both loops)."""
+    return row["cars"] / road_length_m
+
+
+def plot_figures(rows: Sequence[dict[str, Any]], out: Path, road_length_m: float) -> list[Path]:
+    """``saving.png`` (merge time per controller and the optimal saving vs density, the seed's
+    18.7 % marked) and ``energy.png`` (sum u^2 vs density per controller)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"optimal": "tab:green", "baseline": "tab:gray"}
+    ok = [r for r in rows if not r.get("error")]
+    paths = []
+    fig, (ax_t, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for c in CONTROLLERS:
+        pts = [(density(r, road_length_m), r["merge_completion_s"]) for r in ok
+               if r["controller"] == c and r["merge_completion_s"] is not None]
+        if pts:
+            ax_t.scatter(*zip(*pts, strict=True), s=12, alpha=0.7, color=colors[c], label=c)
+    ax_t.set(xlabel="traffic density (cars per m of road)", ylabel="merge completion (s)",
+             title="travel time per controller")
+    ax_t.legend(loc="upper left")
+    pts = [(density(r, road_length_m), 100 * r["saving"]) for r in ok if r.get("saving") is not None]
+    if pts:
+        ax_s.scatter(*zip(*pts, strict=True), s=12, alpha=0.7, color=colors["optimal"], label="optimal vs baseline")
+    ax_s.axhline(100 * SEED_SAVING, color="tab:red", linestyle="--", label="seed, real cars: 18.7 %")
+    ax_s.axhline(0, color="black", linewidth=0.5)
+    ax_s.set(xlabel="traffic density (cars per m of road)", ylabel="travel-time saving (%)",
+             title="saving of the optimal controller (same scenario)")
+    ax_s.legend(loc="lower right")
+    fig.tight_layout()
+    paths.append(out / "saving.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    positive = False
+    for c in CONTROLLERS:
+        pts = [(density(r, road_length_m), r["sum_u2"]) for r in ok if r["controller"] == c and r["sum_u2"] is not None]
+        if pts:
+            ax.scatter(*zip(*pts, strict=True), s=12, alpha=0.7, color=colors[c], label=c)
+            positive = positive or any(p[1] > 0 for p in pts)
+    if positive:
+        ax.set_yscale("symlog", linthresh=1e-3)
+    ax.set(xlabel="traffic density (cars per m of road)", ylabel="Σ∫u² dt (m²/s³)", title="energy per controller")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    paths.append(out / "energy.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def write_outputs(out: Path, draws: Sequence[Draw], results: Sequence[dict[str, Any]], *, engine: str
+                  ) -> tuple[list[dict[str, Any]], list[Path]]:
+    """sweep.csv, the figures and the failure files; returns the rows and the failure files."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = build_rows(draws, results)
+    write_csv(out / "sweep.csv", rows)
+    by_run = {d.run: d for d in draws}
+    failures = []
+    fdir = out / "failures"
+    if fdir.is_dir():  # a previous sweep's failures would read as this one's
+        for old in fdir.glob("run-*.toml"):
+            old.unlink()
+    for r in rows:
+        why = failure_reasons(r)
+        if why:
+            failures.append(write_failure(fdir, by_run[r["run"]], r["controller"], why, engine=engine,
+                                          error=r.get("error") or ""))
+    city = draws[0].scenario.city() if draws else None
+    if city is not None:
+        length = sum(city.road(g.road).length_m for g in (draws[0].scenario.main, draws[0].scenario.secondary))
+        plot_figures(rows, out, length)
+    return rows, failures
+
+
+def summary(rows: Sequence[dict[str, Any]], wall_s: float, *, jobs: int, engine: str, backend: str) -> str:
+    """The end-of-sweep table: per controller, the safety counters and the failures."""
+    n = len(rows)
+    lines = [f"udssc sim sweep: {n} runs ({len({r['run'] for r in rows})} scenarios) in {wall_s:.1f} s wall, "
+             f"{3600 * n / max(wall_s, 1e-9):.0f} runs/h (engine {engine}, backend {backend}, {jobs} jobs)"]
+    table = [("controller", "runs", "failures", "errors", "collisions", "lat.confl", "stalls", "violations",
+              "merged", "median merge s", "median saving")]
+    for c in CONTROLLERS:
+        rs = [r for r in rows if r["controller"] == c]
+        if not rs:
+            continue
+        times = sorted(r["merge_completion_s"] for r in rs if r["merge_completion_s"] is not None)
+        savings = sorted(r["saving"] for r in rs if r.get("saving") is not None)
+
+        def total(key: str, rs: list[dict[str, Any]] = rs) -> str:
+            return str(sum(r.get(key) or 0 for r in rs))
+
+        table.append((c, str(len(rs)), str(sum(bool(failure_reasons(r)) for r in rs)),
+                      str(sum(bool(r.get("error")) for r in rs)), total("collisions"), total("lateral_conflicts"),
+                      total("stalls"), total("bound_violations"), str(sum(r.get("all_merged") is True for r in rs)),
+                      f"{times[len(times) // 2]:.2f}" if times else "-",
+                      f"{100 * savings[len(savings) // 2]:.1f} %" if savings else "-"))
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    lines += ["  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)) for row in table]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- command
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="udssc sim sweep",
+                                description="Randomized merge scenarios, every controller, in parallel: "
+                                            "sweep.csv, figures, and each failure as a scenario file.")
+    p.add_argument("--ranges", default=str(DEFAULT_RANGES),
+                   help="ranges TOML, a path or a name in sim_harness/sweeps/ (default: default)")
+    p.add_argument("--runs", type=int, help="scenarios (default: the ranges file's runs)")
+    p.add_argument("--master-seed", type=int, help="the seed every scenario is drawn from (default: ranges file)")
+    p.add_argument("--only", type=int, nargs="+", metavar="K",
+                   help="run only these scenario indices (each regenerated alone)")
+    p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, help="default: the ranges file's (both)")
+    p.add_argument("--engine", default=DEFAULT_ENGINE, help=f"simulation engine (default: {DEFAULT_ENGINE})")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs (default: the CPU count)")
+    p.add_argument("--backend", choices=("local", "dask"), default="local")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster of --jobs workers)")
+    p.add_argument("--out", type=Path, default=Path("out/sweep"), help="output folder (default: out/sweep)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def sweep_main(argv: list[str]) -> int:
+    """``udssc sim sweep``: 0 when every run passed, 3 when some failed (see failures/), 2 on bad input."""
+    from tqdm import tqdm
+
+    from sim_harness.engines import ENGINES
+
+    args = _parser().parse_args(argv)
+    try:
+        ranges = load_ranges(args.ranges)
+        ranges = replace(ranges, runs=args.runs if args.runs is not None else ranges.runs,
+                         master_seed=args.master_seed if args.master_seed is not None else ranges.master_seed,
+                         controllers=tuple(args.controllers) if args.controllers else ranges.controllers)
+        if ranges.runs < 1:
+            raise SweepError(f"--runs must be >= 1, got {ranges.runs}")
+        if args.jobs < 1:
+            raise SweepError(f"--jobs must be >= 1, got {args.jobs}")
+        if args.engine not in ENGINES:
+            raise SweepError(f"--engine must be one of {', '.join(ENGINES)}, got {args.engine!r}")
+        if args.scheduler and args.backend != "dask":
+            raise SweepError("--scheduler needs --backend dask")
+        runs = sorted(set(args.only)) if args.only else list(range(ranges.runs))
+        if runs[0] < 0:
+            raise SweepError(f"--only: run indices are >= 0, got {runs[0]}")
+        draws = generate_all(ranges, runs)
+    except SweepError as exc:
+        print(f"udssc sim sweep: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    from sim_harness.merge import write_toml
+
+    write_toml(args.out / "ranges.toml", ranges.to_toml_dict())  # the sweep, reproducible from its folder
+    tasks = [Task(d.run, c, args.engine, d.scenario) for d in draws for c in ranges.controllers]
+    failed = 0
+    with tqdm(total=len(tasks), desc="sweep", unit="run", disable=args.no_progress, file=sys.stderr) as bar:
+        def on_result(res: dict[str, Any]) -> None:
+            nonlocal failed
+            failed += bool(res.get("error"))
+            bar.update()
+            bar.set_postfix(errors=failed, refresh=False)
+
+        t0 = time.perf_counter()
+        try:
+            if args.backend == "dask":
+                results = run_dask(tasks, args.scheduler, args.jobs, on_result)
+            else:
+                results = run_local(tasks, args.jobs, on_result)
+        except SweepError as exc:
+            print(f"udssc sim sweep: {exc}", file=sys.stderr)
+            return 2
+        wall = time.perf_counter() - t0
+    rows, failures = write_outputs(args.out, draws, results, engine=args.engine)
+    print(summary(rows, wall, jobs=args.jobs, engine=args.engine, backend=args.backend))
+    print(f"outputs in {args.out}/: sweep.csv, saving.png, energy.png, ranges.toml"
+          + (f", {len(failures)} failure(s) in failures/" if failures else ", no failures"))
+    return 3 if failures else 0
+
