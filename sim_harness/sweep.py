@@ -572,10 +572,13 @@ def plot_figures(rows: Sequence[dict[str, Any]], out: Path, road_length_m: float
     paths = []
     fig, (ax_t, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5))
     for c in CONTROLLERS:
-        pts = [(density(r, road_length_m), r["merge_completion_s"]) for r in ok
-               if r["controller"] == c and r["merge_completion_s"] is not None]
-        if pts:
-            ax_t.scatter(*zip(*pts, strict=True), s=12, alpha=0.7, color=colors[c], label=c)
+        for failed in (False, True):  # a failed run that still merged (a collision, a stall): a cross
+            pts = [(density(r, road_length_m), r["merge_completion_s"]) for r in ok
+                   if r["controller"] == c and r["merge_completion_s"] is not None
+                   and bool(failure_reasons(r)) == failed]
+            if pts:
+                ax_t.scatter(*zip(*pts, strict=True), s=18 if failed else 12, alpha=0.7, color=colors[c],
+                             marker="x" if failed else "o", label=f"{c}, failed" if failed else c)
     ax_t.set(xlabel="traffic density (cars per m of road)", ylabel="merge completion (s)",
              title="travel time per controller")
     ax_t.legend(loc="upper left")
