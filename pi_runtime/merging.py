@@ -190,6 +190,15 @@ def plan_profile(distance_m: float, v0_mps: float, vf_mps: float, duration_s: fl
     return None
 
 
+def safe_gap_m(v_mps: float, v_lead_mps: float, delta_m: float, u_min_mps2: float, reaction_s: float) -> float:
+    """The centre gap below which a follower must brake: delta, plus what it closes on a car ahead
+    that is slower (both braking at u_min: (v^2 - v_l^2)/(2|u_min|), and the closing speed times
+    the reaction time). Equal speeds give exactly delta: the seed's constraint, unchanged."""
+    v, vl = max(v_mps, 0.0), max(v_lead_mps, 0.0)
+    closing = max(0.0, v - vl)
+    return delta_m + max(0.0, v * v - vl * vl) / (2.0 * -u_min_mps2) + closing * reaction_s
+
+
 def stop_accel(v_mps: float, distance_m: float, u_min_mps2: float) -> float:
     """Constant deceleration that stops within ``distance_m``, never harder than u_min (best effort)."""
     if v_mps <= 0:
@@ -300,6 +309,7 @@ class MergeParams:
     gap_margin_s: float = 0.5
     separation_margin_s: float = 0.0  # added to Delta in the merge-time recursion
     replan_tol_s: float = 1e-3
+    reaction_s: float = 0.06  # rear-end monitor: information set age (one tick) + tracking lag
 
 
 @dataclass
@@ -385,13 +395,20 @@ class MergeController:
         others = [o for cid, o in infos.items() if cid != self.car_id]
         lead = leader_gap(own, others, self.road.length_m if self.road.closed else None)
 
-        # Rear-end monitor (seed eq. rearend): brake whenever the car ahead is closer than delta.
-        if lead is not None and lead[1] < prm.delta_m:
-            if st.mode != "brake":
-                st.counters["rear_end_brakes"] += 1
-            st.mode, st.reason = "brake", f"rear-end gap {lead[1]:.3f} m < delta {prm.delta_m} m to {lead[0].car_id}"
-            st.plan = None  # re-plan from the new state once the gap is back
-            return Longitudinal(prm.bounds.u_min_mps2)
+        # Rear-end monitor (seed eq. rearend), outside every plan: brake whenever the car ahead is
+        # closer than delta plus the distance we close on it while braking at u_min (and while its
+        # information set is a tick old). delta alone is only enough while the car ahead keeps its
+        # profile; when it brakes for traffic ahead of it, a follower at road speed would otherwise
+        # close in by v^2/(2|u_min|) more (measured: 0.12 m centre gaps, overlapping footprints).
+        if lead is not None:
+            safe_m = safe_gap_m(v_ref_mps, lead[0].v_mps, prm.delta_m, prm.bounds.u_min_mps2, prm.reaction_s)
+            if lead[1] < safe_m:
+                if st.mode != "brake":
+                    st.counters["rear_end_brakes"] += 1
+                st.mode, st.reason = "brake", (f"rear-end gap {lead[1]:.3f} m < {safe_m:.3f} m (delta "
+                                               f"{prm.delta_m} m + closing) to {lead[0].car_id}")
+                st.plan = None  # re-plan from the new state once the gap is back
+                return Longitudinal(prm.bounds.u_min_mps2)
 
         if pos.region == "control":
             if prm.controller == "baseline":
