@@ -46,11 +46,13 @@ class MergeTime:
     t_m_s: float
     feasible: bool
     reason: str = ""  # "" | "infeasible: ..." ; why the separation cannot be met within v_min
+    t_sep_s: float | None = None  # the earliest entry the predecessor allows (None: no predecessor)
 
 
 def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, v_min_mps: float,
                v_max_mps: float, *, pred_t_m_s: float | None, same_road: bool, delta_m: float,
-               zone_length_m: float, margin_s: float = 0.0, u_max_mps2: float | None = None) -> MergeTime:
+               zone_length_m: float, margin_s: float = 0.0, u_max_mps2: float | None = None,
+               pred_t_f_s: float | None = None) -> MergeTime:
     """Corrected recursion (REFERENCE §6, seed eqs. condition1a/1b).
 
     t_i^m = max{ min{t_{i-1}^m + Delta, t0 + L/v_min}, t0 + L/v_i(t0), t0 + L/v_max },
@@ -66,6 +68,10 @@ def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, 
     cruise term t0 + L/v0 meaningless (L/v_min = 20 s of crawling, and every follower behind it):
     with ``u_max_mps2`` given, its earliest arrival is then accelerating at u_max to v_srz instead
     (a documented deviation from the seed, which only has cars entering at road speed).
+
+    ``pred_t_f_s``: the conflicting predecessor's announced exit from the merging zone. It is
+    t_{i-1}^m + S/v_srz when that car crosses at v_srz (Assumption 1), later when it had to cross
+    slower (see :meth:`MergeController._proceed`); the separation waits for the later of the two.
     """
     v0 = min(max(v0_mps, v_min_mps, 1e-3), v_max_mps)
     t_cruise = t0_s + distance_m / v0
@@ -76,11 +82,13 @@ def merge_time(t0_s: float, v0_mps: float, distance_m: float, v_srz_mps: float, 
         return MergeTime(max(t_cruise, t_fastest), True)
     gap = (delta_m if same_road else zone_length_m) / v_srz_mps + margin_s
     t_sep = pred_t_m_s + gap
+    if not same_road and pred_t_f_s is not None and pred_t_f_s > 0:
+        t_sep = max(t_sep, pred_t_f_s + margin_s)
     t_slowest = t0_s + distance_m / v_min_mps if v_min_mps > 0 else math.inf
     if t_sep > t_slowest:
         why = f"infeasible: separation needs t_m >= {t_sep:.3f} s but v_min allows at most {t_slowest:.3f} s"
-        return MergeTime(max(t_sep, t_cruise, t_fastest), False, why)
-    return MergeTime(max(min(t_sep, t_slowest), t_cruise, t_fastest), True)
+        return MergeTime(max(t_sep, t_cruise, t_fastest), False, why, t_sep)
+    return MergeTime(max(min(t_sep, t_slowest), t_cruise, t_fastest), True, "", t_sep)
 
 
 # --------------------------------------------------------------------------- energy-optimal profile
@@ -310,6 +318,8 @@ class MergeParams:
     separation_margin_s: float = 0.0  # added to Delta in the merge-time recursion
     replan_tol_s: float = 1e-3
     reaction_s: float = 0.06  # rear-end monitor: information set age (one tick) + tracking lag
+    hold_gap_m: float = 0.02  # lateral monitor: where a held car stops, short of the merging zone
+    lateral_margin_s: float = 0.05  # lateral monitor: the car in the zone must be out this long before we enter
 
 
 @dataclass
@@ -332,6 +342,7 @@ class MergeState:
     planned_pred_car_id: str = ""
     v0_mps: float = 0.0  # v_i(t_i^0), the speed at the control-zone entry
     p0_m: float = 0.0  # p_i(t_i^0): 0, or more for a pass that began inside the zone (a start there)
+    t_f_s: float = 0.0  # announced merging-zone exit when crossing slower than v_srz (0: t_m + S/v_srz)
     accepted_gap: bool = False
     in_pass: bool = False
     counters: dict[str, int] = field(default_factory=lambda: {"plans": 0, "retimed": 0, "infeasible": 0,
@@ -362,7 +373,10 @@ class MergeController:
     def info(self, now_s: float, pos: ZonePos | None, p_est_m: float, v_est_mps: float) -> InfoSet:
         """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), with the fields a follower needs."""
         st = self.state
-        t_f = st.t_m_s + (pos.zone.length_m / self.params.v_srz_mps if pos else 0.0) if st.t_m_s > 0 else 0.0
+        if st.t_f_s > 0:
+            t_f = st.t_f_s  # announced by _proceed: crossing slower than v_srz
+        else:
+            t_f = st.t_m_s + (pos.zone.length_m / self.params.v_srz_mps if pos else 0.0) if st.t_m_s > 0 else 0.0
         return InfoSet(car_id=self.car_id, t_s=max(now_s, 0.0), road=self.road_id, lane=self.lane,
                        zone_id=pos.zone.id if pos else "", region=pos.region if pos else "approach",
                        p_m=max(-1e3, min(1e3, p_est_m)), v_mps=max(-2.0, min(2.0, v_est_mps)),
@@ -410,6 +424,24 @@ class MergeController:
                 st.plan = None  # re-plan from the new state once the gap is back
                 return Longitudinal(prm.bounds.u_min_mps2)
 
+        # Lateral monitor (seed eq. lateral), outside every plan: a car of another road is inside the
+        # merging zone (slowed there by traffic ahead, as on a full loop): hold before the zone until
+        # it has left, whatever the plan says. Announced times cannot foresee a car stopped in the zone.
+        occupant = self._zone_occupant(pos, others)
+        if occupant is not None and pos.region in ("approach", "control"):
+            to_zone = pos.zone.control_length_m - pos.p_m
+            v = max(v_ref_mps, 0.0)
+            braking_m = v * v / (2.0 * -prm.bounds.u_min_mps2) + v * prm.reaction_s + prm.hold_gap_m
+            # it leaves before we arrive (the separation of the recursion, as planned): nothing to do
+            exit_s = (pos.zone.control_length_m + pos.zone.length_m - occupant.p_m) / max(occupant.v_mps, 0.01)
+            arrive_s = to_zone / max(v, 0.01)
+            if 0.0 <= to_zone <= braking_m + prm.hold_gap_m and exit_s + prm.lateral_margin_s > arrive_s:
+                if st.mode != "hold_lateral":
+                    st.counters["lateral_holds"] = st.counters.get("lateral_holds", 0) + 1
+                st.mode, st.reason = "hold_lateral", f"{occupant.car_id} of {occupant.road} is in the merging zone"
+                st.plan = None
+                return Longitudinal(stop_accel(v, max(to_zone - prm.hold_gap_m, 0.0), prm.bounds.u_min_mps2))
+
         if pos.region == "control":
             if prm.controller == "baseline":
                 return self._baseline_control(now_s, pos, v_ref_mps, own, others, lead)
@@ -417,6 +449,8 @@ class MergeController:
         if pos.region == "merge":
             st.mode = "merge"
             if prm.controller == "optimal":
+                if st.t_f_s > 0:  # proceeding: keep to the exit time announced in Y_i
+                    return Longitudinal(self._accelerate_to_srz(v_ref_mps))
                 return Longitudinal(self._toward(v_ref_mps, prm.v_srz_mps))
         # approach / exit / baseline in the merging zone: car following at road speed
         st.mode = "follow"
@@ -427,6 +461,11 @@ class MergeController:
     def _reset(self, zone_id: str) -> None:
         counters = self.state.counters
         self.state = MergeState(zone_id=zone_id, counters=counters)
+
+    def _zone_occupant(self, pos: ZonePos, others: list[InfoSet]) -> InfoSet | None:
+        """A car of another road inside this car's merging zone (by its latest Y), if any."""
+        return next((o for o in others if o.zone_id == pos.zone.id and o.road != self.road_id
+                     and o.region == "merge"), None)
 
     def _toward(self, v_mps: float, target_mps: float) -> float:
         """Approach a speed with a 0.5 s time constant, within [u_min, u_max]."""
@@ -476,6 +515,7 @@ class MergeController:
                 why = f"waiting for Y_{entry.i - 1} of the car ahead in the queue"
                 return self._yield(pos, v_mps, "wait_pred", why)
             pred_t_m = pred_info.t_m_s
+        pred_t_f = pred_info.t_f_s if pred_info is not None else None
         dist = pos.zone.control_length_m - pos.p_m
         if dist <= 1e-3:
             st.mode = "merge"
@@ -486,7 +526,7 @@ class MergeController:
         mt = merge_time(st.t0_s, st.v0_mps, pos.zone.control_length_m - st.p0_m, prm.v_srz_mps, b.v_min_mps,
                         b.v_max_mps, pred_t_m_s=pred_t_m, same_road=entry.j == 1, delta_m=prm.delta_m,
                         zone_length_m=pos.zone.length_m, margin_s=prm.separation_margin_s,
-                        u_max_mps2=b.u_max_mps2)
+                        u_max_mps2=b.u_max_mps2, pred_t_f_s=pred_t_f)
         st.feasible = mt.feasible
         if not mt.feasible:
             st.counters["infeasible"] += 1
@@ -495,8 +535,8 @@ class MergeController:
         # the profile starts from the current state; plan_profile re-times t_m later if it must
         plan = plan_profile(dist, max(v_mps, 0.0), prm.v_srz_mps, max(mt.t_m_s - now_s, 1e-3), bounds)
         if plan is None:
-            st.t_m_s = mt.t_m_s
-            return self._yield(pos, v_mps, "yield", mt.reason or "no profile within the bounds reaches the zone")
+            return self._proceed_or_hold(now_s, pos, v_mps, dist, mt)
+        st.t_f_s = 0.0
         st.counters["plans"] += 1
         st.counters["retimed"] += int(plan.retimed)
         st.plan, st.plan_t_s, st.plan_p_m = plan, now_s, pos.p_m
@@ -504,6 +544,38 @@ class MergeController:
         st.t_m_s = now_s + plan.duration_s
         st.reason = mt.reason
         return self._follow_plan(now_s, pos, v_mps)
+
+    def _proceed_or_hold(self, now_s: float, pos: ZonePos, v_mps: float, dist_m: float,
+                         mt: MergeTime) -> Longitudinal:
+        """No energy-optimal arc reaches (L, v_srz) within the bounds from here: the car is too close
+        to the merging zone to reach v_srz (it was held, braked or placed there) or too slow.
+
+        Never a deadlock: hold before the zone only until the predecessor's separation time, then
+        proceed at up to u_max toward v_srz, announcing the real arrival t_m and the (later) exit
+        t_f in Y_i, so a conflicting follower waits for that exit (see ``merge_time``)."""
+        prm, st = self.params, self.state
+        b = prm.bounds
+        v = max(v_mps, 0.0)
+        t_arrive = now_s + crossing_time(dist_m, v, b.u_max_mps2, prm.v_srz_mps)
+        if mt.t_sep_s is not None and t_arrive < mt.t_sep_s:
+            st.t_m_s = mt.t_sep_s
+            return self._yield(pos, v_mps, "yield", f"no profile reaches the zone: holding until the separation "
+                                                    f"time {mt.t_sep_s:.2f} s")
+        if st.mode != "proceed":
+            st.counters["proceeds"] = st.counters.get("proceeds", 0) + 1
+        st.mode, st.plan, st.feasible = "proceed", None, False
+        st.t_m_s = t_arrive
+        st.t_f_s = now_s + crossing_time(dist_m + pos.zone.length_m, v, b.u_max_mps2, prm.v_srz_mps)
+        st.reason = (f"no profile reaches (L, v_srz) from v = {v:.3f} m/s, {dist_m:.3f} m before the zone: "
+                     f"proceeding at up to u_max, exit at {st.t_f_s:.2f} s")
+        return Longitudinal(self._accelerate_to_srz(v))
+
+    def _accelerate_to_srz(self, v_mps: float) -> float:
+        """u_max up to v_srz (what crossing_time assumes for the announced t_m and t_f), then hold it."""
+        prm = self.params
+        if v_mps < prm.v_srz_mps - 1e-3:
+            return prm.bounds.u_max_mps2
+        return self._toward(v_mps, prm.v_srz_mps)
 
     def _follow_plan(self, now_s: float, pos: ZonePos, v_mps: float) -> Longitudinal:
         st = self.state

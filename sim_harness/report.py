@@ -12,6 +12,8 @@ Safety and sweep fields of the report (top level, SI units):
   truth pose) overlap. Centre distances are not enough: cars are longer than wide.
 - ``near_misses``: episodes in which two footprints come closer than ``near_miss_m`` (0.02 m)
   without overlapping at any sample of the episode (an approach that ends in overlap is a collision).
+- ``safety_events``: every collision and near-miss episode (the first MAX_EVENTS): kind, the pair,
+  the time the footprints were closest and their separation then (negative: overlap depth).
 - ``lateral_conflicts``: episodes of two cars *of different roads* inside the merging zone at once
   (seed eq. lateral; same-road cars delta apart may share it), first pass.
 - ``min_rear_gap_m``: smallest centre-to-centre distance along the lane to a car ahead (same road,
@@ -47,6 +49,7 @@ from sim_harness.footprint import separations_m
 from sim_harness.vehicle_model import load_vehicle_model
 
 REPORT_SCHEMA = "udssc.merge.report/1"
+MAX_EVENTS = 100  # safety_events listed in a report (all are counted)
 NEAR_MISS_M = 0.02  # footprints closer than this (without overlapping) are a near miss
 STALL_SPEED_MPS = 0.01
 STALL_S = 5.0
@@ -170,13 +173,14 @@ def footprint_episodes(results: list[VehicleResult], city: CityMap, length_m: fl
     separation: farther apart two rectangles cannot come that close."""
     n = len(results)
     if n < 2:
-        return {"collisions": 0, "near_misses": 0}
+        return {"collisions": 0, "near_misses": 0, "safety_events": []}
     xs = np.array([r.trace.x for r in results], dtype=float)
     ys = np.array([r.trace.y for r in results], dtype=float)
     yaws = np.array([_yaw(r.trace, city) for r in results])
     ia, ib = np.triu_indices(n, 1)
     reach2 = (math.hypot(length_m, width_m) + near_miss_m) ** 2
     collisions = near = 0
+    events: list[dict] = []  # each episode: kind, the pair, when it was closest and how close
     for c0 in range(0, len(ia), _PAIR_CHUNK):
         a, b = ia[c0:c0 + _PAIR_CHUNK], ib[c0:c0 + _PAIR_CHUNK]
         cand = (xs[a] - xs[b]) ** 2 + (ys[a] - ys[b]) ** 2 <= reach2  # (pairs, samples)
@@ -198,7 +202,20 @@ def footprint_episodes(results: list[VehicleResult], city: CityMap, length_m: fl
         starts[:, 1:] &= ~close[:, :-1]
         label = np.cumsum(starts, axis=1) + (np.arange(len(rows)) * (shape[1] + 1))[:, None]
         near += int(starts.sum()) - len(np.unique(label[overlap]))
-    return {"collisions": collisions, "near_misses": near}
+        sep_full = np.full(shape, np.inf)
+        sep_full[row, k] = sep
+        for r_i, pair_row in enumerate(rows):
+            for first, last in _runs(close[r_i]):
+                i_min = first + int(np.argmin(sep_full[r_i, first:last + 1]))
+                if len(events) < MAX_EVENTS:
+                    events.append({"kind": "collision" if overlap[r_i, first:last + 1].any() else "near_miss",
+                                   "a": results[int(a[pair_row])].trace.car_id,
+                                   "b": results[int(b[pair_row])].trace.car_id,
+                                   "t_s": round(float(results[0].trace.t[i_min]), 3),
+                                   "separation_m": round(float(sep_full[r_i, i_min]), 4)})
+    events.sort(key=lambda e: (e["t_s"], e["a"], e["b"]))
+    return {"collisions": collisions, "near_misses": near, "safety_events": events}
+
 
 
 def pairwise_metrics(results: list[VehicleResult], city: CityMap, length_m: float, width_m: float,

@@ -168,6 +168,12 @@ def test_an_approach_that_ends_in_overlap_is_one_collision_and_a_separate_brush_
     b = _free_trace("b", TF, XA + gap, np.zeros_like(TF))
     m = _metrics(a, b)
     assert m["collisions"] == 2 and m["near_misses"] == 1
+    # each episode listed: its kind, the pair, when the footprints were closest and how close
+    events = m["safety_events"]
+    assert [e["kind"] for e in events] == ["collision", "near_miss", "collision"]
+    assert {(e["a"], e["b"]) for e in events} == {("a", "b")}
+    assert 2.0 <= events[0]["t_s"] < 3.0 and events[0]["separation_m"] < 0
+    assert 5.0 <= events[1]["t_s"] < 5.5 and 0 < events[1]["separation_m"] < 0.02
 
 
 def test_the_recorded_yaw_decides_whether_footprints_overlap() -> None:
