@@ -31,12 +31,20 @@ from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from protocol.serial import PROTOCOL_VERSION, StreamDecoder, encode_frame
 from protocol.serial_messages import Ack, Configure, Hello, Nack, Ping, RequestHello, Telemetry
-from sim_harness.firmware import EmulatedFirmware
+from sim_harness.firmware import EmulatedFirmware, EmulatedFleet
 from sim_harness.merge import SUBSTEP_S, _attach_reference, _mainframe_config, _Progress, _record
 from sim_harness.report import CarTrace, build_report
 from sim_harness.scenario import Scenario
 from sim_harness.vehicle_model import load_vehicle_model
-from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
+from sim_harness.world import (
+    Battery,
+    BatteryParams,
+    Body,
+    MocapParams,
+    VirtualMocap,
+    battery_current_a,
+    unicycle_step,
+)
 
 
 class MemoryLink:
@@ -76,9 +84,9 @@ class MemoryLink:
         self._ping_token = (self._ping_token + 1) & 0xFFFFFFFF
         return self.send(Ping(self._ping_token))
 
-    def receive(self) -> None:
+    def receive(self, data: bytes) -> None:
         """Decode what the firmware sent; answer the hello with Configure (as the link does)."""
-        for dec in self.decoder.feed(self.fw.read_output()):
+        for dec in self.decoder.feed(data):
             msg = dec.msg
             if isinstance(msg, Telemetry):
                 self.telemetry = msg
@@ -167,6 +175,13 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
     )
 
 
+def _sync_bodies(cars: list[FastCar], x: np.ndarray, y: np.ndarray, yaw: np.ndarray, v: np.ndarray,
+                 drawn_mah: np.ndarray) -> None:
+    for i, c in enumerate(cars):
+        c.body.x_m, c.body.y_m, c.body.yaw_rad, c.body.v_mps = float(x[i]), float(y[i]), float(yaw[i]), float(v[i])
+        c.battery.drawn_mah = float(drawn_mah[i])
+
+
 def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore, mocap: VirtualMocap, *,
           dt: float, substeps: int, duration: float, track_m: float, progress: bool) -> dict:
     zone = city.merging_zones[0]
@@ -177,6 +192,13 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
     max_steps = round(sc.max_duration_s / dt)
     entry = {c.car_id: city.first_entry_station(c.road, c.start_station_m) for c in cars}
     telemetry_ms = {c.car_id: 1000 // c.cfg.serial.telemetry_hz for c in cars}
+    firmware_fleet = EmulatedFleet([c.firmware for c in cars])
+    battery_params = cars[0].battery.params
+    x = np.array([c.body.x_m for c in cars])
+    y = np.array([c.body.y_m for c in cars])
+    yaw = np.array([c.body.yaw_rad for c in cars])
+    v = np.zeros(len(cars))
+    drawn_mah = np.array([c.battery.drawn_mah for c in cars])
     infos_prev: list[z.InfoSet] = []
     telemetry_prev: list[z.CarTelemetry] = []
     all_done_step: int | None = None
@@ -186,17 +208,21 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
     bar = _Progress(max_steps if duration <= 0 else round(duration / dt), enabled=progress)
     while step < max_steps:
         step += 1
-        # 1. firmware + bodies, 1 kHz substeps
+        # 1. firmware + bodies, 1 kHz substeps: one C call for the fleet's firmware, the bodies and
+        #    batteries as arrays (the world's own functions); the Body objects are synced for mocap
         for k in range(substeps):
             ts = (step - 1) * dt + (k + 1) * SUBSTEP_S
-            for c in cars:
-                vl, vr, pwm_l, pwm_r = c.firmware.step_wheels(SUBSTEP_S)
-                c.body.integrate(vl, vr, track_m, SUBSTEP_S)
-                c.battery.step((pwm_l, pwm_r), (vl, vr), SUBSTEP_S)
-            mocap.capture(ts, bodies)
+            firmware_fleet.step(SUBSTEP_S)
+            w = firmware_fleet.wheels
+            x, y, yaw, v, _ = unicycle_step(x, y, yaw, w[:, 0], w[:, 1], track_m, SUBSTEP_S)
+            drawn_mah += battery_current_a(battery_params, w[:, 2:4], w[:, 0:2]) * SUBSTEP_S / 3.6
+            if mocap.due(ts):
+                _sync_bodies(cars, x, y, yaw, v, drawn_mah)
+                mocap.capture(ts, bodies)
+        _sync_bodies(cars, x, y, yaw, v, drawn_mah)
         t = round(step * dt, 9)
-        for c in cars:
-            c.link.receive()
+        for c, data in zip(cars, firmware_fleet.take_outputs(), strict=True):
+            c.link.receive(data)
         # 2. the mainframe: mocap poses, then what the cars published in the previous step
         for frame in mocap.deliver(t):
             c = cars[frame.car_index]

@@ -284,3 +284,50 @@ class EmulatedFirmware:
             if due > 0:
                 self._advance(due / TICK_HZ)
                 done += due
+
+
+class EmulatedFleet:
+    """Several pty-less :class:`EmulatedFirmware` stepped together: one C call per substep for the
+    whole fleet (``emu_step_fleet``), the wheels as one (cars, 4) array [v_left, v_right, pwm_left,
+    pwm_right] for the world's vectorized kinematics, and each car's output bytes per step."""
+
+    TX_STRIDE = 16384
+
+    def __init__(self, firmwares: list[EmulatedFirmware]) -> None:
+        import numpy as np
+
+        if not firmwares or any(f.use_pty or not f._emu for f in firmwares):
+            raise TargetError("EmulatedFleet needs started, pty-less emulators")
+        self.firmwares = firmwares
+        lib = firmwares[0]._lib
+        assert lib is not None
+        self._lib = lib
+        n = len(firmwares)
+        lib.emu_step_fleet.restype = None
+        lib.emu_step_fleet.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_uint32, ctypes.c_uint32,
+                                       ctypes.c_void_p, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_void_p]
+        self._emus = (ctypes.c_void_p * n)(*[f._emu for f in firmwares])
+        self._tx = (ctypes.c_uint8 * (n * self.TX_STRIDE))()
+        self._tx_len = np.zeros(n, np.uint32)
+        self.wheels = np.zeros((n, 4), np.float64)
+        self._n = n
+
+    def step(self, dt_s: float) -> None:
+        """Advance every emulator by dt_s (a whole number of 0.5 ms ticks); updates ``wheels``."""
+        ticks = round(dt_s * TICK_HZ)
+        if abs(ticks - dt_s * TICK_HZ) > 1e-9:
+            raise TargetError(f"fleet substep {dt_s} s is not a whole number of firmware ticks")
+        if int(self._tx_len.max(initial=0)) > self.TX_STRIDE - 64 * ticks:
+            raise TargetError("fleet output buffer full: call take_outputs() every step")
+        self._lib.emu_step_fleet(self._emus, self._n, ticks, self._tx, self.TX_STRIDE,
+                                 self._tx_len.ctypes.data, self.wheels.ctypes.data)
+
+    def take_outputs(self) -> list[bytes]:
+        """Each car's bytes sent since the last call (in car order)."""
+        out = []
+        base = ctypes.addressof(self._tx)
+        for i, n in enumerate(self._tx_len.tolist()):
+            out.append(ctypes.string_at(base + i * self.TX_STRIDE, n) if n else b"")
+            self.firmwares[i]._tx_written += n
+        self._tx_len[:] = 0
+        return out

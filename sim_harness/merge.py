@@ -395,8 +395,10 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
 
 def _record(c: SimCar, city: CityMap, t: float) -> None:
     road = city.road(c.road)
-    proj = road.project(c.body.x_m, c.body.y_m, c.body.yaw_rad)
     tr = c.trace
+    # near the last station: the full-road search costs more than the rest of the record
+    proj = road.project(c.body.x_m, c.body.y_m, c.body.yaw_rad, near_s=c.last_station if tr.station else None,
+                        window_m=0.5 if tr.station else None)
     if tr.station:
         advance = road.advance(c.last_station, proj.station_m)
         if advance > road.length_m / 2:  # a small backwards move across the wrap

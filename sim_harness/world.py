@@ -13,6 +13,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,19 +34,26 @@ class Body:
     odometer_m: float = 0.0
 
     def integrate(self, v_left_mps: float, v_right_mps: float, track_m: float, dt_s: float) -> None:
-        # kinematics with the track width (REFERENCE §1 erratum): v = (vR + vL)/2, w = (vR - vL)/d
-        v = 0.5 * (v_left_mps + v_right_mps)
-        w = (v_right_mps - v_left_mps) / track_m
-        if abs(w) < 1e-9:
-            self.x_m += v * dt_s * math.cos(self.yaw_rad)
-            self.y_m += v * dt_s * math.sin(self.yaw_rad)
-        else:
-            yaw1 = self.yaw_rad + w * dt_s
-            self.x_m += v / w * (math.sin(yaw1) - math.sin(self.yaw_rad))
-            self.y_m -= v / w * (math.cos(yaw1) - math.cos(self.yaw_rad))
-        self.yaw_rad = wrap_angle(self.yaw_rad + w * dt_s)
-        self.v_mps, self.omega_radps = v, w
-        self.odometer_m += abs(v) * dt_s
+        x, y, yaw, v, w = unicycle_step(self.x_m, self.y_m, self.yaw_rad, v_left_mps, v_right_mps, track_m, dt_s)
+        self.x_m, self.y_m, self.yaw_rad = float(x), float(y), float(yaw)
+        self.v_mps, self.omega_radps = float(v), float(w)
+        self.odometer_m += abs(self.v_mps) * dt_s
+
+
+def unicycle_step(x_m: Any, y_m: Any, yaw_rad: Any, v_left_mps: Any, v_right_mps: Any, track_m: float,
+                  dt_s: float) -> tuple[Any, Any, Any, Any, Any]:
+    """The exact unicycle step for constant wheel speeds, for one body (floats) or a fleet (arrays):
+    the one kinematics of both engines. Returns (x, y, yaw, v, omega)."""
+    # kinematics with the track width (REFERENCE §1 erratum): v = (vR + vL)/2, w = (vR - vL)/d
+    v = 0.5 * (np.asarray(v_left_mps) + v_right_mps)
+    w = (np.asarray(v_right_mps) - v_left_mps) / track_m
+    yaw1 = yaw_rad + w * dt_s
+    straight = np.abs(w) < 1e-9
+    safe_w = np.where(straight, 1.0, w)
+    x = np.where(straight, x_m + v * dt_s * np.cos(yaw_rad), x_m + v / safe_w * (np.sin(yaw1) - np.sin(yaw_rad)))
+    y = np.where(straight, y_m + v * dt_s * np.sin(yaw_rad), y_m - v / safe_w * (np.cos(yaw1) - np.cos(yaw_rad)))
+    yaw = np.arctan2(np.sin(yaw1), np.cos(yaw1))
+    return x, y, yaw, v, w
 
 
 @dataclass(frozen=True)
@@ -83,16 +91,10 @@ class Battery:
     current_a: float = 0.0
 
     def motor_current_a(self, duty: float, speed_mps: float) -> float:
-        d = min(abs(duty) / 400.0, 1.0)
-        if d <= 0.0:
-            return 0.0
-        p = self.params
-        slip = max(0.0, 1.0 - abs(speed_mps) / (d * p.free_speed_mps))
-        return d * (p.motor_free_current_a + (p.motor_stall_current_a - p.motor_free_current_a) * slip)
+        return float(motor_currents_a(self.params, np.asarray(duty, float), np.asarray(speed_mps, float)))
 
     def step(self, pwm: tuple[int, int], speeds_mps: tuple[float, float], dt_s: float) -> None:
-        self.current_a = self.params.electronics_current_a + sum(
-            self.motor_current_a(d, v) for d, v in zip(pwm, speeds_mps, strict=True))
+        self.current_a = float(battery_current_a(self.params, np.asarray(pwm, float), np.asarray(speeds_mps, float)))
         self.drawn_mah += self.current_a * dt_s / 3.6
 
     @property
@@ -103,6 +105,19 @@ class Battery:
     def voltage_mv(self) -> float:
         p = self.params
         return p.empty_mv + (p.full_mv - p.empty_mv) * self.soc - 1000.0 * self.current_a * p.internal_resistance_ohm
+
+
+def motor_currents_a(p: BatteryParams, duty: np.ndarray, speed_mps: np.ndarray) -> np.ndarray:
+    """Current of motors at duty (-400..400) turning at speed (see :class:`Battery`), elementwise."""
+    d = np.minimum(np.abs(duty) / 400.0, 1.0)
+    slip = np.maximum(0.0, 1.0 - np.abs(speed_mps) / np.maximum(d * p.free_speed_mps, 1e-12))
+    return np.where(d > 0.0, d * (p.motor_free_current_a + (p.motor_stall_current_a - p.motor_free_current_a) * slip),
+                    0.0)
+
+
+def battery_current_a(p: BatteryParams, pwm: np.ndarray, speeds_mps: np.ndarray) -> np.ndarray:
+    """A car's current: electronics plus both motors; ``pwm``/``speeds_mps`` are (..., 2) arrays."""
+    return p.electronics_current_a + motor_currents_a(p, pwm, speeds_mps).sum(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -140,6 +155,10 @@ class VirtualMocap:
     rng: np.random.Generator
     _next_capture_s: float = 0.0
     _pending: list[MocapFrame] = field(default_factory=list)
+
+    def due(self, t_s: float) -> bool:
+        """A frame is to be captured at or before t_s (call :meth:`capture` then)."""
+        return self._next_capture_s <= t_s + 1e-12
 
     def capture(self, t_s: float, bodies: list[Body]) -> None:
         """Call at every integration substep: takes the frames whose capture time has come."""

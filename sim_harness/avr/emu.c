@@ -169,3 +169,19 @@ void emu_ground_truth(const emu_t *e, double *gt) {
 }
 
 uint32_t emu_ground_truth_len(void) { return GT_N; }
+
+/* A fleet's substep in one call (the in-process engine): run n ticks of each of `count`
+ * emulators; emulator i appends its output to tx + i * tx_stride at offset tx_len[i] (the caller
+ * empties it), and writes its wheel surface speeds and PWM to wheels[4 i .. 4 i + 3]. */
+void emu_step_fleet(emu_t **es, uint32_t count, uint32_t n, uint8_t *tx, uint32_t tx_stride, uint32_t *tx_len,
+                    double *wheels) {
+    for (uint32_t i = 0; i < count; i++) {
+        emu_t *e = es[i];
+        uint32_t used = tx_len[i];
+        tx_len[i] = used + emu_step(e, n, tx + (size_t)i * tx_stride + used, tx_stride - used);
+        wheels[4 * i + 0] = e->ms[0].speed_mps;
+        wheels[4 * i + 1] = e->ms[1].speed_mps;
+        wheels[4 * i + 2] = e->pwm[0];
+        wheels[4 * i + 3] = e->pwm[1];
+    }
+}
