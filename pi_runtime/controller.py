@@ -181,7 +181,7 @@ class CarController:
             pos_est = self.cmap.zone_pos(self.cfg.map.road, s_est)
             zone_queue = self.queues.get(pos.zone.id) if pos else None
             lc = self.merge.step(now_s, pos, self.vr.v_mps, _p(pos_est), est.v_mps, zone_queue,
-                                 self._fresh_infos(now_s))
+                                 self._fresh_infos(now_s), ref_t_s=now_s - dt)
             if lc.p_m is not None and pos is not None:
                 self.vr.set_state(max(lc.p_m - pos.p_m, 0.0), max(lc.v_mps or 0.0, 0.0))
             else:

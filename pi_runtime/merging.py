@@ -369,6 +369,7 @@ class MergeController:
         self.params = params
         self.road = cmap.road(road_id)
         self.state = MergeState()
+        self._ref_t_s = 0.0
 
     def info(self, now_s: float, pos: ZonePos | None, p_est_m: float, v_est_mps: float) -> InfoSet:
         """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), with the fields a follower needs."""
@@ -384,9 +385,13 @@ class MergeController:
                        t_m_s=max(st.t_m_s, 0.0), t_f_s=max(t_f, 0.0), feasible=st.feasible)
 
     def step(self, now_s: float, pos: ZonePos | None, v_ref_mps: float, p_est_m: float, v_est_mps: float,
-             queue: QueueSnapshot | None, infos: dict[str, InfoSet]) -> Longitudinal:
-        """One decision at ``now_s``. ``pos``/``v_ref`` are the virtual robot's, ``p_est``/``v_est`` the car's."""
+             queue: QueueSnapshot | None, infos: dict[str, InfoSet], ref_t_s: float | None = None) -> Longitudinal:
+        """One decision at ``now_s``. ``pos``/``v_ref`` are the virtual robot's state at ``ref_t_s``
+        (the previous tick; default now), ``p_est``/``v_est`` the car's. A plan starts from the
+        virtual robot's state at the time that state holds, so the reference is the closed form from
+        the entry (t_i^0, v_i(t_i^0)) and never stands still for a tick when it starts."""
         prm, st = self.params, self.state
+        self._ref_t_s = now_s if ref_t_s is None else ref_t_s
         if pos is None:
             st.mode = "cruise"
             return Longitudinal(self._toward(v_ref_mps, prm.v_cruise_mps))
@@ -398,7 +403,13 @@ class MergeController:
             # a new pass through this zone starts at the control-zone entry: t_i^0
             self._reset(pos.zone.id)
             st = self.state
-            st.in_pass, st.t0_s, st.v0_mps, st.p0_m = True, now_s, max(v_ref_mps, 0.0), pos.p_m
+            v0 = max(v_ref_mps, 0.0)
+            ref_t = self._ref_t_s
+            if v0 > 1e-3 and pos.p_m <= v0 * (now_s - ref_t) + 1e-9:
+                # crossed the entry during the last tick: t_i^0 is that crossing, p_i(t_i^0) = 0
+                st.in_pass, st.t0_s, st.v0_mps, st.p0_m = True, ref_t - pos.p_m / v0, v0, 0.0
+            else:  # the pass begins inside the zone (a start there)
+                st.in_pass, st.t0_s, st.v0_mps, st.p0_m = True, now_s, v0, pos.p_m
         elif pos.region in ("approach", "exit"):
             st.in_pass = False
             if prev_region == "merge":
@@ -533,15 +544,16 @@ class MergeController:
         # a car already below v_min (it was stopped or slowed) is only asked not to go lower
         bounds = Bounds(b.u_min_mps2, b.u_max_mps2, min(b.v_min_mps, max(v_mps, 0.0)), max(b.v_max_mps, v_mps))
         # the profile starts from the current state; plan_profile re-times t_m later if it must
-        plan = plan_profile(dist, max(v_mps, 0.0), prm.v_srz_mps, max(mt.t_m_s - now_s, 1e-3), bounds)
+        ref_t = self._ref_t_s  # the virtual robot's (dist, v) hold at ref_t, the previous tick
+        plan = plan_profile(dist, max(v_mps, 0.0), prm.v_srz_mps, max(mt.t_m_s - ref_t, 1e-3), bounds)
         if plan is None:
             return self._proceed_or_hold(now_s, pos, v_mps, dist, mt)
         st.t_f_s = 0.0
         st.counters["plans"] += 1
         st.counters["retimed"] += int(plan.retimed)
-        st.plan, st.plan_t_s, st.plan_p_m = plan, now_s, pos.p_m
+        st.plan, st.plan_t_s, st.plan_p_m = plan, ref_t, pos.p_m
         st.planned_pred_t_m_s, st.planned_pred_car_id = pred_t_m, (pred.car_id if pred else "")
-        st.t_m_s = now_s + plan.duration_s
+        st.t_m_s = ref_t + plan.duration_s
         st.reason = mt.reason
         return self._follow_plan(now_s, pos, v_mps)
 

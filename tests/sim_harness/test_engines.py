@@ -45,3 +45,15 @@ def test_that_both_engines_agree_on_the_demo_scenario(tmp_path: Path, controller
         assert abs(vf[cid]["tm"] - vq[cid]["tm"]) <= TICK_S, cid
     assert full["collisions"] == fast["collisions"]
     assert abs(full["merge_completion_s"] - fast["merge_completion_s"]) <= 0.1
+
+
+def test_that_the_commanded_reference_is_the_papers_closed_form_between_entry_and_merge(tmp_path: Path) -> None:
+    """Issue 11.7: between t_i^0 and t_i^m the reference equals eq. (decentral) from (t_i^0,
+    v_i(t_i^0)) to (t_i^m, v_srz) within 3 mm and 6 mm/s (the report measures it per car)."""
+    rep = run_scenario(load_scenario("merge"), controller="optimal", engine="fast", out_dir=tmp_path)
+    assert rep["all_merged"]
+    checked = [v for v in rep["vehicles"] if v["feasible"] and v["optimum_max_err_p_m"] is not None]
+    assert len(checked) == len(rep["vehicles"])  # every car planned once from its entry
+    for v in checked:
+        assert v["optimum_max_err_p_m"] <= 0.003, v["id"]
+        assert v["optimum_max_err_v_mps"] <= 0.006, v["id"]
