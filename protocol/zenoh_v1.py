@@ -15,6 +15,7 @@ import math
 import types
 import typing
 from collections import Counter
+from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any, ClassVar, Literal, TypeVar, get_args, get_origin
 
@@ -276,9 +277,17 @@ PAYLOAD_ERROR_KINDS = (
 T = TypeVar("T")
 
 
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
 def _to_jsonable(value: Any) -> Any:
+    if isinstance(value, float | int | str | bool) or value is None:
+        return value
     if is_dataclass(value):
-        return {f.name: _to_jsonable(getattr(value, f.name)) for f in fields(value)}
+        names = _FIELD_NAMES.get(type(value))
+        if names is None:
+            names = _FIELD_NAMES[type(value)] = tuple(f.name for f in fields(value))
+        return {n: _to_jsonable(getattr(value, n)) for n in names}
     if isinstance(value, tuple | list):
         return [_to_jsonable(v) for v in value]
     if isinstance(value, dict):
@@ -296,74 +305,122 @@ def _reject_constant(name: str) -> Any:
     raise PayloadError("not_finite", f"{name} is not a finite number")
 
 
-def _convert(value: Any, tp: Any, where: str, meta: dict) -> Any:
+Converter = Callable[[Any, str], Any]
+
+
+def _compile(tp: Any, meta: Mapping[str, Any]) -> Converter:
+    """A checking converter for one field type, built once per field (decoding runs hundreds of
+    times per second per car: the type is inspected here, not per value)."""
     origin = get_origin(tp)
     if origin is Literal:
-        if value not in get_args(tp) or isinstance(value, bool):
-            raise PayloadError("out_of_range", f"{where} = {value!r} is not one of {get_args(tp)}")
-        return value
+        allowed = get_args(tp)
+
+        def literal(value: Any, where: str) -> Any:
+            if value not in allowed or isinstance(value, bool):
+                raise PayloadError("out_of_range", f"{where} = {value!r} is not one of {allowed}")
+            return value
+        return literal
     if origin in (types.UnionType, typing.Union):
         args = [a for a in get_args(tp) if a is not type(None)]
-        if value is None and len(args) < len(get_args(tp)):
-            return None
-        return _convert(value, args[0], where, meta)
+        optional = len(args) < len(get_args(tp))
+        inner_conv = _compile(args[0], meta)
+
+        def union(value: Any, where: str) -> Any:
+            if value is None and optional:
+                return None
+            return inner_conv(value, where)
+        return union
     if origin is tuple:
-        if not isinstance(value, list):
-            raise PayloadError("wrong_type", f"{where} must be a list")
-        inner = get_args(tp)[0]
-        return tuple(_convert(v, inner, f"{where}[{i}]", {}) for i, v in enumerate(value))
+        item = _compile(get_args(tp)[0], {})
+
+        def tuple_of(value: Any, where: str) -> Any:
+            if not isinstance(value, list):
+                raise PayloadError("wrong_type", f"{where} must be a list")
+            return tuple(item(v, f"{where}[{i}]") for i, v in enumerate(value))
+        return tuple_of
     if origin is dict:
-        if not isinstance(value, dict):
-            raise PayloadError("wrong_type", f"{where} must be an object")
-        vt = get_args(tp)[1]
-        return {str(k): _convert(v, vt, f"{where}.{k}", {}) for k, v in value.items()}
+        val = _compile(get_args(tp)[1], {})
+
+        def dict_of(value: Any, where: str) -> Any:
+            if not isinstance(value, dict):
+                raise PayloadError("wrong_type", f"{where} must be an object")
+            return {str(k): val(v, f"{where}.{k}") for k, v in value.items()}
+        return dict_of
     if is_dataclass(tp):
-        return _from_dict(tp, value, where)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise PayloadError("wrong_type", f"{where} must be a boolean, got {type(value).__name__}")
-        return value
-    if tp is int:
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise PayloadError("wrong_type", f"{where} must be an integer, got {type(value).__name__}")
-    elif tp is float:
-        if not isinstance(value, int | float) or isinstance(value, bool):
-            raise PayloadError("wrong_type", f"{where} must be a number, got {type(value).__name__}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise PayloadError("not_finite", f"{where} is not finite")
-    elif tp is str:
-        if not isinstance(value, str):
-            raise PayloadError("wrong_type", f"{where} must be a string, got {type(value).__name__}")
-        if len(value) > 256:
-            raise PayloadError("out_of_range", f"{where} is longer than 256 characters")
-        return value
+        return lambda value, where: _from_dict(tp, value, where)
     lo, hi = meta.get("min"), meta.get("max")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise PayloadError("out_of_range", f"{where} = {value} is outside [{lo}, {hi}]")
-    return value
+
+    def check_range(value: Any, where: str) -> Any:
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise PayloadError("out_of_range", f"{where} = {value} is outside [{lo}, {hi}]")
+        return value
+    if tp is bool:
+        def boolean(value: Any, where: str) -> Any:
+            if not isinstance(value, bool):
+                raise PayloadError("wrong_type", f"{where} must be a boolean, got {type(value).__name__}")
+            return value
+        return boolean
+    if tp is int:
+        def integer(value: Any, where: str) -> Any:
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise PayloadError("wrong_type", f"{where} must be an integer, got {type(value).__name__}")
+            return check_range(value, where)
+        return integer
+    if tp is float:
+        def number(value: Any, where: str) -> Any:
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                raise PayloadError("wrong_type", f"{where} must be a number, got {type(value).__name__}")
+            value = float(value)
+            if not math.isfinite(value):
+                raise PayloadError("not_finite", f"{where} is not finite")
+            return check_range(value, where)
+        return number
+    if tp is str:
+        def string(value: Any, where: str) -> Any:
+            if not isinstance(value, str):
+                raise PayloadError("wrong_type", f"{where} must be a string, got {type(value).__name__}")
+            if len(value) > 256:
+                raise PayloadError("out_of_range", f"{where} is longer than 256 characters")
+            return value
+        return string
+    return check_range
 
 
-_HINTS: dict[type, dict[str, Any]] = {}
+@dataclass(frozen=True)
+class _Plan:
+    known: frozenset[str]
+    fields: tuple[tuple[str, Converter, bool], ...]  # name, converter, required
+
+
+_PLANS: dict[type, _Plan] = {}
+
+
+def _plan(cls: type) -> _Plan:
+    plan = _PLANS.get(cls)
+    if plan is None:
+        hints = typing.get_type_hints(cls)
+        fs = fields(cls)
+        plan = _PLANS[cls] = _Plan(
+            frozenset(f.name for f in fs) | {"schema"},
+            tuple((f.name, _compile(hints[f.name], dict(f.metadata)),
+                   f.default is MISSING and f.default_factory is MISSING) for f in fs))
+    return plan
 
 
 def _from_dict(cls: type[T], data: Any, where: str) -> T:
     if not isinstance(data, dict):
         raise PayloadError("wrong_type", f"{where} must be an object")
-    hints = _HINTS.get(cls)
-    if hints is None:
-        hints = _HINTS[cls] = typing.get_type_hints(cls)
-    known = {f.name for f in fields(cls)}
-    extra = set(data) - known - {"schema"}
-    if extra:
+    plan = _plan(cls)
+    if not plan.known.issuperset(data):
+        extra = set(data) - plan.known
         raise PayloadError("unknown_field", f"{where}: unknown field(s) {sorted(extra)}")
     kwargs = {}
-    for f in fields(cls):
-        if f.name not in data:
-            if f.default is MISSING and f.default_factory is MISSING:
-                raise PayloadError("missing_field", f"{where}: missing field {f.name!r}")
+    for name, conv, required in plan.fields:
+        if name not in data:
+            if required:
+                raise PayloadError("missing_field", f"{where}: missing field {name!r}")
             continue
-        kwargs[f.name] = _convert(data[f.name], hints[f.name], f"{where}.{f.name}", dict(f.metadata))
+        kwargs[name] = conv(data[name], f"{where}.{name}")
     return cls(**kwargs)
 
 
