@@ -28,6 +28,8 @@ def _merge_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="run at wall-clock speed (default: as fast as possible)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="keep the cars looping for S simulated seconds (default: until all have merged)")
+    p.add_argument("--max-duration", type=float, metavar="S",
+                   help="give up (and report) after S simulated seconds (default: scenario's max_duration_s)")
     p.add_argument("--cars-main", type=int, help="cars on the main road (default: scenario)")
     p.add_argument("--cars-secondary", type=int, help="cars on the secondary road (default: scenario)")
     p.add_argument("--spacing", type=float, metavar="M",
@@ -53,6 +55,8 @@ def merge_main(argv: list[str]) -> int:
         sc = sc.with_cars(args.cars_main, args.cars_secondary)
         if args.spacing is not None:
             sc = sc.with_spacing(args.spacing)
+        if args.max_duration is not None:
+            sc = dataclasses.replace(sc, max_duration_s=args.max_duration)
         if args.lead_stations is not None:
             sc = dataclasses.replace(
                 sc, main=dataclasses.replace(sc.main, lead_station_m=args.lead_stations[0], stations_m=None),
