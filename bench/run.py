@@ -13,7 +13,7 @@ from pathlib import Path
 from bench.core import REGISTRY, Result
 
 GROUP_MODULES = ("bench.firmware", "bench.serial_latency", "bench.runtime", "bench.zenoh_latency",
-                 "bench.coordinator", "bench.simulation")
+                 "bench.coordinator", "bench.simulation", "bench.sweep")
 OUT = Path(__file__).resolve().parent / "results.json"
 
 
