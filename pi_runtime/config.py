@@ -204,6 +204,27 @@ class IdmConfig:
 
 
 @dataclass(frozen=True)
+class MergingConfig:
+    """The merging controller's own margins (the rest of its parameters are ``limits`` and ``idm``)."""
+
+    hold_margin_m: float = 0.2  # a yielding car stops this far before the merging zone (> v_srz^2/(2 u_max))
+    reaction_s: float = 0.06  # rear-end monitor: information-set age (one tick) + tracking lag
+    hold_gap_m: float = 0.02  # lateral monitor: where a held car stops, short of the merging zone
+    lateral_margin_s: float = 0.05  # lateral monitor: a car in the zone must be out this long before we enter
+    replan_tol_s: float = 1e-3  # re-plan when the planned predecessor's t_m moved by more than this
+
+    def __post_init__(self) -> None:
+        _pos(self.hold_margin_m, "merging.hold_margin_m")
+        _req(self.hold_margin_m < 5, "merging.hold_margin_m", "must be < 5 m (did you pass centimetres?)")
+        for name in ("reaction_s", "lateral_margin_s", "replan_tol_s"):
+            v = getattr(self, name)
+            _req(math.isfinite(v) and 0 <= v <= 2.0, f"merging.{name}", f"must be in [0, 2] s, got {v}"
+                 + (" (did you pass milliseconds?)" if v > 2 else ""))
+        _req(math.isfinite(self.hold_gap_m) and 0 <= self.hold_gap_m < 0.5, "merging.hold_gap_m",
+             f"must be in [0, 0.5) m, got {self.hold_gap_m}")
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     rate_hz: float = 50.0
     clock: Literal["wall", "sim"] = "wall"
@@ -238,6 +259,7 @@ class CarConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     idm: IdmConfig = field(default_factory=IdmConfig)
+    merging: MergingConfig = field(default_factory=MergingConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
 
     def __post_init__(self) -> None:

@@ -627,12 +627,14 @@ class MergeController:
 def merge_params(cfg: CarConfig) -> MergeParams:
     """The merging parameters of a car, from its configuration (their one definition:
     ``limits`` and ``idm`` of :class:`pi_runtime.config.CarConfig`)."""
-    lim, i = cfg.limits, cfg.idm
+    lim, i, m = cfg.limits, cfg.idm, cfg.merging
     bounds = Bounds(lim.u_min_mps2, lim.u_max_mps2, lim.v_min_mps, lim.v_max_mps)
     return MergeParams(v_srz_mps=lim.v_srz_mps, v_cruise_mps=lim.v_cruise_mps, delta_m=lim.delta_m, bounds=bounds,
                        idm=IdmParams(i.a_max_mps2, i.b_mps2, i.headway_s, i.s0_m), car_length_m=cfg.vehicle.length_m,
                        controller=cfg.service.controller, gap_margin_s=i.gap_margin_s,
-                       separation_margin_s=lim.separation_margin_s)
+                       separation_margin_s=lim.separation_margin_s, hold_margin_m=m.hold_margin_m,
+                       replan_tol_s=m.replan_tol_s, reaction_s=m.reaction_s, hold_gap_m=m.hold_gap_m,
+                       lateral_margin_s=m.lateral_margin_s)
 
 
 def _own_entry(queue: QueueSnapshot | None, car_id: str, zone_id: str) -> QueueEntry | None:

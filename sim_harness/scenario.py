@@ -2,7 +2,7 @@
 
 Every car parameter comes from the car's own configuration (:class:`pi_runtime.config.CarConfig`):
 the scenario's ``[car]`` table has the same sections (``limits``, ``idm``, ``tracking``,
-``estimator``, ``vehicle``, ``serial``, ``service``) and is applied to every car, so a scenario
+``estimator``, ``merging``, ``vehicle``, ``serial``, ``service``) and is applied to every car, so a scenario
 can set anything a car can be configured with, and nothing is defined twice. (``[params]``,
 the older name of ``[car.limits]``, is still read.)
 
@@ -27,7 +27,7 @@ from protocol.citymap import CityMap, load_map
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SCHEMA = "udssc.scenario/1"
 MAX_CARS = 35  # the UDSSC fleet
-CAR_SECTIONS = ("serial", "vehicle", "limits", "tracking", "estimator", "idm", "service")
+CAR_SECTIONS = ("serial", "vehicle", "limits", "tracking", "estimator", "idm", "merging", "service")
 # per-car keys the simulator sets itself (one car's identity, port, endpoint, place, clock)
 _SIM_OWNED = {"service": {"clock", "controller"}}
 
