@@ -273,3 +273,71 @@ def test_crossing_time_from_a_stop_accelerates_then_cruises() -> None:
     assert crossing_time(0.5, 0.0, 0.3, 0.2) == pytest.approx(2 / 3 + (0.5 - 1 / 15) / 0.2)
     assert crossing_time(0.01, 0.0, 0.3, 0.2) == pytest.approx(math.sqrt(2 * 0.01 / 0.3))
     assert crossing_time(0.4, 0.2, 0.3, 0.2) == pytest.approx(2.0)
+
+
+# ------------------------------------------------------------------ the safety monitors and no deadlock (issue 11)
+
+
+def test_that_the_safe_gap_is_delta_at_equal_speeds_and_grows_with_the_closing_distance() -> None:
+    from pi_runtime.merging import safe_gap_m
+
+    assert safe_gap_m(0.3, 0.3, DELTA, -0.3, 0.06) == pytest.approx(DELTA)
+    assert safe_gap_m(0.2, 0.35, DELTA, -0.3, 0.06) == pytest.approx(DELTA)  # the car ahead is faster
+    # a stopped car ahead: delta + v^2/(2|u_min|) + v * reaction
+    assert safe_gap_m(0.3, 0.0, DELTA, -0.3, 0.06) == pytest.approx(DELTA + 0.15 + 0.018)
+
+
+def test_that_the_rear_end_monitor_brakes_early_for_a_stopped_car_ahead() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("b", cmap, "main", 0, params())
+    pos = zone_pos(cmap, "main", 0.0)
+    # 0.4 m ahead is more than delta, but closing at 0.3 m/s on a stopped car needs 0.3 + 0.15 + 0.018 m
+    out = mc.step(10.0, pos, 0.3, pos.p_m, 0.3, None, {"a": info("a", "main", "approach", pos.p_m + 0.4, 0.0)})
+    assert mc.state.mode == "brake" and out.u_mps2 == BOUNDS.u_min_mps2
+    # the same car ahead driving at our speed: delta is enough, no brake
+    mc2 = MergeController("b", cmap, "main", 0, params())
+    mc2.step(10.0, pos, 0.3, pos.p_m, 0.3, None, {"a": info("a", "main", "approach", pos.p_m + 0.4, 0.3)})
+    assert mc2.state.mode != "brake"
+
+
+def test_that_a_car_holds_before_the_zone_while_a_stopped_car_of_the_other_road_is_inside() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("s1", cmap, "secondary", 0, params())
+    entry = cmap.merging_zones[0].entry_for("secondary").merge_start_m
+    pos = zone_pos(cmap, "secondary", entry - 0.08)  # 8 cm before the merging zone, at 0.2 m/s
+    q = QueueSnapshot("merge1", 10.0, 2,
+                      (QueueEntry("m1", 1, 1, "main", 9.0), QueueEntry("s1", 2, 2, "secondary", 9.5)))
+    stopped_inside = info("m1", "main", "merge", L + 0.35, 0.0, t_m=8.0)  # (beyond the rear-end gap)
+    out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"m1": stopped_inside})
+    assert mc.state.mode == "hold_lateral" and out.u_mps2 < 0
+    assert pos.p_m + 0.2**2 / (2 * -out.u_mps2) <= L  # it stops before the merging zone
+    # the same car crossing at v_srz leaves before we arrive: the plan goes on
+    mc2 = MergeController("s1", cmap, "secondary", 0, params())
+    leaving = info("m1", "main", "merge", L + S - 0.02, V_SRZ, t_m=8.0)
+    mc2.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"m1": leaving})
+    assert mc2.state.mode != "hold_lateral"
+
+
+def test_that_a_car_too_close_to_reach_v_srz_proceeds_once_its_separation_allows_and_announces_its_exit() -> None:
+    cmap = load_map("merge")
+    mc = MergeController("m2", cmap, "main", 0, params())
+    pos = zone_pos(cmap, "main", 0.5 + L - 0.05)  # at rest 5 cm before the merging zone: no arc reaches v_srz
+    q = QueueSnapshot("merge1", 10.0, 2,
+                      (QueueEntry("s1", 1, 2, "secondary", 9.0), QueueEntry("m2", 2, 2, "main", 9.5)))
+    pred = info("s1", "secondary", "control", 0.5, 0.2, t_m=12.0)  # its separation: t >= 12 + S/v_srz + margin
+    out = mc.step(10.0, pos, 0.0, pos.p_m, 0.0, q, {"s1": pred})
+    assert mc.state.mode == "yield" and out.u_mps2 <= 0  # holds until the separation time (not forever)
+    out = mc.step(14.5, pos, 0.0, pos.p_m, 0.0, q, {"s1": pred})
+    assert mc.state.mode == "proceed" and out.u_mps2 == BOUNDS.u_max_mps2
+    y = mc.info(14.5, pos, pos.p_m, 0.0)
+    assert y.feasible is False and y.t_m_s > 14.5
+    assert y.t_f_s > y.t_m_s + S / V_SRZ  # it crosses slower than v_srz, and says so
+
+
+def test_that_a_conflicting_follower_waits_for_the_announced_exit() -> None:
+    late_exit = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=12.0, same_road=False, delta_m=DELTA,
+                           zone_length_m=S, pred_t_f_s=16.0)
+    on_time = merge_time(10.0, 0.2, L, V_SRZ, 0.05, 0.4, pred_t_m_s=12.0, same_road=False, delta_m=DELTA,
+                         zone_length_m=S, pred_t_f_s=12.0 + S / V_SRZ)
+    assert late_exit.t_m_s == pytest.approx(16.0)
+    assert on_time.t_m_s == pytest.approx(max(12.0 + S / V_SRZ, 10.0 + L / 0.2))
