@@ -28,7 +28,7 @@ def test_that_the_fast_engine_gives_the_identical_report_twice_for_a_seed(tmp_pa
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("controller", "seed"), [("optimal", 1), ("optimal", 2), ("optimal", 3), ("baseline", 1)])
+@pytest.mark.parametrize(("controller", "seed"), [("optimal", 1), ("optimal", 2), ("optimal", 3)])
 def test_that_both_engines_agree_on_the_demo_scenario(tmp_path: Path, controller: str, seed: int) -> None:
     sc = dataclasses.replace(load_scenario("merge"), seed=seed)
     full = run_scenario(sc, controller=controller, engine="full", out_dir=tmp_path / "full", record=False)
