@@ -32,7 +32,7 @@ from protocol.citymap import CityMap
 from protocol.serial import PROTOCOL_VERSION, StreamDecoder, encode_frame
 from protocol.serial_messages import Ack, Configure, Hello, Nack, Ping, RequestHello, Telemetry
 from sim_harness.firmware import EmulatedFirmware, EmulatedFleet
-from sim_harness.merge import SUBSTEP_S, _attach_reference, _mainframe_config, _Progress, _record
+from sim_harness.merge import SUBSTEP_S, _attach_reference, _mainframe_config, _Progress, _record, run_over
 from sim_harness.report import CarTrace, build_report
 from sim_harness.scenario import Scenario
 from sim_harness.vehicle_model import load_vehicle_model
@@ -270,10 +270,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         if done and all_done_step is None:
             all_done_step = step
         bar.update(step, t)
-        if duration > 0:
-            if t >= duration - 1e-9:
-                break
-        elif all_done_step is not None and step >= all_done_step + round(0.5 / dt):
+        if run_over(step, t, dt, duration, all_done_step):
             break
     bar.close()
     return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0}

@@ -90,7 +90,7 @@ class EmulatedFirmware:
         pty: bool = True,
     ) -> None:
         self.realtime = realtime
-        self.use_pty = pty  # False: bytes in and out through feed() / read_output() (in-process engine)
+        self.use_pty = pty  # False: bytes in through feed(), out through EmulatedFleet (in-process engine)
         self.model = model or load_vehicle_model()
         self._core_so, self._emu_so = Path(core_so), Path(emu_so)
         self.build_id = build_id
@@ -206,14 +206,6 @@ class EmulatedFirmware:
             if data and self._lib.emu_feed(self._emu, data, len(data)) != len(data):
                 raise TargetError("emulator receive queue overflowed (64 KiB)")
 
-    def read_output(self) -> bytes:
-        """The bytes the firmware has finished sending since the last call (no pty)."""
-        with self._lock:
-            out = bytes(self._pending)
-            self._tx_written += len(out)
-            self._pending.clear()
-            return out
-
     def _pull(self) -> None:
         assert self._lib
         if not self.use_pty:
@@ -240,15 +232,6 @@ class EmulatedFirmware:
                     raise TargetError(f"only {self._rx_total} of {host_bytes} host bytes arrived")
                 select.select([self._master], [], [], left)
                 self._pull()
-
-    def step_wheels(self, dt_s: float) -> tuple[float, float, int, int]:
-        """Lockstep step without a host-bytes wait, returning only (speed left, right, pwm left,
-        right): what the world integrates at every substep, without building a GroundTruth."""
-        self._advance(dt_s, truth=False)
-        assert self._lib and self._gt_buf is not None
-        self._lib.emu_ground_truth(self._emu, self._gt_buf)
-        g = self._gt_buf
-        return g[3], g[4], int(g[5]), int(g[6])
 
     def _advance(self, dt_s: float, truth: bool = True) -> GroundTruth | None:
         with self._lock:

@@ -384,13 +384,17 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
             lag = wall0 + t - time.perf_counter()
             if lag > 0:
                 time.sleep(lag)
-        if duration > 0:
-            if t >= duration - 1e-9:
-                break
-        elif all_done_step is not None and step >= all_done_step + round(0.5 / dt):
+        if run_over(step, t, dt, duration, all_done_step):
             break
     bar.close()
     return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0}
+
+
+def run_over(step: int, t: float, dt: float, duration: float, all_done_step: int | None) -> bool:
+    """The end of a run (both engines): the requested duration, or 0.5 s after every car merged."""
+    if duration > 0:
+        return t >= duration - 1e-9
+    return all_done_step is not None and step >= all_done_step + round(0.5 / dt)
 
 
 def _record(c: SimCar, city: CityMap, t: float) -> None:

@@ -176,9 +176,6 @@ class Scenario:
                 out.append((f"{prefix}{k + 1}", group.road, road.normalize(station)))
         return out
 
-    def validate_against_map(self) -> None:  # the older name
-        self.validate()
-
     def to_toml_dict(self) -> dict[str, Any]:
         """The scenario as a TOML document (``load_scenario`` reads it back to an equal Scenario)."""
         def group(g: RoadGroup) -> dict[str, Any]:
@@ -251,14 +248,19 @@ def scenario_from_dict(d: dict[str, Any], where: Path | str = "scenario") -> Sce
     return sc
 
 
-def load_scenario(path: str | Path = "merge") -> Scenario:
+def read_named_toml(path: str | Path, folder: Path, what: str, error: type[Exception]) -> tuple[dict, Path]:
+    """A TOML file by path, or by name in ``folder``; a missing or invalid file raises ``error``."""
     p = Path(path)
     if not p.exists():
-        p = SCENARIO_DIR / f"{path}.toml"
+        p = folder / f"{path}.toml"
     try:
-        d = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text()), p
     except FileNotFoundError:
-        raise ScenarioError(f"no scenario {path!r} (looked for {p})") from None
+        raise error(f"no {what} {str(path)!r} (looked for {p})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{p}: not valid TOML ({exc})") from None
+        raise error(f"{p}: not valid TOML ({exc})") from None
+
+
+def load_scenario(path: str | Path = "merge") -> Scenario:
+    d, p = read_named_toml(path, SCENARIO_DIR, "scenario", ScenarioError)
     return scenario_from_dict(d, p)

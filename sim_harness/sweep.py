@@ -30,7 +30,6 @@ import random
 import sys
 import tempfile
 import time
-import tomllib
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -39,7 +38,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from sim_harness.scenario import MAX_CARS, RoadGroup, Scenario, ScenarioError, load_scenario
+from sim_harness.scenario import MAX_CARS, RoadGroup, Scenario, ScenarioError, load_scenario, read_named_toml
 
 SWEEP_SCHEMA = "udssc.sweep/1"
 SWEEP_DIR = Path(__file__).resolve().parent / "sweeps"
@@ -165,15 +164,7 @@ def ranges_from_dict(d: dict[str, Any], where: str = "ranges") -> Ranges:
 
 def load_ranges(path: str | Path = DEFAULT_RANGES) -> Ranges:
     """Read a ranges file: a path, or a name in ``sim_harness/sweeps/``."""
-    p = Path(path)
-    if not p.exists():
-        p = SWEEP_DIR / f"{path}.toml"
-    try:
-        d = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise SweepError(f"no ranges file {str(path)!r} (looked for {p})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{p}: not valid TOML ({exc})") from None
+    d, p = read_named_toml(path, SWEEP_DIR, "ranges file", SweepError)
     return ranges_from_dict(d, str(p))
 
 
