@@ -35,7 +35,7 @@ class _Pty:
         self.slave_name = os.ttyname(slave)
         os.close(slave)  # no slave held open here: POLLHUP on the master then means "closed by the host"
         os.set_blocking(self.master, False)
-        tmp = link.with_name(link.name + ".tmp")
+        tmp = link.with_name(f".{link.name}.tmp")  # hidden: a port glob (ttyACM-b*) must not see it half-made
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         tmp.symlink_to(self.slave_name)
