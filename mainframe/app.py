@@ -58,6 +58,7 @@ log = logging.getLogger(__name__)
 PARTICIPANT = "mainframe"
 KEY_ALL_SIM = "udssc/v1/sim/**"
 _SIM_MOCAP_PREFIX = KEY_ALL_SIM_MOCAP.removesuffix("*")
+COALESCE_S = 0.002
 
 
 class Mainframe:
@@ -96,7 +97,7 @@ class Mainframe:
 
     def start(self) -> Mainframe:
         if self._session is None:
-            self._session = open_router(self.config.router)
+            self._session = open_router(self.config.router, self.config.security, cars=self.config.acl_cars())
         s = self._session
         # ordered(): every callback on the session's receive thread, in arrival order (zenoh_v1.ordered)
         self._subs.append(s.declare_subscriber(KEY_ALL_INFO, ordered(self._on_info)))
@@ -211,13 +212,20 @@ class Mainframe:
         pacer = Pacer(cfg.speed, self._stop)
         first: float | None = None
         start = 0.0
-        for log_ns, pose in iter_recorded_poses(cfg.path, self.decode_stats):
-            if not pacer.wait_until(log_ns):
-                return
-            if first is None:
-                first, start = pose.t_capture_s, self._wall()
-            t = start + (pose.t_capture_s - first) / cfg.speed
-            self._q.put(("pose", Pose(pose.car_id, t, pose.x_m, pose.y_m, pose.yaw_rad, pose.valid, pose.flags)))
+        try:
+            for log_ns, pose in iter_recorded_poses(cfg.path, self.decode_stats):
+                if not pacer.wait_until(log_ns):
+                    return
+                if first is None:
+                    first, start = pose.t_capture_s, self._wall()
+                t = start + (pose.t_capture_s - first) / cfg.speed
+                self._q.put(("pose", Pose(pose.car_id, t, pose.x_m, pose.y_m, pose.yaw_rad, pose.valid,
+                                          pose.flags)))
+        except (OSError, ValueError) as exc:
+            # the poses end here as at the end of the file: the gates flag the cars missing, they brake
+            self.counters["replay_failed"] += 1
+            log.error("replay source: %s unreadable, no more poses: %s", cfg.path, exc)
+            return
         log.info("replay source: end of %s", cfg.path)
 
     # ------------------------------------------------------------------ the loop
@@ -231,14 +239,21 @@ class Mainframe:
             raise
 
     def _run(self) -> None:
-        period = 1.0 / self.config.coordinator.queue_rate_hz
+        """Wall clock: poses are relayed as soon as they arrive; coordinator and safety step at
+        ``coordinator.step_rate_hz``. Lockstep: one step per SimClock (in :meth:`_handle`)."""
+        step_period = 1.0 / self.config.coordinator.step_rate_hz
         wall = self.config.clock == "wall"
+        next_step = self.now()
         while not self._stop.is_set():
-            timeout = max(self.core.next_queue_s - self.now(), 0.0) if wall else 0.2
+            timeout = max(next_step - self.now(), 0.0) if wall else 0.2
             try:
-                batch = [self._q.get(timeout=min(timeout, period))]
+                batch = [self._q.get(timeout=timeout)]
             except queue.Empty:
                 batch = []
+            if wall and batch:
+                # let the rest of a motion-capture frame arrive: one batch per frame, not a wake-up per
+                # pose (35 cars x 100 Hz); costs COALESCE_S of pose latency
+                time.sleep(COALESCE_S)
             while True:
                 try:
                     batch.append(self._q.get_nowait())
@@ -248,7 +263,12 @@ class Mainframe:
                 self._handle(ev)
             if wall:
                 now = self.now()
-                self._step(now)
+                if now >= next_step:
+                    self._step(now)
+                    next_step = max(next_step + step_period, now)
+                else:
+                    for pose in self.core.relay(now):
+                        self._put(key_pose(pose.car_id), pose)
 
     def _handle(self, ev: tuple) -> None:
         kind = ev[0]

@@ -41,18 +41,48 @@ def _install_stop_handlers(stop: Any) -> None:
 # ---------------------------------------------------------------------------- mainframe
 
 
-def mainframe_run(config: MainframeConfig, *, stop: threading.Event | None = None) -> int:
-    """Run the mainframe until ``stop`` is set (or SIGINT/SIGTERM)."""
+def mainframe_run(config: MainframeConfig, *, stop: threading.Event | None = None,
+                  foxglove: tuple[str, int] | None = None, web: tuple[str, int] | None = None,
+                  web_token: str | None = None) -> int:
+    """Run the mainframe until ``stop`` is set (or SIGINT/SIGTERM); with ``foxglove`` / ``web``
+    (host, port) also the Foxglove live view and the operator page, on the router's session."""
+    import zenoh
+
     from mainframe.app import Mainframe
 
     stop = stop or threading.Event()
-    with Mainframe(config) as mf:
+    try:
+        mf = Mainframe(config).start()
+    except zenoh.ZError as exc:
+        raise RouterOpenError(f"cannot open the router on {', '.join(config.router.listen)}: "
+                              f"{zenoh_error_text(exc)}") from exc
+    views: list[Any] = []
+    try:
+        try:
+            if foxglove is not None:
+                from mainframe.live import LiveView
+
+                views.append(LiveView(mf.session, mf.city, *foxglove).start())
+                print(f"Foxglove live view on ws://{foxglove[0]}:{views[-1].port}", flush=True)
+            if web is not None:
+                from mainframe.web.server import OperatorPage
+
+                views.append(OperatorPage(mf.session, mf.city, *web, token=web_token).start())
+                print(f"operator page on {views[-1].url}", flush=True)
+        except Exception as exc:  # LiveViewError / PageError: a port in use, a LAN address without a token
+            raise RouterOpenError(str(exc)) from exc
         _install_stop_handlers(stop.set)
         print(f"mainframe listening on {', '.join(config.router.listen)} (poses: {config.poses.source}, "
               f"clock: {config.clock})", flush=True)
         while not stop.wait(0.5):
             if mf.wait(0):  # the loop crashed
+                print("udssc mainframe: the mainframe loop crashed (see the log above); stopping",
+                      file=sys.stderr)
                 return 1
+    finally:
+        for view in reversed(views):
+            view.stop()
+        mf.stop()
     return 0
 
 
@@ -105,14 +135,59 @@ def main(argv: list[str]) -> int:
                    help="Zenoh endpoint to listen on (repeatable), overrides router.listen")
     p.add_argument("--map", help="bundled map name or .json file, overrides map")
     p.add_argument("--pose-source", choices=("mocap", "sim", "replay", "none"), help="overrides poses.source")
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
+                   help="serve the Foxglove live view (default 127.0.0.1:8765; layout: mainframe/foxglove/)")
+    p.add_argument("--web", nargs="?", const="127.0.0.1:8080", metavar="[HOST:]PORT",
+                   help="serve the operator web page (default 127.0.0.1:8080; a LAN address needs --web-token-file)")
+    p.add_argument("--web-token-file", type=Path, help="file holding the operator page's bearer token")
     a = p.parse_args(argv)
     try:
+        from mainframe.live import parse_host_port
+
         config = load_config(a.config) if a.config else MainframeConfig()
         config = config.with_overrides(listen=a.listen, map=a.map, pose_source=a.pose_source)
-    except (ConfigError, OSError) as exc:
+        check_startup(config)
+        foxglove = parse_host_port(a.foxglove) if a.foxglove else None
+        web = parse_host_port(a.web) if a.web else None
+        token = a.web_token_file.read_text().strip() if a.web_token_file else None
+    except (ConfigError, OSError, ValueError) as exc:  # MapError and RecordingError are ValueErrors
         print(f"udssc mainframe: {exc}", file=sys.stderr)
         return 2
-    return mainframe_run(config)
+    try:
+        return mainframe_run(config, foxglove=foxglove, web=web, web_token=token)
+    except RouterOpenError as exc:
+        print(f"udssc mainframe: {exc}", file=sys.stderr)
+        return 1
+
+
+class RouterOpenError(RuntimeError):
+    """The router could not listen where it was told (port in use, invalid endpoint, bad certificate)."""
+
+
+def check_startup(config: MainframeConfig) -> None:
+    """What can be checked before opening anything, with the file or key named: the map loads,
+    a replay source is a readable recording (its first record is read)."""
+    from protocol.citymap import MapError, load_map
+
+    try:
+        load_map(config.map)
+    except FileNotFoundError as exc:
+        raise MapError(f"map {config.map!r}: no such bundled map or file ({exc.filename})") from exc
+    except MapError as exc:
+        raise MapError(f"map {config.map!r}: {exc}") from exc
+    if config.poses.source == "replay":
+        from mainframe.recorder import RecordingError, read_messages
+
+        path = Path(config.poses.replay.path)
+        if not path.is_file():
+            raise RecordingError(f"poses.replay.path: no such recording {str(path)!r}")
+        next(iter(read_messages(path)), None)  # raises RecordingError when it is not an MCAP
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A ZError's message without the Rust source location it carries."""
+    text = str(exc)
+    return text.split(" at /", 1)[0].strip() if " at /" in text else text
 
 
 def _fleet_main(cmd: str, argv: list[str]) -> int:

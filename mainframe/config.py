@@ -61,6 +61,7 @@ class MocapConfig:
     hostname: str = "127.0.0.1"
     bodies: dict[str, str] = field(default_factory=dict)
     connect_timeout_s: float = 10.0
+    reconnect_period_s: float = 1.0  # after the server drops us: try again this often
     # 2D transform from the mocap world frame to the map frame (rotate by yaw, then translate)
     offset_x_m: float = 0.0
     offset_y_m: float = 0.0
@@ -70,6 +71,7 @@ class MocapConfig:
         _require(self.type in MOCAP_TYPES, "poses.mocap.type", f"must be one of {MOCAP_TYPES}, got {self.type!r}")
         _require(bool(self.hostname), "poses.mocap.hostname", "must not be empty")
         _finite_positive(self.connect_timeout_s, "poses.mocap.connect_timeout_s")
+        _finite_positive(self.reconnect_period_s, "poses.mocap.reconnect_period_s")
         for body, car in self.bodies.items():
             _require(valid_car_id(car), f"poses.mocap.bodies.{body}", f"car id {car!r}: {CAR_ID_PATTERN}")
         cars = list(self.bodies.values())
@@ -102,6 +104,7 @@ class PosesConfig:
     jump_margin_m: float = 0.05  # allowance for noise and marker swaps on top of max_speed · dt
     jump_confirm_frames: int = 5  # consistent frames after which a jumped body is accepted as moved
     missing_timeout_s: float = 0.1  # no observation for this long: the car's pose is flagged missing
+    forget_after_s: float = 30.0  # ... and after this long it is no longer published at all (the car is gone)
     mocap: MocapConfig = field(default_factory=MocapConfig)
     replay: ReplaySourceConfig = field(default_factory=ReplaySourceConfig)
 
@@ -115,6 +118,9 @@ class PosesConfig:
         _require(isinstance(self.jump_confirm_frames, int) and 1 <= self.jump_confirm_frames <= 1000,
                  "poses.jump_confirm_frames", f"must be an integer in [1, 1000], got {self.jump_confirm_frames!r}")
         _finite_positive(self.missing_timeout_s, "poses.missing_timeout_s")
+        _finite_positive(self.forget_after_s, "poses.forget_after_s")
+        _require(self.forget_after_s > self.missing_timeout_s, "poses.forget_after_s",
+                 f"must be longer than poses.missing_timeout_s ({self.missing_timeout_s} s)")
         _require(self.missing_timeout_s < 60, "poses.missing_timeout_s",
                  f"{self.missing_timeout_s} s is too long (milliseconds instead of seconds?)")
 
@@ -125,6 +131,7 @@ class CoordinatorConfig:
 
     seed: int = 0  # RNG that orders cars entering a control zone in the same step
     queue_rate_hz: float = 10.0  # QueueSnapshot republished at least this often
+    step_rate_hz: float = 50.0  # wall clock: entries, exits and safety this often (poses are relayed at once)
     require_liveliness: bool = True  # only cars holding a liveliness token get an identity
     exit_margin_m: float = 0.05  # a car must back out this far before the control-zone entry to lose its place
     roads: dict[str, str] = field(default_factory=dict)  # car id → road id until the car's InfoSet names one
@@ -132,6 +139,8 @@ class CoordinatorConfig:
     def __post_init__(self) -> None:
         _require(isinstance(self.seed, int), "coordinator.seed", f"must be an integer, got {self.seed!r}")
         _finite_positive(self.queue_rate_hz, "coordinator.queue_rate_hz")
+        _require(math.isfinite(self.step_rate_hz) and 10 <= self.step_rate_hz <= 1000, "coordinator.step_rate_hz",
+                 f"must be in [10, 1000] Hz, got {self.step_rate_hz}")
         _require(self.queue_rate_hz >= 10, "coordinator.queue_rate_hz",
                  f"the cars expect queue snapshots at >= 10 Hz, got {self.queue_rate_hz}")
         _require(math.isfinite(self.exit_margin_m) and 0 <= self.exit_margin_m < 1, "coordinator.exit_margin_m",
@@ -167,6 +176,46 @@ class FleetConfig:
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """mTLS and access control of the router (README "Security"); off while ca/cert/key are empty.
+
+    Relative paths in a TOML file are relative to that file (a service's working directory is /).
+    """
+
+    ca: str = ""  # the fleet CA certificate (udssc pki init)
+    cert: str = ""  # the mainframe's certificate (udssc pki issue mainframe)
+    key: str = ""
+    acl: bool = True  # Zenoh access control by certificate common name (mainframe/acl.py)
+    cars: tuple[str, ...] = ()  # car ids admitted; empty: the car ids of poses.mocap.bodies
+    operators: tuple[str, ...] = ("operator",)  # certificate names that may send fleet commands
+    simulators: tuple[str, ...] = ()  # certificate names of a lockstep world simulator; none in the lab
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.ca or self.cert or self.key)
+
+    def __post_init__(self) -> None:
+        for k in ("ca", "cert", "key"):
+            _require(isinstance(getattr(self, k), str), f"security.{k}", "must be a path (a string)")
+        if self.enabled:
+            for k in ("ca", "cert", "key"):
+                _require(bool(getattr(self, k)), f"security.{k}",
+                         "is missing: TLS needs security.ca, security.cert and security.key (udssc pki)")
+        else:
+            _require(not (self.cars or self.simulators), "security.ca",
+                     "security.cars/simulators are set but TLS is off: set security.ca, cert and key")
+        _require(isinstance(self.acl, bool), "security.acl", f"must be true or false, got {self.acl!r}")
+        for k in ("cars", "operators", "simulators"):
+            names = getattr(self, k)
+            _require(isinstance(names, tuple) and all(isinstance(n, str) and valid_car_id(n) for n in names),
+                     f"security.{k}", f"must be a list of certificate names ({CAR_ID_PATTERN}), got {names!r}")
+            _require(len(set(names)) == len(names), f"security.{k}", "lists a name twice")
+        roles = [*self.cars, *self.operators, *self.simulators, "mainframe"]
+        _require(len(set(roles)) == len(roles), "security.cars",
+                 "a name appears in two roles (cars, operators, simulators, 'mainframe')")
+
+
+@dataclass(frozen=True)
 class MainframeConfig:
     """Everything ``udssc mainframe`` needs; ``clock = "sim"`` makes it follow the lockstep SimClock."""
 
@@ -177,10 +226,21 @@ class MainframeConfig:
     coordinator: CoordinatorConfig = field(default_factory=CoordinatorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     fleet: FleetConfig = field(default_factory=FleetConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
     def __post_init__(self) -> None:
         _require(self.clock in CLOCKS, "clock", f"must be one of {CLOCKS}, got {self.clock!r}")
         _require(bool(self.map), "map", "must name a bundled map (e.g. 'merge') or a .json file")
+        if self.security.enabled:
+            for ep in self.router.listen:
+                _require(ep.startswith("tls/"), "router.listen",
+                         f"with [security] every endpoint must be 'tls/<host>:<port>', got {ep!r}")
+            _require(not self.security.acl or bool(self.acl_cars()), "security.cars",
+                     "access control admits no car: list the car ids (or map them in poses.mocap.bodies)")
+
+    def acl_cars(self) -> tuple[str, ...]:
+        """The car ids the access control admits: ``security.cars``, else the mocap bodies' cars."""
+        return self.security.cars or tuple(sorted(set(self.poses.mocap.bodies.values())))
 
     def with_overrides(self, *, listen: list[str] | None = None, map: str | None = None,
                        pose_source: str | None = None) -> MainframeConfig:
@@ -202,7 +262,7 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
         raise ConfigError(f"{where or 'top level'}: unknown key(s) {sorted(unknown)} (known: {sorted(known)})")
     nested = {
         "router": RouterConfig, "poses": PosesConfig, "coordinator": CoordinatorConfig, "safety": SafetyConfig,
-        "fleet": FleetConfig, "mocap": MocapConfig, "replay": ReplaySourceConfig,
+        "fleet": FleetConfig, "mocap": MocapConfig, "replay": ReplaySourceConfig, "security": SecurityConfig,
     }
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
@@ -228,9 +288,15 @@ def config_from_dict(data: dict[str, Any]) -> MainframeConfig:
 
 
 def load_config(path: str | Path) -> MainframeConfig:
-    """Read ``mainframe.toml``."""
+    """Read ``mainframe.toml``; relative ``security`` paths are taken from the file's folder."""
     try:
         data = tomllib.loads(Path(path).read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return config_from_dict(data)
+    cfg = config_from_dict(data)
+    sec = cfg.security
+    if sec.enabled:
+        base = Path(path).parent
+        sec = replace(sec, **{k: str(base / getattr(sec, k)) for k in ("ca", "cert", "key")})
+        cfg = replace(cfg, security=sec)
+    return cfg

@@ -72,6 +72,11 @@ class MainframeCore:
 
     # ------------------------------------------------------------------ the step
 
+    def relay(self, now_s: float) -> list[Pose]:
+        """Only the poses that arrived, gated and stamped (the wall-clock loop relays each batch at
+        once and runs :meth:`step` at its own rate: stepping per arrival cost most of a core)."""
+        return list(self._process_poses(now_s))
+
     def step(self, now_s: float) -> list[Output]:
         """Process what arrived, run coordinator and safety at ``now_s``; the messages to publish."""
         out: list[Output] = []

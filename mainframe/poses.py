@@ -49,6 +49,7 @@ class PoseGate:
         self.last_observation_s: float | None = None
         self.jumps = 0
         self.missing_count = 0
+        self.forgotten = False  # quiet for longer than forget_after_s: no longer published
 
     @property
     def last_good(self) -> tuple[float, float, float, float] | None:
@@ -63,6 +64,7 @@ class PoseGate:
         if not all(math.isfinite(v) for v in (x, y, yaw)):
             return self.missing(t_s)
         self.last_observation_s = t_s
+        self.forgotten = False
         yaw = math.atan2(math.sin(yaw), math.cos(yaw))
         if self._good is None or self._plausible(self._good, t_s, x, y):
             self._good = (t_s, x, y, yaw)
@@ -114,10 +116,17 @@ class PoseGates:
         return g.observe(pose.t_capture_s, pose.x_m, pose.y_m, pose.yaw_rad)
 
     def stale(self, now_s: float) -> list[Pose]:
-        """Missing poses for cars whose source went quiet; each reported once per call."""
+        """Missing poses for cars whose source went quiet; each reported once per call, and no more
+        once quiet for ``forget_after_s`` (a car taken off the mat is not "missing" for ever)."""
         out = []
         for g in self.gates.values():
-            if g.stale(now_s):
+            if g.stale(now_s) and g.last_observation_s is not None:
+                if now_s - g.last_observation_s > self._cfg.forget_after_s:
+                    if not g.forgotten:
+                        g.forgotten = True
+                        log.info("%s: no observation for %.0f s, no longer published", g.car_id,
+                                 now_s - g.last_observation_s)
+                    continue
                 out.append(g.missing(now_s))
         return out
 
@@ -260,6 +269,7 @@ class MocapStream:
         self._proc: Any = None
         self._conn: Any = None
         self.frames = 0
+        self.reconnects = 0
         self.last_child_pid: int | None = None
 
     def start(self) -> MocapStream:
@@ -294,40 +304,66 @@ class MocapStream:
                 if msg[0] == "error":
                     raise MocapConnectError(f"{where}: {msg[1]}")
         except (EOFError, OSError) as exc:
-            self.close()
+            self._end_child()
             raise MocapConnectError(f"{where}: the reader process died ({exc})") from None
         except MocapConnectError:
-            self.close()
+            self._end_child()
             raise
+
+    def _reconnect(self, why: str) -> Any:
+        """The server dropped us (or the child died): connect again every ``reconnect_period_s``
+        until it answers or we are closed; the gates flag the cars missing meanwhile. Returns the
+        new backend (double) or None (child), or None when closed."""
+        self.reconnects += 1
+        log.error("motion capture lost (%s): reconnecting every %.1f s", why, self._cfg.reconnect_period_s)
+        while not self._stop.wait(self._cfg.reconnect_period_s):
+            try:
+                if self._connect is not None:
+                    mc = _connect_in_thread(self._connect, self._cfg.type, {"hostname": self._cfg.hostname},
+                                            self._cfg.connect_timeout_s)
+                else:
+                    self._start_child()
+                    mc = None
+            except MocapConnectError as exc:
+                log.warning("motion capture still unreachable: %s", exc)
+                continue
+            log.info("motion capture reconnected")
+            return mc
+        return None
 
     def _read_backend(self, mc: MotionCaptureLike) -> None:
         while not self._stop.is_set():
             try:
                 mc.waitForNextFrame()
                 frame = frame_from_backend(mc, self._clock())
-            except Exception:
-                log.exception("motion capture read failed")
-                return
+            except Exception as exc:
+                if self._stop.is_set():
+                    return
+                new = self._reconnect(f"{type(exc).__name__}: {exc}")
+                if new is None:
+                    return
+                mc = new
+                continue
             self.frames += 1
             self._on_frame(frame)
 
     def _read_child(self) -> None:
-        while not self._stop.is_set():
+        while not self._stop.is_set() and self._conn is not None:
             try:
                 if not self._conn.poll(0.2):
                     continue
                 msg = self._conn.recv()
             except (EOFError, OSError):
-                if not self._stop.is_set():
-                    log.error("motion capture reader process ended")
-                return
+                if self._stop.is_set():
+                    return
+                self._end_child()
+                self._reconnect("the reader process ended")
+                continue
             if msg[0] == "frame":
                 self.frames += 1
                 self._on_frame(MocapFrame(msg[1], msg[2]))
 
-    def close(self) -> None:
-        """Stop reading; the child process is terminated (then killed) so none is left behind."""
-        self._stop.set()
+    def _end_child(self) -> None:
         if self._proc is not None:
             self._proc.terminate()
             self._proc.join(2.0)
@@ -338,6 +374,11 @@ class MocapStream:
         if self._conn is not None:
             self._conn.close()
             self._conn = None
+
+    def close(self) -> None:
+        """Stop reading; the child process is terminated (then killed) so none is left behind."""
+        self._stop.set()
+        self._end_child()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(1.0)
 

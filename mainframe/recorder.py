@@ -9,7 +9,13 @@ not a JSON object with a ``schema`` string is still recorded, on a schemaless ch
 sample carries one, else the receive time.
 
 The Zenoh callback only appends to an unbounded queue; one writer thread owns the file, so a
-slow disk never blocks Zenoh, and stopping drains the queue: written == received.
+slow disk never blocks Zenoh, and stopping drains the queue: written == received. No payload
+can stop the writer (a sample it cannot classify is recorded raw and counted).
+
+A recorder that dies without :meth:`Recorder.stop` (SIGKILL, power cut of the process) leaves
+no summary; the writer closes its chunk and hands it to the kernel every ``flush_period_s``
+(default 1 s), so at most the last period's samples are lost, and :func:`read_messages` reads
+such a file up to its last complete chunk.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ log = logging.getLogger(__name__)
 
 POSE_TOPICS = ("udssc/v1/pose/*", "udssc/v1/sim/mocap/*")
 RAW_ENCODING = "application/octet-stream"
+_FLUSH_DUE = ("", b"", 0, 0)  # what the writer's queue wait yields when nothing came before the flush
 
 
 def _json_type(tp: Any) -> dict[str, Any]:
@@ -100,8 +107,23 @@ class Recorder:
     """
 
     def __init__(self, session: Any, path: str | Path, key_expr: str = KEY_ALL, *,
-                 clock_ns: Callable[[], int] = time.time_ns) -> None:
+                 clock_ns: Callable[[], int] = time.time_ns, flush_period_s: float = 1.0,
+                 city: Any = None) -> None:
+        if not flush_period_s > 0:
+            raise ValueError(f"flush_period_s must be > 0, got {flush_period_s}")
         self.session = session
+        self.flush_period_s = flush_period_s
+        self.unclassified = 0  # samples whose JSON could not be read for a schema (recorded raw)
+        self.write_errors = 0
+        # with a city map: the same run as a Foxglove scene (well-known schemas) next to the contract's
+        # JSON, so the file opens with mainframe/foxglove/udssc-layout.json; not counted in `written`
+        self._scene: Any = None
+        if city is not None:
+            from mainframe.scene import SceneFeed
+
+            self._scene = SceneFeed(city)
+        self.scene_written = 0
+        self._scene_channels: dict[str, int] = {}
         self.path = Path(path)
         self.key_expr = key_expr
         self._clock_ns = clock_ns
@@ -140,6 +162,7 @@ class Recorder:
         self._file = self.path.open("wb")
         self._writer = Writer(self._file, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="udssc-recorder")
+        self._writer.flush()  # the header is on disk at once: even a file killed now is an MCAP
         self._t0 = time.monotonic()
         self._thread = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
         self._thread.start()
@@ -167,8 +190,9 @@ class Recorder:
             obj = json.loads(data)
             if isinstance(obj, dict) and isinstance(obj.get("schema"), str):
                 schema_name = obj["schema"]
-        except (ValueError, UnicodeDecodeError):
-            pass
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            # not JSON, or nested deeper than the parser's stack (a 100 KB "[[[[..." payload)
+            self.unclassified += 1
         key = (topic, schema_name)
         ch = self._channels.get(key)
         if ch is not None:
@@ -188,15 +212,48 @@ class Recorder:
 
     def _write_loop(self) -> None:
         seq = 0
+        next_flush = time.monotonic() + self.flush_period_s
         while True:
-            item = self._q.get()
+            try:
+                item = self._q.get(timeout=max(0.0, next_flush - time.monotonic()))
+            except queue.Empty:
+                item = _FLUSH_DUE
             if item is None:
                 return
-            topic, data, log_ns, pub_ns = item
-            self._writer.add_message(channel_id=self._channel(topic, data), log_time=log_ns, data=data,
-                                     publish_time=pub_ns, sequence=seq)
-            seq += 1
-            self._written += 1
+            if item is not _FLUSH_DUE:
+                topic, data, log_ns, pub_ns = item
+                try:
+                    self._writer.add_message(channel_id=self._channel(topic, data), log_time=log_ns, data=data,
+                                             publish_time=pub_ns, sequence=seq)
+                except Exception:  # the writer thread must outlive any sample (counted: written < received)
+                    self.write_errors += 1
+                    log.exception("recorder: could not write a sample on %s", topic)
+                    continue
+                seq += 1
+                self._written += 1
+                if self._scene is not None:
+                    self._write_scene(topic, data, log_ns)
+            if time.monotonic() >= next_flush:
+                # close the chunk and give it to the kernel: a SIGKILL loses at most one period
+                self._writer.flush()
+                next_flush = time.monotonic() + self.flush_period_s
+
+    def _write_scene(self, topic: str, data: bytes, log_ns: int) -> None:
+        try:
+            for sm in self._scene.messages_for(topic, data, log_ns):
+                ch = self._scene_channels.get(sm.topic)
+                if ch is None:
+                    sid = self._schemas.get(sm.schema_name)
+                    if sid is None:
+                        sid = self._schemas[sm.schema_name] = self._writer.register_schema(
+                            name=sm.schema_name, encoding=sm.schema_encoding, data=sm.schema_data)
+                    ch = self._scene_channels[sm.topic] = self._writer.register_channel(
+                        topic=sm.topic, message_encoding=sm.message_encoding, schema_id=sid)
+                self._writer.add_message(channel_id=ch, log_time=log_ns, data=sm.data, publish_time=log_ns)
+                self.scene_written += 1
+        except Exception:  # the scene is a view: it never costs a contract sample
+            self.write_errors += 1
+            log.exception("recorder: scene message for %s failed", topic)
 
     def stop(self) -> RecorderStats:
         """Stop receiving, write everything received, and close a complete, indexed file."""
@@ -233,13 +290,57 @@ class RecordedMessage:
     schema: str
 
 
+class RecordingError(ValueError):
+    """The file is not an MCAP recording at all (not even the header of one)."""
+
+
 def read_messages(path: str | Path, topics: tuple[str, ...] | None = None) -> Iterator[RecordedMessage]:
-    """Messages of a recording in log-time order; ``topics`` are fnmatch patterns (``*`` = one level)."""
+    """Messages of a recording in log-time order; ``topics`` are fnmatch patterns (``*`` = one level).
+
+    A file without its summary (the recorder was killed) is read from the start up to its last
+    complete chunk (:func:`salvage_messages`)."""
+    if not _has_summary(path):
+        yield from sorted(salvage_messages(path, topics), key=lambda m: m.log_time_ns)
+        return
     from mcap.reader import make_reader
 
     with Path(path).open("rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if topics is not None and not any(_topic_matches(channel.topic, t) for t in topics):
+                continue
+            yield RecordedMessage(channel.topic, message.log_time, message.data, schema.name if schema else "")
+
+
+def _has_summary(path: str | Path) -> bool:
+    from mcap.reader import make_reader
+
+    with Path(path).open("rb") as f:
+        try:
+            return make_reader(f).get_summary() is not None
+        except Exception:  # no footer, a cut footer, no magic: the seeking reader cannot use it
+            return False
+
+
+def salvage_messages(path: str | Path, topics: tuple[str, ...] | None = None) -> Iterator[RecordedMessage]:
+    """Every message of the complete records of a cut MCAP, in file order (a recording whose
+    process died before writing its summary). Raises :class:`RecordingError` if not even the
+    MCAP header is there."""
+    from mcap.reader import NonSeekingReader
+
+    with Path(path).open("rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise RecordingError(f"{path}: not an MCAP recording (no MCAP magic; {Path(path).stat().st_size} bytes)")
+        f.seek(0)
+        it = NonSeekingReader(f).iter_messages(log_time_order=False)
+        while True:
+            try:
+                schema, channel, message = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:  # the record the process was writing when it died
+                log.info("%s: cut recording, read up to its last complete record (%s)", path, exc)
+                return
             if topics is not None and not any(_topic_matches(channel.topic, t) for t in topics):
                 continue
             yield RecordedMessage(channel.topic, message.log_time, message.data, schema.name if schema else "")

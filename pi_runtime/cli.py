@@ -11,12 +11,16 @@ import logging
 import signal
 import sys
 import threading
+import time
+from collections.abc import Callable
+from typing import Any
 
 from pi_runtime.config import CarConfig, ConfigError, load_config
 from pi_runtime.link import FirmwareLink, LinkParams, PySerialTransport
 from pi_runtime.sdnotify import notify
 from pi_runtime.service import Service, ZenohIO
 from protocol import zenoh_v1 as z
+from protocol.citymap import load_map
 
 log = logging.getLogger("udssc.car")
 
@@ -27,25 +31,93 @@ def make_link(cfg: CarConfig) -> FirmwareLink:
                         ack_timeout_s=s.ack_timeout_s,
                         # lockstep: one request only (the firmware cannot answer before every car has
                         # joined, and a resend on a wall-clock timeout would make the byte stream vary)
-                        hello_timeout_s=cfg.service.sim_timeout_s * 12 if cfg.service.clock == "sim"
+                        # (on a simulated line with bit errors a hello can be lost: ask again soon)
+                        hello_timeout_s=cfg.service.sim_timeout_s * 12
+                        if cfg.service.clock == "sim" and not cfg.service.sim_telemetry_grace_s
                         else s.hello_timeout_s,
                         hello_attempts=0 if cfg.service.clock == "sim" else 4,
                         reconnect_period_s=s.reconnect_period_s)
     return FirmwareLink(lambda: PySerialTransport(s.port, s.baud), params)
 
 
-def run(cfg: CarConfig, stop: threading.Event | None = None) -> int:
-    """Run one car until ``stop`` is set (or SIGTERM); returns the exit code."""
+class StartupError(RuntimeError):
+    """The car cannot start as configured (its map or road, or its id is taken); says which."""
+
+
+def check_startup(cfg: CarConfig) -> None:
+    """Before opening anything: the map loads and has the car's road and lane."""
+    try:
+        city = load_map(cfg.map.name)
+    except (OSError, ValueError) as exc:
+        raise StartupError(f"map.name {cfg.map.name!r}: {exc}") from exc
+    try:
+        road = city.road(cfg.map.road)
+    except ValueError as exc:  # MapError names the roads it has
+        raise StartupError(f"map.road: {exc}") from exc
+    if not 0 <= cfg.map.start_station_m <= road.length_m:
+        raise StartupError(f"map.start_station_m {cfg.map.start_station_m} is off road {road.id!r} "
+                           f"(0 .. {road.length_m:.3f} m)")
+
+
+def open_session(make_conf: Callable[[], Any], stop: threading.Event, endpoints: list[str],
+                 attempt_s: float = 2.0) -> Any | None:
+    """Open the Zenoh client session, retrying until the router answers or ``stop`` is set.
+
+    One bounded attempt at a time (not Zenoh's retry-forever open, which blocks the main thread in
+    native code where SIGTERM cannot reach Python), and a warning per attempt, so an unreachable
+    router is visible in the journal. None if stopped first."""
     import zenoh
 
+    t0 = time.monotonic()
+    while not stop.is_set():
+        conf = make_conf()
+        conf.insert_json5("connect/timeout_ms", str(int(attempt_s * 1000)))
+        conf.insert_json5("connect/exit_on_failure", "true")
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            log.warning("router %s unreachable for %.0f s (%s); retrying", ", ".join(endpoints),
+                        time.monotonic() - t0, str(exc).split(" at /", 1)[0])
+            stop.wait(0.2)
+    return None
+
+
+def refuse_duplicate_id(session: Any, car_id: str, timeout_s: float = 1.0) -> None:
+    """Raise StartupError if a car with this id is already alive on the router: two cars with one
+    id would take each other's poses and queue places (one reached 0.6 m/s against v_max 0.4)."""
+    replies = list(session.liveliness().get(z.key_liveliness(car_id), timeout=timeout_s))
+    if any(r.ok is not None for r in replies):
+        raise StartupError(f"car id {car_id!r} is already alive on the router (another car or process has it); "
+                           "give every car its own id")
+
+
+def run(cfg: CarConfig, stop: threading.Event | None = None) -> int:
+    """Run one car until ``stop`` is set (or SIGTERM); returns the exit code."""
     stop = stop or threading.Event()
+    try:
+        check_startup(cfg)
+    except StartupError as exc:
+        log.error("%s", exc)
+        return 2
     link = make_link(cfg)
-    conf = z.make_config("client", connect=list(cfg.zenoh.connect), lease_ms=cfg.zenoh.lease_ms,
-                         keep_alive=cfg.zenoh.keep_alive)
+
+    def make_conf() -> Any:
+        return z.make_config("client", connect=list(cfg.zenoh.connect), lease_ms=cfg.zenoh.lease_ms,
+                             keep_alive=cfg.zenoh.keep_alive, tls=cfg.security.tls())
+
     link.start()
     code = 0
     try:
-        with zenoh.open(conf) as session:
+        session = open_session(make_conf, stop, list(cfg.zenoh.connect))
+        if session is None:
+            log.info("stopped before the router answered")
+            return 0
+        with session:
+            try:
+                refuse_duplicate_id(session, cfg.id)
+            except StartupError as exc:
+                log.error("%s", exc)
+                return 3
             io = ZenohIO(cfg, session)
             svc = Service(cfg, link, publish=io.publish)
             io.attach(svc)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
-from protocol.zenoh_v1 import CAR_ID_PATTERN, valid_car_id
+from protocol.zenoh_v1 import CAR_ID_PATTERN, TlsFiles, valid_car_id
 
 
 class ConfigError(ValueError):
@@ -68,6 +68,32 @@ class ZenohConfig:
             _req("/" in ep and ":" in ep, "zenoh.connect", f"endpoint {ep!r} must look like 'tcp/host:port'")
         _req(100 <= self.lease_ms <= 60_000, "zenoh.lease_ms", f"must be in [100, 60000] ms, got {self.lease_ms}")
         _req(1 <= self.keep_alive <= 100, "zenoh.keep_alive", f"must be in [1, 100], got {self.keep_alive}")
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """mTLS to a secured mainframe router: the fleet CA and this car's certificate and key
+    (``udssc pki issue car07``); off while all three are empty. The certificate's common name
+    must be the car id: the router's access control lets a car put only ``car/<its id>/**``.
+    Relative paths are relative to the config file."""
+
+    ca: str = ""
+    cert: str = ""
+    key: str = ""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.ca or self.cert or self.key)
+
+    def tls(self) -> TlsFiles | None:
+        """The files for ``make_config(tls=...)``, or None with security off."""
+        return TlsFiles(ca=self.ca, cert=self.cert, key=self.key) if self.enabled else None
+
+    def __post_init__(self) -> None:
+        if self.enabled:
+            for k in ("ca", "cert", "key"):
+                _req(bool(getattr(self, k)), f"security.{k}",
+                     "is missing: TLS needs security.ca, security.cert and security.key (udssc pki)")
 
 
 @dataclass(frozen=True)
@@ -233,6 +259,10 @@ class ServiceConfig:
     info_outside_hz: float = 1.0
     autostart: bool = False
     sim_timeout_s: float = 5.0
+    # lockstep: how long to wait for the step's telemetry frame before counting it lost (0: wait
+    # sim_timeout_s, i.e. never lost: a clean simulated line delivers every frame). A line with bit
+    # errors loses frames; then a short grace lets the car go on with older telemetry (see run_sim).
+    sim_telemetry_grace_s: float = 0.0
     ping_period_s: float = 1.0
 
     def __post_init__(self) -> None:
@@ -245,6 +275,8 @@ class ServiceConfig:
         _pos(self.info_outside_hz, "service.info_outside_hz")
         _req(self.info_outside_hz >= 1.0, "service.info_outside_hz", "must be >= 1 Hz (the coordinator needs it)")
         _pos(self.sim_timeout_s, "service.sim_timeout_s")
+        _req(math.isfinite(self.sim_telemetry_grace_s) and self.sim_telemetry_grace_s >= 0,
+             "service.sim_telemetry_grace_s", f"must be seconds >= 0, got {self.sim_telemetry_grace_s}")
         _pos(self.ping_period_s, "service.ping_period_s")
 
 
@@ -261,9 +293,15 @@ class CarConfig:
     idm: IdmConfig = field(default_factory=IdmConfig)
     merging: MergingConfig = field(default_factory=MergingConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
     def __post_init__(self) -> None:
         _req(isinstance(self.id, str) and valid_car_id(self.id), "id", f"{self.id!r}: {CAR_ID_PATTERN}")
+        if self.security.enabled:
+            for ep in self.zenoh.connect:
+                _req(ep.startswith("tls/"), "zenoh.connect",
+                     f"with [security] every endpoint must be 'tls/<host>:<port>' (host as in the router's "
+                     f"certificate), got {ep!r}")
         _req(self.limits.v_srz_mps * 1.0 <= self.vehicle.max_wheel_speed_mps, "limits.v_srz_mps",
              "exceeds vehicle.max_wheel_speed_mps")
         _req(self.limits.v_max_mps <= self.vehicle.max_wheel_speed_mps, "limits.v_max_mps",
@@ -341,4 +379,26 @@ def load_config(path: str | Path, *, car_id: str | None = None, port: str | None
         cfg = replace(cfg, serial=replace(cfg.serial, port=port))
     if connect:
         cfg = replace(cfg, zenoh=replace(cfg.zenoh, connect=tuple(connect)))
+    if cfg.security.enabled:
+        sec = replace(cfg.security, **{k: str(p.parent / getattr(cfg.security, k)) for k in ("ca", "cert", "key")})
+        _check_security_files(sec, cfg.id)
+        cfg = replace(cfg, security=sec)
     return cfg
+
+
+def _check_security_files(sec: SecurityConfig, car_id: str) -> None:
+    """Fail at start, naming the key, rather than with a TLS error or a car the router silently denies."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    for k in ("ca", "cert", "key"):
+        f = Path(getattr(sec, k))
+        _req(f.is_file(), f"security.{k}", f"{f} does not exist (make it with `udssc pki issue {car_id}`)")
+    try:
+        cert = x509.load_pem_x509_certificate(Path(sec.cert).read_bytes())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"security.cert: {sec.cert} is not a PEM certificate ({exc})") from None
+    cns = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
+    _req(cns == [car_id], "security.cert",
+         f"{sec.cert} is the certificate of {', '.join(map(str, cns)) or 'nobody'}, not of car {car_id!r} "
+         "(the router's access control would deny everything this car publishes)")

@@ -9,11 +9,13 @@ the information set and telemetry to publish). Time is always passed in.
 Safety state machine: ``idle`` -> (start with a fresh pose and link) -> ``running``; a stale
 pose or a stop/estop brakes the virtual robot at u_min (``stopping``) and then sends Stop
 (``stopped``); a lost firmware link stops at once; an incompatible firmware is a ``fault``
-that no start clears. Only a ``start`` command with a fresh pose and link resumes.
+that no start clears. A stop for stale information (pose, link) resumes by itself once it has
+been fresh again for 0.2 s; a commanded stop only with a ``start`` and a fresh pose and link.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections import Counter, deque
@@ -30,6 +32,23 @@ from protocol.citymap import CityMap, ZonePos, load_map
 from protocol.serial_messages import SetWheelSpeeds, Stop, Telemetry
 
 Command = SetWheelSpeeds | Stop
+
+# stops that end by themselves when what was missing returns (a command's or a fault's never do)
+AUTO_RESUME_REASONS = frozenset({"pose stale", "no pose", "firmware link lost"})
+RESUME_AFTER_TICKS = 10  # fresh pose and link for this many ticks in a row (0.2 s at 50 Hz)
+
+# a car whose information set is older than this (50 Hz in a zone, 1 Hz outside) has gone silent;
+# it is kept as a stopped obstacle until SILENT_FORGET_S, or until it publishes again
+SILENT_IN_ZONE_S = 0.3
+SILENT_OUTSIDE_S = 2.5
+SILENT_FORGET_S = 30.0
+
+# how far a time in a message may lie ahead of the car's clock (wall clocks are NTP-synchronised
+# to ~10 ms on the lab network; in simulation they are equal)
+MAX_CLOCK_AHEAD_S = 0.5
+# how far ahead of now a car may announce its merging time t_m (a 35-car queue at 1 car/s is
+# ~40 s; 10 minutes is no plan, it is a forged or broken message)
+MAX_PLAN_AHEAD_S = 600.0
 
 
 @dataclass(frozen=True)
@@ -102,14 +121,25 @@ class CarController:
         self._last_info_region = ""
         self._last_tel_t = -math.inf
         self._u_ref = 0.0
-        self.compute_times_s: deque[float] = deque(maxlen=5000)
+        self._fresh_ticks = 0  # consecutive ticks with a fresh pose and link while stopped (auto-resume)
+        # the last 500 ticks' compute times, what telemetry reports percentiles of; kept sorted too
+        # (sorting them for every telemetry message cost more than a tick's decision)
+        self.compute_times_s: deque[float] = deque(maxlen=500)
+        self._compute_sorted: list[float] = []
         self.last_estimate: Estimate | None = None
         self.last_firmware = FirmwareStatus()
 
     # ------------------------------------------------------------------ inputs
 
     def _take_inputs(self, inp: CarInputs) -> None:
+        # a time from the network later than ours by more than the clock tolerance is forged or from a
+        # broken clock: adopting it would poison the ordering (a snapshot "from the future" would
+        # outrank every real one) or the staleness checks (a pose that never ages)
+        latest_ok_s = inp.t_s + MAX_CLOCK_AHEAD_S
         for q in inp.queues:
+            if q.t_s > latest_ok_s:
+                self.counters["queue_from_future"] += 1
+                continue
             old = self.queues.get(q.zone_id)
             if old is not None and q.seq < old.seq and q.t_s <= old.t_s:
                 self.counters["queue_out_of_order"] += 1
@@ -117,6 +147,9 @@ class CarController:
             self.queues[q.zone_id] = q
         for info in inp.infos:
             if info.car_id == self.cfg.id:
+                continue
+            if info.t_s > latest_ok_s or info.t_m_s > latest_ok_s + MAX_PLAN_AHEAD_S:
+                self.counters["info_from_future"] += 1
                 continue
             # keep the newest two: a tick at t uses the newest one published before t (see _fresh_infos)
             prev = self.infos.get(info.car_id)
@@ -129,6 +162,9 @@ class CarController:
             if not p.valid:
                 self.counters["pose_invalid"] += 1
                 continue
+            if p.t_capture_s > latest_ok_s:
+                self.counters["pose_from_future"] += 1
+                continue
             self.counters[f"pose_{self.estimator.add_pose(p.t_capture_s, p.x_m, p.y_m, p.yaw_rad, inp.t_s)}"] += 1
 
     def _fresh_infos(self, now_s: float) -> dict[str, z.InfoSet]:
@@ -137,15 +173,22 @@ class CarController:
         In lockstep every car ticks at the same t_k in parallel: a faster car's Y(t_k) may or may
         not have arrived yet, so using it would make the run depend on process scheduling. Y(t_k-1)
         has always arrived (it was published before that car's SimReady of step k-1)."""
-        for cid in [c for c, i in self.infos.items() if now_s - i.t_s > 1.0]:
+        for cid in [c for c, i in self.infos.items() if now_s - i.t_s > SILENT_FORGET_S]:
             del self.infos[cid]
             self._older_infos.pop(cid, None)
         out = {}
         for cid, info in self.infos.items():
-            if info.t_s < now_s - 1e-9:
-                out[cid] = info
-            elif (older := self._older_infos.get(cid)) is not None:
-                out[cid] = older
+            chosen = info if info.t_s < now_s - 1e-9 else self._older_infos.get(cid)
+            if chosen is None:
+                continue
+            in_zone = chosen.region in ("control", "merge")
+            if now_s - chosen.t_s > (SILENT_IN_ZONE_S if in_zone else SILENT_OUTSIDE_S):
+                # its car went silent (process killed, link cut): its firmware has stopped it, so it is
+                # an obstacle standing where it last was (a car never reverses: for the cars behind, the
+                # last position is the conservative one) until it speaks again
+                chosen = replace(chosen, v_mps=0.0, v_ref_mps=0.0, u_ref_mps2=0.0)
+                self.counters["info_silent_ticks"] += 1
+            out[cid] = chosen
         return out
 
     # ------------------------------------------------------------------ the tick
@@ -176,9 +219,9 @@ class CarController:
             self._begin_stop("pose stale" if est.initialized else "no pose")
 
         s_est = self._station_of(est)
+        pos_est = self.cmap.zone_pos(self.cfg.map.road, s_est)  # once: merging and Y_i both use it
         if self.state == "running":
             pos = self.cmap.zone_pos(self.cfg.map.road, self.vr.s_m)
-            pos_est = self.cmap.zone_pos(self.cfg.map.road, s_est)
             zone_queue = self.queues.get(pos.zone.id) if pos else None
             lc = self.merge.step(now_s, pos, self.vr.v_mps, _p(pos_est), est.v_mps, zone_queue,
                                  self._fresh_infos(now_s), ref_t_s=now_s - dt)
@@ -201,12 +244,16 @@ class CarController:
                 self.vr.s_m, self.vr.v_mps = s_est, 0.0
         ref = self.vr.reference()
         err = math.hypot(ref.x_m - est.x_m, ref.y_m - est.y_m) if est.initialized else 0.0
-        info = self._info_due(now_s, est, s_est)
+        info = self._info_due(now_s, est, pos_est)
         tel_due = now_s - self._last_tel_t >= 1.0 / self.cfg.service.telemetry_pub_hz - 1e-9
         if tel_due:
             self._last_tel_t = now_s
         compute_s = self._perf() - t_start
-        self.compute_times_s.append(compute_s)
+        times = self.compute_times_s
+        if len(times) == times.maxlen:
+            del self._compute_sorted[bisect.bisect_left(self._compute_sorted, times[0])]
+        times.append(compute_s)
+        bisect.insort(self._compute_sorted, compute_s)
         return CarOutputs(self.state, command, info, tel_due, err, compute_s, est)
 
     # ------------------------------------------------------------------ pieces of the tick
@@ -253,6 +300,21 @@ class CarController:
                         checks = (("no fresh pose", pose_fresh), ("firmware link down", link_ok))
                         why = [w for w, ok in checks if not ok]
                         self.stop_reason = "start refused: " + ", ".join(why)
+        self._auto_resume(pose_fresh, link_ok)
+
+    def _auto_resume(self, pose_fresh: bool, link_ok: bool) -> None:
+        """A car stopped because its information went stale resumes by itself once the pose and the
+        link have been fresh for RESUME_AFTER_TICKS ticks in a row; one stopped by a command or a
+        fault waits for a start. The plan is recomputed from the car's state (merging)."""
+        if self.state == "stopped" and self.stop_reason in AUTO_RESUME_REASONS and pose_fresh and link_ok:
+            self._fresh_ticks += 1
+            if self._fresh_ticks >= RESUME_AFTER_TICKS:
+                self.state, self.stop_reason = "running", ""
+                self.vr.v_mps = 0.0
+                self.merge.state.plan = None
+                self.counters["auto_resumed"] += 1
+        else:
+            self._fresh_ticks = 0
 
     def _begin_stop(self, reason: str) -> None:
         if self.state == "running":
@@ -273,10 +335,10 @@ class CarController:
     def shutdown(self) -> None:
         self.state, self.stop_reason = "stopped", "shutdown"
 
-    def _info_due(self, now_s: float, est: Estimate, s_est: float) -> z.InfoSet | None:
-        """Y_i at 50 Hz in the zone, 1 Hz outside, and at once on every region change."""
+    def _info_due(self, now_s: float, est: Estimate, pos_est: ZonePos | None) -> z.InfoSet | None:
+        """Y_i at 50 Hz in the zone, 1 Hz outside, and at once on every region change (``pos_est``:
+        the estimate's place, as the tick computed it)."""
         cfg = self.cfg
-        pos_est = self.cmap.zone_pos(cfg.map.road, s_est)
         in_zone = pos_est is not None and pos_est.region in ("control", "merge")
         period = 0.0 if in_zone else 1.0 / cfg.service.info_outside_hz
         region = pos_est.region if pos_est else ""
@@ -303,7 +365,7 @@ class CarController:
             counters["fw_watchdog_trips"] = fw.telemetry.watchdog_trips
         if self.compute_times_s:
             # compute time of one tick (estimator + merging + tracking) over the last 500 ticks
-            recent = sorted(list(self.compute_times_s)[-500:])
+            recent = self._compute_sorted
             counters["tick_compute_us_p50"] = round(1e6 * recent[len(recent) // 2])
             counters["tick_compute_us_p99"] = round(1e6 * recent[min(len(recent) - 1, int(0.99 * len(recent)))])
         pose_fresh = est.initialized and not est.stale

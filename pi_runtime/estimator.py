@@ -27,6 +27,32 @@ def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
 
 
+def _mahalanobis2_3(y: tuple[float, float, float], p: list[list[float]], r: tuple[float, float, float]) -> float:
+    """y^T S^-1 y for the pose gate, S = P[:3, :3] + R (R diagonal), by a 3x3 Cholesky in floats:
+    S is symmetric positive definite, and numpy's solve costs ~10x more on a 3x3. A covariance
+    that is not (a broken filter) gives inf: the pose is gated rather than trusted."""
+    s00, s11, s22 = p[0][0] + r[0], p[1][1] + r[1], p[2][2] + r[2]
+    s10, s20, s21 = p[1][0], p[2][0], p[2][1]
+    if not (s00 > 0.0):
+        return math.inf
+    l00 = math.sqrt(s00)
+    l10, l20 = s10 / l00, s20 / l00
+    d11 = s11 - l10 * l10
+    if not (d11 > 0.0):
+        return math.inf
+    l11 = math.sqrt(d11)
+    l21 = (s21 - l20 * l10) / l11
+    d22 = s22 - l20 * l20 - l21 * l21
+    if not (d22 > 0.0):
+        return math.inf
+    l22 = math.sqrt(d22)
+    # forward substitution L w = y; y^T S^-1 y = |w|^2
+    w0 = y[0] / l00
+    w1 = (y[1] - l10 * w0) / l11
+    w2 = (y[2] - l20 * w0 - l21 * w1) / l22
+    return w0 * w0 + w1 * w1 + w2 * w2
+
+
 _H_POSE = np.array([[1.0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0], [0, 0, 1.0, 0, 0]])
 _H_ODOM = np.array([[0, 0, 0, 1.0, 0], [0, 0, 0, 0, 1.0]])
 
@@ -58,8 +84,10 @@ class Estimate:
 class _Event:
     t_s: float
     kind: str  # "pose" | "odom"
-    z: np.ndarray
-    x: np.ndarray | None = None  # state after applying it
+    z: tuple[float, ...]  # (x, y, yaw) | (v, omega)
+    # the state after applying it: the filter's own arrays, never written after (every step makes
+    # new ones), so they are kept without a copy and copied only when a late pose rewinds to them
+    x: np.ndarray | None = None
     p: np.ndarray | None = None
 
 
@@ -78,6 +106,12 @@ class PoseEstimator:
         c = self.cfg
         self._r_pose = np.diag([c.pose_sigma_m**2, c.pose_sigma_m**2, c.pose_sigma_yaw_rad**2])
         self._r_odom = np.diag([c.odom_sigma_v_mps**2, c.odom_sigma_w_radps**2])
+        self._r_pose_diag = (c.pose_sigma_m**2, c.pose_sigma_m**2, c.pose_sigma_yaw_rad**2)
+        # the prediction's F and Q, rewritten in place each step (np.eye/np.diag per call cost more
+        # than the product itself on a 5-state filter); entries not written stay as allocated
+        self._f = np.eye(5)
+        self._q = np.zeros((5, 5))
+        self._q_rates = (1e-7, 1e-7, 1e-6, c.accel_sigma_mps2**2, c.alpha_sigma_radps2**2)
         self.last_mahalanobis2 = 0.0
 
     # ------------------------------------------------------------------ filter primitives
@@ -87,16 +121,16 @@ class PoseEstimator:
         if dt <= 0:
             return
         ekf = self.ekf
-        th, v, w = float(ekf.x[2, 0]), float(ekf.x[3, 0]), float(ekf.x[4, 0])
+        x, y, th, v, w = ekf.x[:, 0].tolist()
         th_mid = th + 0.5 * w * dt
-        f = np.eye(5)
+        f = self._f
         c, s = math.cos(th_mid), math.sin(th_mid)
         f[0, 2], f[0, 3], f[0, 4] = -v * dt * s, dt * c, -0.5 * v * dt * dt * s
         f[1, 2], f[1, 3], f[1, 4] = v * dt * c, dt * s, 0.5 * v * dt * dt * c
         f[2, 4] = dt
-        qa, qw = self.cfg.accel_sigma_mps2**2, self.cfg.alpha_sigma_radps2**2
-        q = np.diag([1e-7 * dt, 1e-7 * dt, 1e-6 * dt, qa * dt, qw * dt])
-        x, y = float(ekf.x[0, 0]), float(ekf.x[1, 0])
+        q = self._q
+        r = self._q_rates
+        q[0, 0], q[1, 1], q[2, 2], q[3, 3], q[4, 4] = r[0] * dt, r[1] * dt, r[2] * dt, r[3] * dt, r[4] * dt
         # the unicycle with the midpoint rule (exact enough for 20 ms steps), its Jacobian for P
         ekf.x = np.array([[x + v * dt * c], [y + v * dt * s], [_wrap(th + w * dt)], [v], [w]])
         ekf.P = f @ ekf.P @ f.T + q
@@ -107,20 +141,21 @@ class PoseEstimator:
         self._predict(ev.t_s)
         ekf = self.ekf
         if ev.kind == "odom":
-            ekf.x, ekf.P = kf_update(ekf.x, ekf.P, ev.z.reshape(2, 1), self._r_odom, _H_ODOM)
+            zv, zw = ev.z
+            ekf.x, ekf.P = kf_update(ekf.x, ekf.P, np.array([[zv], [zw]]), self._r_odom, _H_ODOM)
         else:
-            z = ev.z.reshape(3, 1).copy()
+            zx, zy, zth = ev.z
+            x0, x1, x2 = ekf.x[:3, 0].tolist()
             # the yaw measurement moved next to the state's yaw: the residual is the wrapped angle
-            z[2, 0] = float(ekf.x[2, 0]) + _wrap(float(z[2, 0]) - float(ekf.x[2, 0]))
-            y = z - _H_POSE @ ekf.x
-            s = ekf.P[:3, :3] + self._r_pose
-            d2 = float((y.T @ np.linalg.solve(s, y)).item())
+            zth = x2 + _wrap(zth - x2)
+            d2 = _mahalanobis2_3((zx - x0, zy - x1, zth - x2), ekf.P[:3, :3].tolist(), self._r_pose_diag)
             self.last_mahalanobis2 = d2
             if d2 > self.cfg.gate_chi2:
                 return False
-            ekf.x, ekf.P = kf_update(ekf.x, ekf.P, z, self._r_pose, _H_POSE)
-        ekf.x[2, 0] = _wrap(float(ekf.x[2, 0]))
-        ev.x, ev.p = ekf.x.copy(), ekf.P.copy()
+            ekf.x, ekf.P = kf_update(ekf.x, ekf.P, np.array([[zx], [zy], [zth]]), self._r_pose, _H_POSE)
+        x = ekf.x  # filterpy's new array: wrapping its yaw in place touches no kept state
+        x[2, 0] = _wrap(x[2, 0].item())
+        ev.x, ev.p = x, ekf.P
         return True
 
     def _trim(self) -> None:
@@ -139,7 +174,7 @@ class PoseEstimator:
         self.t_s = max(self.t_s, t_s)
         self.initialized = True
         self.last_pose_t_s = t_s
-        self.events = [_Event(self.t_s, "pose", np.array([x_m, y_m, yaw_rad]), self.ekf.x.copy(), self.ekf.P.copy())]
+        self.events = [_Event(self.t_s, "pose", (x_m, y_m, yaw_rad), self.ekf.x.copy(), self.ekf.P.copy())]
 
     # ------------------------------------------------------------------ public API
 
@@ -152,7 +187,7 @@ class PoseEstimator:
             self.ekf.x[3, 0], self.ekf.x[4, 0] = v_mps, omega_radps
             self.t_s = max(self.t_s, t_s)
             return
-        ev = _Event(max(t_s, self.t_s), "odom", np.array([v_mps, omega_radps]))
+        ev = _Event(max(t_s, self.t_s), "odom", (v_mps, omega_radps))
         self._apply(ev)
         self.events.append(ev)
         self.counters["odom"] += 1
@@ -160,7 +195,7 @@ class PoseEstimator:
 
     def add_pose(self, t_capture_s: float, x_m: float, y_m: float, yaw_rad: float, now_s: float) -> str:
         """A motion-capture pose captured at ``t_capture_s``; returns accepted | gated | too_old | init."""
-        if not all(math.isfinite(v) for v in (t_capture_s, x_m, y_m, yaw_rad)):
+        if not (math.isfinite(t_capture_s) and math.isfinite(x_m) and math.isfinite(y_m) and math.isfinite(yaw_rad)):
             self.counters["pose_rejected"] += 1
             return "rejected"
         if now_s - t_capture_s > self.cfg.max_pose_age_s:
@@ -171,9 +206,11 @@ class PoseEstimator:
             self._reset_to(t_capture_s, x_m, y_m, yaw_rad)
             self.counters["pose_init"] += 1
             return "init"
-        ev = _Event(t_capture_s, "pose", np.array([x_m, y_m, yaw_rad]))
-        times = [e.t_s for e in self.events]
-        k = bisect.bisect_right(times, t_capture_s)
+        ev = _Event(t_capture_s, "pose", (x_m, y_m, yaw_rad))
+        events = self.events
+        # events are in time order; a pose newer than all of them (the usual case) goes at the end
+        k = len(events) if events and events[-1].t_s <= t_capture_s else bisect.bisect_right(
+            events, t_capture_s, key=lambda e: e.t_s)
         if k == 0:
             self.counters["pose_too_old"] += 1
             return "too_old"
@@ -207,10 +244,9 @@ class PoseEstimator:
 
     def estimate(self, now_s: float) -> Estimate:
         """The state predicted to ``now_s`` (dead reckoning past the last measurement)."""
-        x = self.ekf.x[:, 0]
+        x, y, th, v, w = self.ekf.x[:, 0].tolist()
         dt = max(0.0, now_s - self.t_s)
-        th, v, w = float(x[2]), float(x[3]), float(x[4])
         th_mid = th + 0.5 * w * dt
-        return Estimate(float(x[0]) + v * dt * math.cos(th_mid), float(x[1]) + v * dt * math.sin(th_mid),
+        return Estimate(x + v * dt * math.cos(th_mid), y + v * dt * math.sin(th_mid),
                         _wrap(th + w * dt), v, w, now_s, self.is_stale(now_s),
                         now_s - self.last_pose_t_s, self.initialized)

@@ -74,6 +74,7 @@ class VirtualRobot:
         self.s_m = lane.road.normalize(s_m)
         self.v_mps = v_mps
         self.distance_m = 0.0  # total distance travelled (does not wrap)
+        self._ref: tuple[float, float, Reference] | None = None  # (s, v, reference()) of the last call
 
     def step(self, dt_s: float, u_mps2: float, v_min_mps: float = 0.0, v_max_mps: float = math.inf) -> None:
         """Advance by dt with acceleration u, speed clamped to [v_min, v_max] (exact within a step)."""
@@ -93,6 +94,11 @@ class VirtualRobot:
         self.s_m = self.lane.road.normalize(self.s_m + ds_m)
 
     def reference(self) -> Reference:
-        """x_d, y_d, theta_d, v_d, omega_d = v_d * kappa."""
-        x, y, h, k = self.lane.point(self.s_m)
-        return Reference(x, y, h, self.v_mps, self.v_mps * k)
+        """x_d, y_d, theta_d, v_d, omega_d = v_d * kappa (the tick asks twice: remembered for (s, v))."""
+        s, v = self.s_m, self.v_mps
+        if self._ref is not None and self._ref[0] == s and self._ref[1] == v:
+            return self._ref[2]
+        x, y, h, k = self.lane.point(s)
+        ref = Reference(x, y, h, v, v * k)
+        self._ref = (s, v, ref)
+        return ref

@@ -76,6 +76,16 @@ class PySerialTransport:
             self._ser.close()
 
 
+OPEN_WARNING_PERIOD_S = 10.0
+
+
+def _open_failure_text(exc: BaseException) -> str:
+    text = str(exc)
+    if "exclusively lock" in text or "Resource temporarily unavailable" in text:
+        return f"{text} (another process holds the port: two `udssc car` on one car?)"
+    return text
+
+
 class LinkError(RuntimeError):
     pass
 
@@ -138,6 +148,7 @@ class FirmwareLink:
         self.last_nack: Nack | None = None
         self.bytes_written = 0  # over the link's life (the lockstep simulator waits for them)
         self.configure_end_bytes: int | None = None  # bytes_written just after the handshake's Configure
+        self._unanswered_since_s: float | None = None  # first acked command/ping sent since the last reply
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -196,6 +207,13 @@ class FirmwareLink:
     def telemetry_age_s(self) -> float:
         return self._clock() - self.telemetry_rx_s if self.telemetry_rx_s >= 0 else float("inf")
 
+    def reply_overdue_s(self) -> float:
+        """How long the oldest command (or ping) sent since the firmware's last ack/nack/pong has
+        gone unanswered; 0 when nothing is outstanding. Telemetry alone cannot show a one-way
+        failure: a link that delivers telemetry but loses every command looks healthy to it."""
+        since = self._unanswered_since_s
+        return 0.0 if since is None else max(0.0, self._clock() - since)
+
     def wait_fw_time(self, fw_time_ms: int, timeout_s: float) -> Telemetry | None:
         """Block until telemetry with fw_time_ms >= the given value arrives (lockstep simulation)."""
         deadline = time.monotonic() + timeout_s
@@ -252,6 +270,8 @@ class FirmwareLink:
             with self._lock:
                 self._seq = (self._seq + 1) & 0xFF
                 seq = self._seq
+                if (getattr(msg, "ACK", False) or isinstance(msg, Ping)) and self._unanswered_since_s is None:
+                    self._unanswered_since_s = self._clock()
                 if getattr(msg, "ACK", False):
                     old = self._pending.pop(seq, None)
                     if old is not None and old.result is None:
@@ -262,15 +282,20 @@ class FirmwareLink:
                 written = transport.write(frame)
             except OSError as exc:
                 self.counters["tx_error"] += 1
-                self._lost(f"write failed: {exc}")
-                raise LinkError(f"write failed: {exc}") from exc
-            self.bytes_written += written
-            self.counters[f"tx_{msg.NAME}"] += 1
-            if isinstance(msg, Configure):
-                with self._cond:
-                    self.configure_end_bytes = self.bytes_written
-                    self._cond.notify_all()
-            return seq, pending
+                failure: OSError | None = exc
+            else:
+                failure = None
+                self.bytes_written += written
+                self.counters[f"tx_{msg.NAME}"] += 1
+                if isinstance(msg, Configure):
+                    with self._cond:
+                        self.configure_end_bytes = self.bytes_written
+                        self._cond.notify_all()
+        if failure is not None:
+            # outside _tx_lock: dropping the transport takes it (holding it here deadlocked the car)
+            self._lost(f"write failed: {failure}", transport)
+            raise LinkError(f"write failed: {failure}") from failure
+        return seq, pending
 
     def command(self, msg: Any, timeout_s: float | None = None) -> Ack | Nack:
         """Send an acked command and wait for its ack or nack; raises LinkTimeout."""
@@ -317,14 +342,24 @@ class FirmwareLink:
     # ------------------------------------------------------------------ reader thread
 
     def _run(self) -> None:
+        failing_since: float | None = None
+        next_warning = 0.0
         while not self._stop.is_set():
             try:
                 transport = self._opener()
             except (OSError, ValueError) as exc:
                 self.counters["open_failed"] += 1
-                log.debug("open failed: %s", exc)
+                now = time.monotonic()
+                failing_since = now if failing_since is None else failing_since
+                if now >= next_warning:  # at once, then every OPEN_WARNING_PERIOD_S: visible, not a flood
+                    log.warning("cannot open the firmware's port for %.0f s, retrying every %.2f s: %s",
+                                now - failing_since, self.params.reconnect_period_s, _open_failure_text(exc))
+                    next_warning = now + OPEN_WARNING_PERIOD_S
                 self._stop.wait(self.params.reconnect_period_s)
                 continue
+            if failing_since is not None:
+                log.info("firmware port open after %.1f s", time.monotonic() - failing_since)
+                failing_since, next_warning = None, 0.0
             with self._tx_lock:
                 self._transport = transport
             self.decoder = StreamDecoder()
@@ -332,7 +367,8 @@ class FirmwareLink:
             self.counters["opened"] += 1
             try:
                 self._serve(transport)
-            except OSError as exc:
+            except (OSError, ValueError, TypeError) as exc:
+                # a port closed under a blocked read can also surface as ValueError/TypeError in pyserial
                 self._lost(f"port gone: {exc}")
             if self.state == "incompatible":
                 # keep the port closed: a wrong firmware must not be driven; re-check after a reflash
@@ -419,6 +455,8 @@ class FirmwareLink:
     def _dispatch(self, msg: Any) -> None:
         now = self._clock()
         with self._cond:
+            if isinstance(msg, Ack | Nack | Pong):
+                self._unanswered_since_s = None  # the firmware hears us: the outbound path works
             if isinstance(msg, Telemetry):
                 if self.telemetry is not None and msg.fw_time_ms < self.telemetry.fw_time_ms:
                     self.counters["fw_time_backwards"] += 1  # the firmware rebooted
@@ -458,22 +496,33 @@ class FirmwareLink:
     def _set_state(self, state: str) -> None:
         with self._cond:
             self.state = state
+            if state == "handshake":
+                self._unanswered_since_s = None
             if state != "connected":
                 self.connected_event.clear()
             self._cond.notify_all()
 
-    def _drop_transport(self) -> None:
+    def _drop_transport(self, only: SerialTransport | None = None) -> None:
+        """Close the transport (``only``: if it is still that one, so a late writer whose port
+        failed cannot close the port the reader has re-opened since)."""
         with self._tx_lock:
+            if only is not None and self._transport is not only:
+                return
             t, self._transport = self._transport, None
         if t is not None:
             t.close()
 
-    def _lost(self, why: str) -> None:
-        if self.state in ("connected", "handshake"):
-            self.counters["disconnects"] += 1
+    def _lost(self, why: str, transport: SerialTransport | None = None) -> None:
+        with self._cond:
+            was_up = self.state in ("connected", "handshake") and (transport is None or self._transport is transport)
+            if was_up:
+                self.counters["disconnects"] += 1
+                self.state = "connecting"
+                self.connected_event.clear()
+                self._cond.notify_all()
+        if was_up:
             log.warning("firmware link lost: %s", why)
-            self._set_state("connecting")
-        self._drop_transport()
+        self._drop_transport(transport)
 
     def stats(self) -> dict[str, int]:
         """Counters for CarTelemetry (link + decoder errors)."""

@@ -83,6 +83,8 @@ class FirmwareLinkLike(Protocol):
 
     def telemetry_age_s(self) -> float: ...
 
+    def reply_overdue_s(self) -> float: ...
+
     def send(self, msg: Any) -> int: ...
 
     def send_ping(self) -> int: ...
@@ -113,6 +115,7 @@ class Service:
         self.sim_clocks: queue.Queue[z.SimClock] = queue.Queue()
         self._last_ping_t = -math.inf
         self._sim_link_fresh = True
+        self._one_way = False  # commands unanswered although telemetry arrives (logged once)
         self.counters: Counter[str] = Counter()  # the I/O's own (publish and serial write failures)
 
     # the controller's state, for tests and tools
@@ -216,7 +219,16 @@ class Service:
             return False
         if self.cfg.service.clock == "sim":
             return self._sim_link_fresh
-        return self.link.telemetry_age_s() <= self.cfg.serial.link_timeout_s
+        timeout_s = self.cfg.serial.link_timeout_s
+        if self.link.reply_overdue_s() > timeout_s:
+            # telemetry may still flow, but the firmware answers none of our commands: one-way failure
+            if not self._one_way:
+                self._one_way = True
+                self.counters["link_one_way"] += 1
+                log.warning("firmware answers no command for %.2f s: treating the link as lost", timeout_s)
+            return False
+        self._one_way = False
+        return self.link.telemetry_age_s() <= timeout_s
 
     def _fault(self, reason: str) -> None:
         log.error("fault: %s", reason)
@@ -302,13 +314,23 @@ class Service:
             # can have arrived is the one of the previous telemetry period: wait for that one.
             target_ms = round(clk.t_s * 1000) - math.ceil(1000 / cfg.serial.telemetry_hz)
             why = ""
+            grace_s = cfg.service.sim_telemetry_grace_s
             if self.link is not None and target_ms > 0 and self.link.wait_fw_time(
-                    target_ms, cfg.service.sim_timeout_s) is None:
-                why = f"firmware time did not reach {target_ms} ms within {cfg.service.sim_timeout_s} s"
+                    target_ms, grace_s or cfg.service.sim_timeout_s) is None:
+                tel = self.link.telemetry
+                # a lost frame (bit errors) is tolerated while the newest one is younger than the link timeout
+                newest_ms = tel.fw_time_ms if tel is not None else -1
+                if grace_s and newest_ms >= target_ms - 1000 * cfg.serial.link_timeout_s:
+                    self.counters["sim_telemetry_lost"] += 1
+                else:
+                    why = f"firmware time did not reach {target_ms} ms within {cfg.service.sim_timeout_s} s"
             if self.link is not None and not why and not self.link.wait_handshake_settled(
-                    delivered, cfg.service.sim_timeout_s):
+                    delivered, grace_s or cfg.service.sim_timeout_s):
                 # (the handshake's writes must land in a fixed step, whatever the threads' timing)
-                why = f"the firmware handshake did not progress within {cfg.service.sim_timeout_s} s"
+                if grace_s:  # a noisy line lost a hello or an ack: the link asks again, the car waits idle
+                    self.counters["sim_handshake_retry"] += 1
+                else:
+                    why = f"the firmware handshake did not progress within {cfg.service.sim_timeout_s} s"
             self._sim_link_fresh = not why
             if why and self.state != "fault":
                 self._fault(why)

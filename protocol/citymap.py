@@ -12,8 +12,10 @@ segment; a closed road wraps at its length.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -64,15 +66,28 @@ class Segment:
     length_m: float
     curvature_1pm: float
 
+    @cached_property
+    def _geom(self) -> tuple[float, float, float, float, float, float, float]:
+        # (cos h0, sin h0, centre x, centre y, start angle, |k|, swept angle): constants of the
+        # segment, computed once with the same expressions as before (every car projects every tick)
+        c, s = math.cos(self.heading0_rad), math.sin(self.heading0_rad)
+        k = self.curvature_1pm
+        if k == 0.0:
+            return c, s, 0.0, 0.0, 0.0, 0.0, 0.0
+        r = 1.0 / k  # signed: centre lies to the left for k > 0
+        cx, cy = self.x0_m - r * s, self.y0_m + r * c
+        return c, s, cx, cy, math.atan2(self.y0_m - cy, self.x0_m - cx), abs(k), self.length_m * abs(k)
+
     def point_at(self, ds: float) -> LanePoint:
         k = self.curvature_1pm
         h = self.heading0_rad + k * ds
+        c0, s0 = self._geom[0], self._geom[1]
         if k == 0.0:
-            x = self.x0_m + ds * math.cos(self.heading0_rad)
-            y = self.y0_m + ds * math.sin(self.heading0_rad)
+            x = self.x0_m + ds * c0
+            y = self.y0_m + ds * s0
         else:
-            x = self.x0_m + (math.sin(h) - math.sin(self.heading0_rad)) / k
-            y = self.y0_m - (math.cos(h) - math.cos(self.heading0_rad)) / k
+            x = self.x0_m + (math.sin(h) - s0) / k
+            y = self.y0_m - (math.cos(h) - c0) / k
         return LanePoint(x, y, h, k)
 
     def end(self) -> LanePoint:
@@ -80,26 +95,31 @@ class Segment:
 
     def closest(self, x: float, y: float) -> tuple[float, float, float]:
         """(ds along this segment, signed lateral offset, distance) of the closest point, ds clamped."""
+        ds, lateral, dist, _ = self._closest(x, y)
+        return ds, lateral, dist
+
+    def _closest(self, x: float, y: float) -> tuple[float, float, float, float]:
+        """:meth:`closest` plus the heading there, in one pass (the point is computed once)."""
         k = self.curvature_1pm
-        c, s = math.cos(self.heading0_rad), math.sin(self.heading0_rad)
+        c, s, cx, cy, a0, abs_k, total = self._geom
         if k == 0.0:
             ds = (x - self.x0_m) * c + (y - self.y0_m) * s
             ds = min(max(ds, 0.0), self.length_m)
+            px, py = self.x0_m + ds * c, self.y0_m + ds * s
+            h, sh, ch = self.heading0_rad + k * ds, s, c
         else:
-            r = 1.0 / k  # signed: centre lies to the left for k > 0
-            cx, cy = self.x0_m - r * s, self.y0_m + r * c
             # angle swept from the start radius vector to the point's radius vector
-            a0 = math.atan2(self.y0_m - cy, self.x0_m - cx)
             ap = math.atan2(y - cy, x - cx)
             sweep = ((ap - a0) if k > 0 else (a0 - ap)) % (2 * math.pi)
-            total = self.length_m * abs(k)
             if sweep > total:
                 # beyond the arc's end or before its start: the nearer end (in angle)
                 sweep = total if sweep - total <= 2 * math.pi - sweep else 0.0
-            ds = sweep / abs(k)
-        p = self.point_at(ds)
-        lateral = -(x - p.x_m) * math.sin(p.heading_rad) + (y - p.y_m) * math.cos(p.heading_rad)
-        return ds, lateral, math.hypot(x - p.x_m, y - p.y_m)
+            ds = sweep / abs_k
+            h = self.heading0_rad + k * ds
+            sh, ch = math.sin(h), math.cos(h)
+            px, py = self.x0_m + (sh - s) / k, self.y0_m - (ch - c) / k
+        lateral = -(x - px) * sh + (y - py) * ch
+        return ds, lateral, math.hypot(x - px, y - py), h
 
 
 @dataclass(frozen=True)
@@ -132,31 +152,67 @@ class Road:
             return s % length
         return min(max(s, 0.0), length)
 
+    @cached_property
+    def _spans(self) -> tuple[tuple[Segment, float, float], ...]:
+        return tuple((seg, s0, s0 + seg.length_m) for seg, s0 in zip(self.segments, self._starts(), strict=True))
+
+    @cached_property
+    def _ends(self) -> list[float]:
+        return [b for _, _, b in self._spans]
+
+    def _near_segments(self, s: float, w: float) -> Sequence[int]:
+        """Indices, in order, of every segment that can lie within ``w`` of station s (a superset of
+        those :meth:`station_distance` puts within it: its intervals widened by 1e-9 m, far more
+        than rounding), found by bisection instead of testing every segment."""
+        n, length = len(self.segments), self.length_m
+        if self.closed and not (0.0 <= s < length and 2.0 * w + 1e-8 < length):
+            return range(n)  # an unusual query: test every segment
+        lo, hi = s - w - 1e-9, s + w + 1e-9
+        starts, ends = self._starts(), self._ends
+        near: Sequence[int] = range(bisect.bisect_left(ends, lo), bisect.bisect_right(starts, hi))
+        if self.closed and (lo < 0.0 or hi > length):  # the window wraps past station 0
+            wrapped = (range(bisect.bisect_left(ends, lo + length), n) if lo < 0.0
+                       else range(bisect.bisect_right(starts, hi - length)))
+            near = sorted({*near, *wrapped})
+        return near
+
     def point_at(self, s: float) -> LanePoint:
         """Station -> (x, y, heading, curvature) on the road centre line."""
         s = self.normalize(s)
         starts = self._starts()
-        for i in range(len(self.segments) - 1, -1, -1):
-            if s >= starts[i]:
-                return self.segments[i].point_at(min(s - starts[i], self.segments[i].length_m))
+        i = bisect.bisect_right(starts, s) - 1  # the last segment starting at or before s
+        if i >= 0:
+            return self.segments[i].point_at(min(s - starts[i], self.segments[i].length_m))
         return self.segments[0].point_at(0.0)
 
     def project(self, x: float, y: float, heading_rad: float = 0.0, near_s: float | None = None,
                 window_m: float | None = None) -> Projection:
         """Closest point of the road to (x, y); with ``near_s`` only segments within ``window_m``."""
         best: tuple[float, float, float, int, float] | None = None
-        for i, (seg, s0) in enumerate(zip(self.segments, self._starts(), strict=True)):
-            if near_s is not None and window_m is not None:
-                d = self.station_distance(near_s, s0, s0 + seg.length_m)
-                if d > window_m:
-                    continue
-            ds, lat, dist = seg.closest(x, y)
+        closed, length, spans = self.closed, self.length_m, self._spans
+        windowed = False  # test each candidate against the window below
+        s = w = 0.0
+        order: Sequence[int] = range(len(spans))
+        if near_s is not None and window_m is not None:
+            if math.isfinite(near_s) and 0.0 <= window_m < math.inf:
+                windowed, s, w = True, near_s, window_m
+                order = self._near_segments(s, w)
+            else:  # NaN, inf or a negative window: the definition itself
+                order = [i for i, (_, a, b) in enumerate(spans) if not self.station_distance(near_s, a, b) > window_m]
+        for i in order:
+            seg, a, b = spans[i]
+            # station_distance(near_s, a, b) > window_m, inlined: the same test for finite values
+            if windowed and not (a <= s <= b or abs(s - a) <= w or abs(s - b) <= w or (closed and (
+                    abs(s + length - a) <= w or abs(s - length - b) <= w
+                    or abs(s - length - a) <= w or abs(s + length - b) <= w))):
+                continue
+            ds, lat, dist, h = seg._closest(x, y)
             if best is None or dist < best[4] - 1e-12:
-                best = (s0 + ds, lat, seg.point_at(ds).heading_rad, i, dist)
+                best = (a + ds, lat, h, i, dist)
         if best is None:
             return self.project(x, y, heading_rad)
         s, lat, h, i, _ = best
-        return Projection(self.normalize(s) if self.closed else s, lat, wrap_angle(heading_rad - h), i)
+        return Projection(self.normalize(s) if closed else s, lat, wrap_angle(heading_rad - h), i)
 
     def station_distance(self, s: float, a: float, b: float) -> float:
         """Distance from station s to the interval [a, b] along the road (wrapping if closed)."""
@@ -233,13 +289,8 @@ class CityMap:
         Cars, coordinator, simulator and report all place a car with this function.
         """
         road = self.road(road_id)
-        for zone in self.merging_zones:
-            entry = zone.entry_for(road_id)
-            if entry is None:
-                continue
-            big_l, big_s = zone.control_length_m, zone.length_m
-            start = entry.merge_start_m - big_l
-            p = road.advance(road.normalize(start), road.normalize(s_m)) if road.closed else s_m - start
+        for zone, start, big_l, big_s in self._zones_of.get(road_id, ()):
+            p = road.advance(start, road.normalize(s_m)) if road.closed else s_m - start
             if 0.0 <= p < big_l:
                 return ZonePos(zone, "control", p)
             if big_l <= p < big_l + big_s:
@@ -250,6 +301,21 @@ class CityMap:
                 p -= road.length_m
             return ZonePos(zone, "approach" if p < 0 else "exit", p)
         return None
+
+    @cached_property
+    def _zones_of(self) -> dict[str, list[tuple[MergingZone, float, float, float]]]:
+        # per road, its zones as (zone, control-zone start station (normalized on a loop), L, S):
+        # the constant part of zone_pos, which cars, coordinator and report call several times a tick
+        out: dict[str, list[tuple[MergingZone, float, float, float]]] = {}
+        for zone in self.merging_zones:
+            for entry in zone.entries:
+                if entry.road not in self.roads or zone.entry_for(entry.road) is not entry:
+                    continue
+                road = self.roads[entry.road]
+                start = entry.merge_start_m - zone.control_length_m
+                out.setdefault(entry.road, []).append(
+                    (zone, road.normalize(start) if road.closed else start, zone.control_length_m, zone.length_m))
+        return out
 
     def zone_position(self, road_id: str, s: float) -> tuple[MergingZone, str, float] | None:
         """(zone, region, p) while station s is in a control or merging zone, else None."""

@@ -295,9 +295,46 @@ def _to_jsonable(value: Any) -> Any:
     return value
 
 
+_ENCODERS: dict[type, Callable[[Any], dict[str, Any]]] = {}
+
+
+def _field_encoder(tp: Any) -> Callable[[Any], Any] | None:
+    """How one field's value becomes JSON: None = as it is (numbers, strings, bools, literals)."""
+    origin = get_origin(tp)
+    if origin in (types.UnionType, typing.Union):
+        inner = [_field_encoder(a) for a in get_args(tp) if a is not type(None)]
+        return None if all(e is None for e in inner) else _to_jsonable
+    if origin is tuple:
+        item = _field_encoder(get_args(tp)[0])
+        return list if item is None else (lambda v: [item(x) for x in v])
+    if origin is dict:
+        return _to_jsonable
+    if is_dataclass(tp):
+        return _encoder(tp)  # type: ignore[arg-type]
+    return None
+
+
+def _encoder(cls: type) -> Callable[[Any], dict[str, Any]]:
+    """A per-type encoder built once from the dataclass's type hints: the generic recursion cost
+    ~30 us per pose, and the mainframe relays 3500 of them a second at 35 cars."""
+    enc = _ENCODERS.get(cls)
+    if enc is None:
+        hints = typing.get_type_hints(cls)
+        plan = tuple((f.name, _field_encoder(hints[f.name])) for f in fields(cls))
+        names = tuple(n for n, _ in plan)
+        if all(e is None for _, e in plan):
+            def enc(value: Any) -> dict[str, Any]:
+                return {n: getattr(value, n) for n in names}
+        else:
+            def enc(value: Any) -> dict[str, Any]:
+                return {n: getattr(value, n) if e is None else e(getattr(value, n)) for n, e in plan}
+        _ENCODERS[cls] = enc
+    return enc
+
+
 def encode(payload: Any) -> bytes:
     """JSON bytes with the payload's schema; refuses NaN/inf (a sender bug, caught at the source)."""
-    data = {"schema": type(payload).SCHEMA, **_to_jsonable(payload)}
+    data = {"schema": type(payload).SCHEMA, **_encoder(type(payload))(payload)}
     return json.dumps(data, allow_nan=False, separators=(",", ":")).encode()
 
 
@@ -480,9 +517,27 @@ def ordered(callback: Any) -> Any:
     return zenoh.handlers.Callback(callback, indirect=False)
 
 
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM files of one participant for mTLS: the fleet CA, its own certificate and key.
+
+    The certificate's common name is the participant's identity in the router's access control
+    (``mainframe/acl.py``); ``mainframe/pki.py`` makes all three.
+    """
+
+    ca: str
+    cert: str
+    key: str
+
+
 def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
-                lease_ms: int | None = None, keep_alive: int | None = None) -> Any:
-    """Build every Zenoh config in one place: explicit endpoints, multicast scouting off."""
+                lease_ms: int | None = None, keep_alive: int | None = None, tls: TlsFiles | None = None) -> Any:
+    """Build every Zenoh config in one place: explicit endpoints, multicast scouting off.
+
+    With ``tls`` every link is mutually authenticated against the fleet CA: a listener requires a
+    client certificate (``enable_mtls``) and a connector presents its own, so endpoints must be
+    ``tls/host:port`` with ``host`` in the router certificate's subjectAltName.
+    """
     import zenoh
 
     if mode not in ("router", "client", "peer"):
@@ -498,6 +553,15 @@ def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str
         conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     if keep_alive is not None:
         conf.insert_json5("transport/link/tx/keep_alive", str(int(keep_alive)))
+    if tls is not None:
+        for ep in [*(listen or []), *(connect or [])]:
+            if not ep.startswith("tls/"):
+                raise ValueError(f"with TLS every endpoint must be tls/<host>:<port>, got {ep!r}")
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # no plain link, even by mistake
+        for name, value in (("root_ca_certificate", tls.ca), ("listen_private_key", tls.key),
+                            ("listen_certificate", tls.cert), ("connect_private_key", tls.key),
+                            ("connect_certificate", tls.cert), ("enable_mtls", True)):
+            conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
     if mode == "client":
         # keep retrying the router instead of failing at open (a Pi boots before the mainframe)
         conf.insert_json5("connect/timeout_ms", "-1")

@@ -36,6 +36,21 @@ def _merge_parser() -> argparse.ArgumentParser:
                    help="distance between consecutive cars on each road (default: scenario; scaling runs)")
     p.add_argument("--lead-stations", type=float, nargs=2, metavar=("MAIN", "SECONDARY"),
                    help="station of the lead car on each road (default: scenario)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable, full engine): serial-errors,car=ID,rate=R | "
+                        "mocap-loss,car=ID,at=T,for=D | kill-car,car=ID,at=T[,down=D] | kill-mainframe,at=T | "
+                        "zenoh-stall,car=ID,at=T,for=D | zenoh-cut,car=ID,at=T,for=D | freeze-car,car=ID,at=T "
+                        "(times in simulated seconds; see sim_harness/faults.py)")
+    p.add_argument("--participant-timeout", type=float, default=20.0, metavar="S",
+                   help="end the run (and report who) when a car or the mainframe does not answer a step "
+                        "for S wall seconds (default 20)")
+    p.add_argument("--secure", action="store_true",
+                   help="full engine: every Zenoh session over mTLS, with the router's access control "
+                        "(a fresh fleet PKI in the output folder)")
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
+                   help="full engine: serve the Foxglove live view while it runs (default 127.0.0.1:8765)")
+    p.add_argument("--web", nargs="?", const="127.0.0.1:8080", metavar="[HOST:]PORT",
+                   help="full engine: serve the operator web page while it runs (default 127.0.0.1:8080)")
     p.add_argument("--out", type=Path, default=Path("out/merge"), help="output folder (default: out/merge)")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -44,6 +59,7 @@ def _merge_parser() -> argparse.ArgumentParser:
 def merge_main(argv: list[str]) -> int:
     from sim_harness import figures
     from sim_harness.engines import run_scenario
+    from sim_harness.faults import FaultError, check_faults, parse_fault
     from sim_harness.merge import SimError, summary_table
     from sim_harness.scenario import ScenarioError, load_scenario
 
@@ -63,15 +79,30 @@ def merge_main(argv: list[str]) -> int:
                 secondary=dataclasses.replace(sc.secondary, lead_station_m=args.lead_stations[1], stations_m=None))
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise ScenarioError(f"--duration must be a number of seconds > 0, got {args.duration}")
+        if not (math.isfinite(args.participant_timeout) and args.participant_timeout > 0):
+            raise ScenarioError(f"--participant-timeout must be seconds > 0, got {args.participant_timeout}")
         sc.validate()
-    except ScenarioError as exc:
+        faults = tuple(parse_fault(f) for f in args.fault)
+        check_faults(list(faults), {cid for cid, _, _ in sc.placements()})
+        if faults and args.engine != "full":
+            raise FaultError("--fault runs with --engine full (real processes, links and router)")
+        if args.engine != "full" and (args.secure or args.foxglove or args.web):
+            raise ScenarioError("--secure, --foxglove and --web run with --engine full (they are about Zenoh)")
+        from mainframe.live import parse_host_port
+
+        foxglove = parse_host_port(args.foxglove) if args.foxglove else None
+        web = parse_host_port(args.web) if args.web else None
+    except (ScenarioError, FaultError, ValueError) as exc:
         print(f"udssc sim merge: {exc}", file=sys.stderr)
         return 2
     controllers = ["baseline", "optimal"] if args.compare else [args.controller]
     reports = []
     for controller in controllers:
         try:
-            kw = {} if args.engine == "fast" else {"zenoh_listen": args.zenoh_listen, "realtime": args.realtime}
+            kw = {} if args.engine == "fast" else {"zenoh_listen": args.zenoh_listen, "realtime": args.realtime,
+                                                   "faults": faults,
+                                                   "participant_timeout_s": args.participant_timeout,
+                                                   "secure": args.secure, "foxglove": foxglove, "web": web}
             args.out.mkdir(parents=True, exist_ok=True)
             rep = run_scenario(sc, controller=controller, engine=args.engine, firmware=args.firmware,
                                out_dir=args.out, duration_s=args.duration, progress=not args.no_progress,
@@ -82,6 +113,12 @@ def merge_main(argv: list[str]) -> int:
         name = f"report-{controller}.json" if args.compare else "report.json"
         (args.out / name).write_text(json.dumps(rep, indent=1) + "\n")
         reports.append(rep)
+        for f in rep.get("faults", []):
+            print(f"fault {f['spec']}: " + ", ".join(f"{k}={v}" for k, v in f.items() if k != "spec"))
+        if rep.get("aborted"):
+            print(f"udssc sim merge ({controller}): run ended early: {rep['aborted']}; report in {args.out / name}",
+                  file=sys.stderr)
+            return 1
     figures.plot_trajectories(reports, args.out / "trajectories.png")
     figures.plot_soc(reports, args.out / "soc.png")
     print(summary_table(reports))

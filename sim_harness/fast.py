@@ -42,8 +42,8 @@ from sim_harness.world import (
     Body,
     MocapParams,
     VirtualMocap,
-    battery_current_a,
-    unicycle_step,
+    drawn_after_substeps,
+    unicycle_steps,
 )
 
 
@@ -176,10 +176,14 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
 
 
 def _sync_bodies(cars: list[FastCar], x: np.ndarray, y: np.ndarray, yaw: np.ndarray, v: np.ndarray,
-                 drawn_mah: np.ndarray) -> None:
-    for i, c in enumerate(cars):
-        c.body.x_m, c.body.y_m, c.body.yaw_rad, c.body.v_mps = float(x[i]), float(y[i]), float(yaw[i]), float(v[i])
-        c.battery.drawn_mah = float(drawn_mah[i])
+                 drawn_mah: np.ndarray | None = None) -> None:
+    """The fleet arrays into the Body (and Battery) objects the mocap and the traces read."""
+    for c, xi, yi, yawi, vi in zip(cars, x.tolist(), y.tolist(), yaw.tolist(), v.tolist(), strict=True):
+        b = c.body
+        b.x_m, b.y_m, b.yaw_rad, b.v_mps = xi, yi, yawi, vi
+    if drawn_mah is not None:
+        for c, d in zip(cars, drawn_mah.tolist(), strict=True):
+            c.battery.drawn_mah = d
 
 
 def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore, mocap: VirtualMocap, *,
@@ -208,17 +212,18 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
     bar = _Progress(max_steps if duration <= 0 else round(duration / dt), enabled=progress)
     while step < max_steps:
         step += 1
-        # 1. firmware + bodies, 1 kHz substeps: one C call for the fleet's firmware, the bodies and
-        #    batteries as arrays (the world's own functions); the Body objects are synced for mocap
+        # 1. firmware + bodies, 1 kHz substeps: one C call runs the fleet's firmware through the step
+        #    (it never reads the world), then the world's own functions integrate all substeps of the
+        #    bodies and batteries as arrays; the Body objects are synced for the mocap's captures
+        w = firmware_fleet.step_substeps(SUBSTEP_S, substeps)
+        xs, ys, yaws, vs, _ = unicycle_steps(x, y, yaw, w[:, :, 0], w[:, :, 1], track_m, SUBSTEP_S)
+        drawn_mah = drawn_after_substeps(battery_params, drawn_mah, w[:, :, 2:4], w[:, :, 0:2], SUBSTEP_S)
         for k in range(substeps):
             ts = (step - 1) * dt + (k + 1) * SUBSTEP_S
-            firmware_fleet.step(SUBSTEP_S)
-            w = firmware_fleet.wheels
-            x, y, yaw, v, _ = unicycle_step(x, y, yaw, w[:, 0], w[:, 1], track_m, SUBSTEP_S)
-            drawn_mah += battery_current_a(battery_params, w[:, 2:4], w[:, 0:2]) * SUBSTEP_S / 3.6
             if mocap.due(ts):
-                _sync_bodies(cars, x, y, yaw, v, drawn_mah)
+                _sync_bodies(cars, xs[k], ys[k], yaws[k], vs[k])
                 mocap.capture(ts, bodies)
+        x, y, yaw, v = xs[-1], ys[-1], yaws[-1], vs[-1]
         _sync_bodies(cars, x, y, yaw, v, drawn_mah)
         t = round(step * dt, 9)
         for c, data in zip(cars, firmware_fleet.take_outputs(), strict=True):

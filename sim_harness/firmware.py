@@ -18,6 +18,8 @@ import tty
 from pathlib import Path
 from types import TracebackType
 
+import numpy as np
+
 from sim_harness.target import ZUMO_CORE_SO, ZUMO_EMU_SO, GroundTruth, TargetError
 from sim_harness.vehicle_model import MotorModel, VehicleModel, load_vehicle_model
 
@@ -196,6 +198,11 @@ class EmulatedFirmware:
         if not self._emu:
             raise TargetError("the emulator is not running (call start())")
 
+    @property
+    def rx_total(self) -> int:
+        """Host bytes received so far (a restarted car's byte counts start after these)."""
+        return self._rx_total
+
     def feed(self, data: bytes) -> None:
         """Host bytes straight into the core's receive queue (no pty; the core still takes them
         at line rate, one byte time each)."""
@@ -277,8 +284,6 @@ class EmulatedFleet:
     TX_STRIDE = 16384
 
     def __init__(self, firmwares: list[EmulatedFirmware]) -> None:
-        import numpy as np
-
         if not firmwares or any(f.use_pty or not f._emu for f in firmwares):
             raise TargetError("EmulatedFleet needs started, pty-less emulators")
         self.firmwares = firmwares
@@ -289,6 +294,10 @@ class EmulatedFleet:
         lib.emu_step_fleet.restype = None
         lib.emu_step_fleet.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_uint32, ctypes.c_uint32,
                                        ctypes.c_void_p, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_void_p]
+        lib.emu_step_fleet_substeps.restype = None
+        lib.emu_step_fleet_substeps.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_uint32, ctypes.c_uint32,
+                                                ctypes.c_uint32, ctypes.c_void_p, ctypes.c_uint32, ctypes.c_void_p,
+                                                ctypes.c_void_p]
         self._emus = (ctypes.c_void_p * n)(*[f._emu for f in firmwares])
         self._tx = (ctypes.c_uint8 * (n * self.TX_STRIDE))()
         self._tx_len = np.zeros(n, np.uint32)
@@ -304,6 +313,21 @@ class EmulatedFleet:
             raise TargetError("fleet output buffer full: call take_outputs() every step")
         self._lib.emu_step_fleet(self._emus, self._n, ticks, self._tx, self.TX_STRIDE,
                                  self._tx_len.ctypes.data, self.wheels.ctypes.data)
+
+    def step_substeps(self, dt_s: float, substeps: int) -> np.ndarray:
+        """``substeps`` calls of :meth:`step` in one C call: the wheels after each, a (substeps, cars, 4)
+        array (a new one each call; ``wheels`` is left as after the last). The firmware never reads the
+        world, so the world can integrate the step afterwards."""
+        ticks = round(dt_s * TICK_HZ)
+        if abs(ticks - dt_s * TICK_HZ) > 1e-9:
+            raise TargetError(f"fleet substep {dt_s} s is not a whole number of firmware ticks")
+        if int(self._tx_len.max(initial=0)) > self.TX_STRIDE - 64 * ticks * substeps:
+            raise TargetError("fleet output buffer full: call take_outputs() every step")
+        out = np.empty((substeps, self._n, 4), np.float64)
+        self._lib.emu_step_fleet_substeps(self._emus, self._n, ticks, substeps, self._tx, self.TX_STRIDE,
+                                          self._tx_len.ctypes.data, out.ctypes.data)
+        self.wheels[:] = out[-1]
+        return out
 
     def take_outputs(self) -> list[bytes]:
         """Each car's bytes sent since the last call (in car order)."""

@@ -27,7 +27,8 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,8 @@ import numpy as np
 
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
+from sim_harness.faults import Fault, FaultOutcome, NoisyLine, check_faults
+from sim_harness.proxy import LinkProxy
 from sim_harness.report import CarTrace, build_report
 from sim_harness.scenario import Scenario, deep_merge
 from sim_harness.vehicle_model import load_vehicle_model
@@ -75,6 +78,13 @@ class SimCar:
     process: subprocess.Popen | None = None
     serial_bytes: int = 0
     last_station: float = 0.0
+    line: NoisyLine | None = None  # a serial-errors fault between the car and its target
+    proxy: LinkProxy | None = None  # a zenoh-stall/cut fault between the car and the router
+    serial_offset: int = 0  # host bytes of earlier processes of this car (restarts)
+
+    @property
+    def port(self) -> str:
+        return self.line.port if self.line is not None else self.target.port
 
 
 def make_target(kind: str) -> Any:
@@ -123,16 +133,33 @@ class Lockstep:
         self._q: queue.Queue[z.SimReady] = queue.Queue()
         self.stats = z.DecodeStats()
         self.ready: dict[str, z.SimReady] = {}
+        self._joined: set[str] = set()  # participants whose step-0 "joined" came (a restarted car)
+        self._lock = threading.Lock()
 
     def on_sample(self, sample: Any) -> None:
         msg = self.stats.decode(z.SimReady, sample.payload.to_bytes())
         if msg is not None:
+            if msg.step == 0:
+                with self._lock:
+                    self._joined.add(msg.participant)
             self._q.put(msg)
 
+    def take_joined(self, name: str) -> bool:
+        """True once (and forgotten) if ``name`` has announced itself since the last call."""
+        with self._lock:
+            if name in self._joined:
+                self._joined.discard(name)
+                return True
+            return False
+
     def wait(self, step: int, names: set[str], processes: dict[str, subprocess.Popen],
-             timeout_s: float = READY_TIMEOUT_S) -> dict[str, z.SimReady]:
+             timeout_s: float = READY_TIMEOUT_S, resend: Callable[[], None] | None = None) -> dict[str, z.SimReady]:
+        """The step's SimReady of every name; ``resend`` (the trigger again) is called each second a
+        name is missing (a participant that joined while the trigger was on its way never saw it;
+        the others ignore a repeated step)."""
         got: dict[str, z.SimReady] = {}
         deadline = time.monotonic() + timeout_s
+        next_resend = time.monotonic() + 1.0
         while set(got) != names:
             try:
                 msg = self._q.get(timeout=0.5)
@@ -141,6 +168,9 @@ class Lockstep:
                 for name, proc in processes.items():
                     if proc.poll() is not None:
                         raise SimError(f"{name} exited with code {proc.returncode} at step {step}") from None
+                if resend is not None and time.monotonic() >= next_resend:
+                    resend()
+                    next_resend = time.monotonic() + 1.0
             if msg is not None and msg.step == step and msg.participant in names:
                 got[msg.participant] = msg
             elif time.monotonic() > deadline:
@@ -169,32 +199,124 @@ class InfoLog:
             return list(self.by_car.get(car_id, []))
 
 
-def _car_config(sc: Scenario, car: SimCar, controller: str, endpoint: str) -> dict:
+class TelemetryLog:
+    """The newest CarTelemetry of every car (whether a faulted car is running again)."""
+
+    def __init__(self) -> None:
+        self.stats = z.DecodeStats()
+        self._lock = threading.Lock()
+        self.latest: dict[str, z.CarTelemetry] = {}
+
+    def on_sample(self, sample: Any) -> None:
+        tel = self.stats.decode(z.CarTelemetry, sample.payload.to_bytes())
+        if tel is not None:
+            with self._lock:
+                self.latest[tel.car_id] = tel
+
+    def state(self, car_id: str, since_t_s: float) -> str:
+        """The car's state as its telemetry stamped at or after ``since_t_s`` says ("" if none)."""
+        with self._lock:
+            tel = self.latest.get(car_id)
+        return tel.state if tel is not None and tel.t_s >= since_t_s else ""
+
+
+class AliveLog:
+    """Which cars hold a liveliness token (after a router restart every session must reconnect)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.alive: set[str] = set()
+
+    def on_sample(self, sample: Any) -> None:
+        import zenoh
+
+        try:
+            car = z.car_id_from_key(str(sample.key_expr))
+        except z.PayloadError:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(car)
+            else:
+                self.alive.discard(car)
+
+    def all_alive(self, cars: set[str]) -> bool:
+        with self._lock:
+            return cars <= self.alive
+
+
+def _car_config(sc: Scenario, car: SimCar, controller: str, endpoint: str, pki: Path | None = None) -> dict:
     """The car's TOML: the scenario's [car] sections plus what the simulator owns (validated first)."""
-    own = {
-        "serial": {"port": car.target.port},
-        "zenoh": {"connect": [endpoint], "lease_ms": 10_000},
+    own: dict[str, Any] = {
+        "serial": {"port": car.port},
+        "zenoh": {"connect": [_via_proxy(endpoint, car.proxy)], "lease_ms": 10_000},
         "map": {"name": sc.map_name, "road": car.road, "lane": 0, "start_station_m": float(car.start_station_m)},
         "service": {"clock": "sim", "controller": controller, "rate_hz": sc.control_hz},
     }
+    if car.line is not None:  # bit errors lose telemetry frames: go on with older ones (service.run_sim)
+        own["service"]["sim_telemetry_grace_s"] = 0.05
+    f = _tls_of(pki, car.car_id)
+    if f is not None:
+        own["security"] = {"ca": f.ca, "cert": f.cert, "key": f.key}
     sc.car_config(car.car_id, **own)  # fail here, with the key, rather than in a car process
     return deep_merge(copy.deepcopy(sc.car), {"id": car.car_id, **own})
 
 
-def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str]) -> dict:
-    return {
+def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str], pki: Path | None = None) -> dict:
+    cfg: dict[str, Any] = {
         "map": sc.map_name,
         "clock": "sim",
         "router": {"listen": [endpoint]},
         "poses": {"source": "sim"},
         "coordinator": {"seed": sc.seed, "roads": dict(car_roads)},
     }
+    f = _tls_of(pki, "mainframe")
+    if f is not None:  # mTLS, and the access control of mainframe/acl.py with this process as "sim"
+        cfg["security"] = {"ca": f.ca, "cert": f.cert, "key": f.key, "cars": sorted(car_roads),
+                           "simulators": ["sim"]}
+    return cfg
+
+
+def _via_proxy(endpoint: str, proxy: LinkProxy | None) -> str:
+    """The car's router endpoint: the router's, or its link proxy's (same protocol and host)."""
+    if proxy is None:
+        return endpoint
+    return f"{endpoint.rsplit(':', 1)[0]}:{proxy.port}"
+
+
+def _tls_of(pki: Path | None, name: str) -> z.TlsFiles | None:
+    if pki is None:
+        return None
+    from mainframe.pki import files_for
+
+    return files_for(pki, name)
+
+
+def make_fleet_pki(directory: Path, car_ids: list[str]) -> Path:
+    """A throw-away fleet CA and the certificates of one secure run (milliseconds)."""
+    from mainframe.pki import init_ca, issue
+
+    reserved = [c for c in car_ids if c in ("mainframe", "sim") or c.startswith("operator")]
+    if reserved:
+        raise SimError(f"car ids {reserved} are names of other roles in the fleet PKI")
+    init_ca(directory, force=True)
+    issue(directory, ["mainframe", "sim", *car_ids], force=True)
+    return directory
 
 
 def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_dir: Path,
               zenoh_listen: str | None = None, realtime: bool = False, duration_s: float | None = None,
-              progress: bool = True, record: bool = True, record_name: str | None = None) -> dict:
-    """Run one controller on the scenario; returns the report dict (also written by the caller)."""
+              progress: bool = True, record: bool = True, record_name: str | None = None,
+              faults: tuple[Fault, ...] = (), participant_timeout_s: float = READY_TIMEOUT_S,
+              secure: bool = False, foxglove: tuple[str, int] | None = None,
+              web: tuple[str, int] | None = None) -> dict:
+    """Run one controller on the scenario; returns the report dict (also written by the caller).
+
+    ``faults`` are injected as the run goes (sim_harness/faults.py). A participant that does not
+    answer a step for ``participant_timeout_s`` (or exits unasked) ends the run: the report says
+    who and when (``aborted``), it never hangs. ``secure``: every session over mTLS with the
+    router's access control (a fresh fleet PKI in the work folder). ``foxglove`` / ``web``: the
+    live view and the operator page on this process's session, for the length of the run."""
     import zenoh
 
     from mainframe.recorder import Recorder
@@ -204,7 +326,9 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
     work = out_dir / f"work-{controller}"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
-    endpoint = zenoh_listen or f"tcp/127.0.0.1:{free_port()}"
+    if secure and zenoh_listen and not zenoh_listen.startswith("tls/"):
+        raise SimError(f"--secure listens on tls/ only, got --zenoh-listen {zenoh_listen}")
+    endpoint = zenoh_listen or f"{'tls/localhost' if secure else 'tcp/127.0.0.1'}:{free_port()}"
     rng = np.random.default_rng(sc.seed)
     battery_params = BatteryParams.load()
     mocap = VirtualMocap(MocapParams(sc.mocap_rate_hz, sc.mocap_noise_pos_m, sc.mocap_noise_yaw_rad,
@@ -223,12 +347,15 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
             cars.append(SimCar(cid, group.road, s0, Body(pt.x_m, pt.y_m, pt.heading_rad),
                                Battery(battery_params), make_target(firmware), CarTrace(cid, group.road),
                                last_station=s0))
+    check_faults(list(faults), {c.car_id for c in cars})
+    if firmware != "emulator" and any(f.kind in ("serial-errors", "kill-car") for f in faults):
+        raise SimError("serial-errors and kill-car faults run with --firmware emulator")
     processes: dict[str, subprocess.Popen] = {}
     logs: list[Any] = []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
 
     def spawn(name: str, argv: list[str]) -> subprocess.Popen:
-        log = (work / f"{name}.log").open("w")
+        log = (work / f"{name}.log").open("a")
         logs.append(log)
         proc = subprocess.Popen([sys.executable, "-m", "udssc.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
                                 env=env, start_new_session=True, preexec_fn=_die_with_parent)
@@ -236,43 +363,71 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
         return proc
 
     recorder = None
+    views: list[Any] = []
+    pki = make_fleet_pki(work / "pki", [c.car_id for c in cars]) if secure else None
     t_wall0 = time.perf_counter()
     try:
         mf_cfg = work / "mainframe.toml"
-        write_toml(mf_cfg, _mainframe_config(sc, endpoint, {c.car_id: c.road for c in cars}))
+        write_toml(mf_cfg, _mainframe_config(sc, endpoint, {c.car_id: c.road for c in cars}, pki))
         spawn("mainframe", ["mainframe", "--config", str(mf_cfg)])
-        with zenoh.open(z.make_config("client", connect=[endpoint])) as session:
+        with zenoh.open(z.make_config("client", connect=[endpoint], tls=_tls_of(pki, "sim"))) as session:
             lockstep = Lockstep()
             infos = InfoLog()
+            telemetry = TelemetryLog()
+            alive = AliveLog()
             subs = [session.declare_subscriber(z.KEY_ALL_SIM_READY, lockstep.on_sample),
-                    session.declare_subscriber(z.KEY_ALL_INFO, infos.on_sample)]
+                    session.declare_subscriber(z.KEY_ALL_INFO, infos.on_sample),
+                    session.declare_subscriber(z.KEY_ALL_TELEMETRY, telemetry.on_sample),
+                    session.liveliness().declare_subscriber(z.KEY_ALL_LIVELINESS, alive.on_sample, history=True)]
             if record:
-                recorder = Recorder(session, out_dir / (record_name or "run.mcap"))
+                recorder = Recorder(session, out_dir / (record_name or "run.mcap"), city=city)
                 recorder.start()
             pubs = {c.car_id: session.declare_publisher(z.key_sim_pose_input(c.car_id)) for c in cars}
             clock_mf = session.declare_publisher(z.KEY_SIM_CLOCK_MAINFRAME)
             clock_cars = session.declare_publisher(z.KEY_SIM_CLOCK_CARS)
             fleet = session.declare_publisher(z.key_fleet_cmd(None))
-            for c in cars:
+            noisy = {f.car: f for f in faults if f.kind == "serial-errors"}
+            proxied = {f.car for f in faults if f.kind in ("zenoh-stall", "zenoh-cut")}
+            router_port = int(endpoint.rsplit(":", 1)[1])
+            for k, c in enumerate(cars):
                 c.target.start()
+                if c.car_id in proxied:
+                    c.proxy = LinkProxy("127.0.0.1", router_port)
+                if c.car_id in noisy:
+                    c.line = NoisyLine(c.target.port, noisy[c.car_id].rate, seed=sc.seed * 1000 + k)
                 cfg = work / f"{c.car_id}.toml"
-                write_toml(cfg, _car_config(sc, c, controller, endpoint))
+                write_toml(cfg, _car_config(sc, c, controller, endpoint, pki))
                 spawn(c.car_id, ["car", "--config", str(cfg)])
             names = {c.car_id for c in cars}
             # step 0: every car has joined (session open, subscribers declared) and the router knows
             # the subscribers of our triggers (a sample put before that is silently dropped)
             lockstep.wait(0, names, processes, timeout_s=60.0)
             _wait_matching([clock_mf, clock_cars, fleet, *pubs.values()], processes)
+            views = _start_views(session, city, foxglove, web)
+            ctx = _FaultContext(
+                faults=list(faults), processes=processes, lockstep=lockstep, telemetry=telemetry, alive=alive,
+                respawn_car=lambda cid: spawn(cid, ["car", "--config", str(work / f"{cid}.toml")]),
+                respawn_mainframe=lambda: spawn("mainframe", ["mainframe", "--config", str(mf_cfg)]),
+                fleet_one=lambda cid: session.declare_publisher(z.key_fleet_cmd(cid)),
+                matching=[clock_mf, clock_cars, fleet, *pubs.values()], car_ids=sorted(names),
+                start_s=max(1, round(sc.settle_s / dt)) * dt)
             result = _loop(sc, city, cars, mocap, pubs, clock_mf, clock_cars, fleet, lockstep, processes,
-                           dt=dt, substeps=substeps, duration=duration, realtime=realtime, progress=progress)
+                           dt=dt, substeps=substeps, duration=duration, realtime=realtime, progress=progress,
+                           faults=ctx, participant_timeout_s=participant_timeout_s)
             if recorder:
                 recorder.stop()
+            for view in reversed(views):
+                view.stop()
+            views = []
             for s in subs:
                 s.undeclare()
             clock_cars.put(z.encode(z.SimClock(result["steps"] + 1, result["t_end"], dt, running=False)))
     finally:
+        for view in views:
+            view.stop()
         for proc in processes.values():
             if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)  # a frozen (freeze-car) process must hear the SIGTERM
                 proc.send_signal(signal.SIGTERM)
         for proc in processes.values():
             try:
@@ -281,6 +436,10 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
         for c in cars:
+            if c.line is not None:
+                c.line.close()
+            if c.proxy is not None:
+                c.proxy.close()
             c.target.stop()
         for log in logs:
             log.close()
@@ -294,9 +453,218 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
         extra={"sim_time_s": round(result["t_end"], 6), "steps": result["steps"],
                "counters": {"info_rejected": infos.stats.rejected_total,
                             "ready_rejected": lockstep.stats.rejected_total},
-               "recording": {"samples": recorder.written if recorder else 0}},
+               "recording": {"samples": recorder.written if recorder else 0},
+               "aborted": result.get("aborted", ""),
+               "faults": [_fault_report(f, o, cars, telemetry) for f, o in zip(faults, result.get("faults", []),
+                                                                              strict=False)]},
     )
     return report
+
+
+def _start_views(session: Any, city: CityMap, foxglove: tuple[str, int] | None,
+                 web: tuple[str, int] | None) -> list[Any]:
+    """The Foxglove live view and the operator page on the simulator's session (what the run shows)."""
+    views: list[Any] = []
+    try:
+        if foxglove is not None:
+            from mainframe.live import LiveView
+
+            views.append(LiveView(session, city, *foxglove).start())
+            print(f"Foxglove live view on ws://{foxglove[0]}:{views[-1].port}", file=sys.stderr, flush=True)
+        if web is not None:
+            from mainframe.web.server import OperatorPage
+
+            views.append(OperatorPage(session, city, *web).start())
+            print(f"operator page on {views[-1].url}", file=sys.stderr, flush=True)
+    except Exception as exc:
+        for v in views:
+            v.stop()
+        raise SimError(f"cannot serve the views: {exc}") from exc
+    return views
+
+
+@dataclass
+class _FaultContext:
+    """The faults of a run and the state they leave (who is down, who is rejoining)."""
+
+    faults: list[Fault]
+    processes: dict[str, subprocess.Popen]
+    lockstep: Lockstep
+    telemetry: TelemetryLog
+    alive: AliveLog
+    respawn_car: Callable[[str], subprocess.Popen]
+    respawn_mainframe: Callable[[], subprocess.Popen]
+    fleet_one: Callable[[str], Any]
+    matching: list[Any]
+    car_ids: list[str] = field(default_factory=list)
+    start_s: float = 0.0  # when the scenario's start command goes out
+    outcomes: dict[int, FaultOutcome] = field(default_factory=dict)
+    down: dict[str, float] = field(default_factory=dict)  # car -> sim time it restarts
+    rejoining: dict[str, float] = field(default_factory=dict)  # car -> sim time it was restarted
+    rejoined: dict[str, float] = field(default_factory=dict)  # car -> sim time it joined the lockstep again
+    relinking: dict[str, float] = field(default_factory=dict)  # car -> sim time its Zenoh link came back
+    _fleet_pubs: dict[str, Any] = field(default_factory=dict)
+    _last_start: dict[str, float] = field(default_factory=dict)
+    _stopped: set[int] = field(default_factory=set)  # faults seen to stop their car(s)
+
+    def outcome(self, k: int) -> FaultOutcome:
+        if k not in self.outcomes:
+            self.outcomes[k] = FaultOutcome(self.faults[k].spec)
+        return self.outcomes[k]
+
+    def hides(self, car_id: str, t_capture_s: float) -> bool:
+        """A mocap-loss fault hides this car's frame."""
+        hidden = False
+        for k, f in enumerate(self.faults):
+            if f.kind == "mocap-loss" and f.car == car_id and f.at_s <= t_capture_s < f.at_s + f.duration_s:
+                o = self.outcome(k)
+                o.began_s = t_capture_s if o.began_s is None else o.began_s
+                o.ended_s = f.at_s + f.duration_s
+                hidden = True
+        return hidden
+
+    def up(self, car_id: str) -> bool:
+        """The car's process runs and its lockstep byte counts hold (wait for its serial bytes)."""
+        return car_id not in self.down and car_id not in self.rejoining
+
+    def before_step(self, t: float, cars: dict[str, SimCar], names: set[str]) -> None:
+        """Kills, restarts and rejoins due at simulated time ``t`` (the step about to run)."""
+        for k, f in enumerate(self.faults):
+            o = self.outcome(k)
+            if f.kind == "kill-car" and o.began_s is None and t >= f.at_s:
+                proc = self.processes.pop(f.car)
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+                names.discard(f.car)
+                self.down[f.car] = t + f.duration_s
+                o.began_s = t
+                o.notes.append(f"{f.car} SIGKILLed at t={t:.2f} s")
+            elif f.kind == "kill-mainframe" and o.began_s is None and t >= f.at_s:
+                self._restart_mainframe(t, names, o)
+            elif f.kind in ("zenoh-stall", "zenoh-cut") and o.began_s is None and t >= f.at_s:
+                proxy = cars[f.car].proxy
+                assert proxy is not None
+                if f.kind == "zenoh-stall":
+                    proxy.stall()
+                else:
+                    proxy.cut()
+                names.discard(f.car)
+                o.began_s = t
+            elif f.kind in ("zenoh-stall", "zenoh-cut") and o.ended_s is None and o.began_s is not None \
+                    and t >= f.at_s + f.duration_s:
+                proxy = cars[f.car].proxy
+                assert proxy is not None
+                if f.kind == "zenoh-stall":
+                    proxy.resume()
+                else:
+                    proxy.restore()
+                o.ended_s = t
+                self.relinking[f.car] = t
+            elif f.kind == "freeze-car" and o.began_s is None and t >= f.at_s:
+                os.kill(self.processes[f.car].pid, signal.SIGSTOP)  # hangs: alive, silent (never resumed)
+                o.began_s = t
+                o.notes.append(f"{f.car} SIGSTOPped at t={t:.2f} s")
+        for car_id, t_up in list(self.down.items()):
+            if t >= t_up:
+                c = cars[car_id]
+                c.serial_offset = c.target.rx_total  # the dead process's bytes: all drained by now
+                c.serial_bytes = 0
+                self.lockstep.take_joined(car_id)  # forget the first process's join: wait for the new one's
+                self.processes[car_id] = self.respawn_car(car_id)
+                del self.down[car_id]
+                self.rejoining[car_id] = t
+                for k, f in enumerate(self.faults):
+                    if f.kind == "kill-car" and f.car == car_id and self.outcome(k).ended_s is None:
+                        self.outcome(k).ended_s = t
+        for car_id in list(self.relinking):
+            # a stalled link delivers what waited; a cut one reconnects (its token comes back): then the
+            # car answers the current trigger again (the resend reaches it if it missed one)
+            if self.alive.all_alive({car_id}):
+                time.sleep(0.2)
+                names.add(car_id)
+                del self.relinking[car_id]
+        for car_id in list(self.rejoining):
+            if self.lockstep.take_joined(car_id):
+                time.sleep(0.2)  # its subscribers reach the router with its token; then the next trigger
+                names.add(car_id)
+                self.rejoined[car_id] = t
+                del self.rejoining[car_id]
+        self._start_rejoined(t)
+        self._note_recoveries(t, cars)
+
+    def _restart_mainframe(self, t: float, names: set[str], o: FaultOutcome) -> None:
+        proc = self.processes.pop("mainframe")
+        wall0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        o.began_s = t
+        self.processes["mainframe"] = self.respawn_mainframe()
+        # simulated time waits: every session reconnects to the new router, every car's token is back
+        deadline = time.monotonic() + 60.0
+        cars = {n for n in names if n != "mainframe"}
+        while not (all(p.matching_status.matching for p in self.matching) and self.alive.all_alive(cars)):
+            if time.monotonic() > deadline:
+                raise SimError("the sessions did not reconnect to the restarted mainframe within 60 s")
+            if self.processes["mainframe"].poll() is not None:
+                raise SimError(f"the restarted mainframe exited with code {self.processes['mainframe'].returncode}")
+            time.sleep(0.05)
+        time.sleep(0.3)  # the cars' subscribers are declared again with their tokens
+        o.ended_s = t
+        o.notes.append(f"mainframe SIGKILLed and restarted at t={t:.2f} s (simulated time waits); all {len(cars)} "
+                       f"cars reconnected in {time.monotonic() - wall0:.1f} s of wall time")
+
+    def _start_rejoined(self, t: float) -> None:
+        """A restarted car waits for a start (as after any boot), and so does one whose start was
+        refused (a noisy line still handshaking): the operator's part, every 0.5 s."""
+        waiting = dict(self.rejoined)
+        if t >= self.start_s + 0.5:
+            waiting.update({c: self.start_s for c in self.car_ids if self.telemetry.state(c, t - 0.2) == "idle"})
+        for car_id, t_join in waiting.items():
+            if self.telemetry.state(car_id, t_join) == "running" or car_id in self.down or car_id in self.rejoining:
+                continue
+            if t - self._last_start.get(car_id, -math.inf) >= 0.5:
+                pub = self._fleet_pubs.get(car_id) or self._fleet_pubs.setdefault(car_id, self.fleet_one(car_id))
+                pub.put(z.encode(z.FleetCommand("start", t, "restarted car", "")))
+                self._last_start[car_id] = t
+
+    def _note_recoveries(self, t: float, cars: dict[str, SimCar]) -> None:
+        """recovered_s: when the faulted car (every car, for the mainframe) runs again after the fault
+        stopped it; the fault's end if it never stopped it (seen 1 s past the end)."""
+        for k, f in enumerate(self.faults):
+            o = self.outcome(k)
+            if o.began_s is None or o.recovered_s is not None or f.kind == "serial-errors":
+                continue
+            who = list(cars) if f.kind == "kill-mainframe" else [f.car]
+            states = [self.telemetry.state(c, o.began_s) for c in who]
+            if any(st not in ("running", "") for st in states) or f.kind == "kill-car":
+                self._stopped.add(k)
+            if o.ended_s is None or t < o.ended_s:
+                continue
+            if k in self._stopped:
+                if all(self.telemetry.state(c, o.ended_s) == "running" for c in who):
+                    o.recovered_s = t
+            elif t >= o.ended_s + 1.0:
+                o.recovered_s = o.ended_s
+                o.notes.append("no car stopped" if f.kind == "kill-mainframe" else
+                               "its state stayed running: no tick ran while its link was down (its firmware's "
+                               "watchdog stopped the wheels meanwhile)" if f.kind.startswith("zenoh-") else
+                               "the car never stopped")
+
+
+def _fault_report(f: Fault, o: FaultOutcome, cars: list[SimCar], telemetry: TelemetryLog) -> dict:
+    out = o.as_dict()
+    line = next((c.line for c in cars if c.car_id == f.car and c.line is not None), None)
+    if f.kind == "serial-errors" and line is not None:
+        out.update(bit_flips=line.flipped, bytes=line.bytes, car_counters=_error_counters(telemetry.latest.get(f.car)))
+    return out
+
+
+def _error_counters(tel: z.CarTelemetry | None) -> dict[str, int]:
+    """What a car counted of a bad serial line: decoder errors, lost frames and acks, nacks."""
+    if tel is None:
+        return {}
+    keep = ("serial_err_", "sim_telemetry_lost", "link_ack_lost", "link_nack_", "link_tx_error", "link_disconnects")
+    return {k: v for k, v in sorted(tel.counters.items()) if k.startswith(keep) and v}
 
 
 def _wait_matching(publishers: list[Any], processes: dict, timeout_s: float = 20.0) -> None:
@@ -334,8 +702,11 @@ def _attach_reference(car: SimCar, infos: list[z.InfoSet]) -> None:
 
 def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, pubs: dict, clock_mf: Any,
           clock_cars: Any, fleet: Any, lockstep: Lockstep, processes: dict, *, dt: float, substeps: int,
-          duration: float, realtime: bool, progress: bool) -> dict:
+          duration: float, realtime: bool, progress: bool, faults: _FaultContext | None = None,
+          participant_timeout_s: float = READY_TIMEOUT_S) -> dict:
     names = {c.car_id for c in cars}
+    by_id = {c.car_id: c for c in cars}
+    aborted = ""
     zone = city.merging_zones[0]
     exit_p = zone.control_length_m + zone.length_m
     bodies = [c.body for c in cars]
@@ -350,11 +721,18 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
     entry = {c.car_id: None for c in cars}
     while step < max_steps:
         step += 1
+        if faults is not None:
+            try:
+                faults.before_step(round((step - 1) * dt, 9), by_id, names)
+            except SimError as exc:
+                aborted = str(exc)
+                break
         # 1. firmware + bodies, 1 kHz substeps; the first waits for the cars' serial bytes
         for k in range(substeps):
             ts = (step - 1) * dt + (k + 1) * SUBSTEP_S
             for c in cars:
-                gt = c.target.step(SUBSTEP_S, host_bytes=c.serial_bytes if k == 0 else None)
+                wait_bytes = k == 0 and (faults is None or faults.up(c.car_id))
+                gt = c.target.step(SUBSTEP_S, host_bytes=c.serial_offset + c.serial_bytes if wait_bytes else None)
                 c.body.integrate(gt.speed_mps[0], gt.speed_mps[1], track_m, SUBSTEP_S)
                 c.battery.step(gt.pwm, gt.speed_mps, SUBSTEP_S)
             mocap.capture(ts, bodies)
@@ -362,17 +740,27 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
         # 2. motion capture -> mainframe, then its trigger
         for frame in mocap.deliver(t):
             c = cars[frame.car_index]
+            if faults is not None and faults.hides(c.car_id, frame.t_capture_s):
+                continue
             pubs[c.car_id].put(z.encode(z.Pose(c.car_id, frame.t_capture_s, frame.x_m, frame.y_m, frame.yaw_rad,
                                                t_publish_s=t)))
         if step == start_step:
             fleet.put(z.encode(z.FleetCommand("start", t, "scenario start", sc.name)))
-        clock_mf.put(z.encode(z.SimClock(step, t, dt)))
-        lockstep.wait(step, {"mainframe"}, processes)
-        # 3. the cars' trigger
-        clock_cars.put(z.encode(z.SimClock(step, t, dt)))
-        ready = lockstep.wait(step, names, processes)
+        try:
+            clock_mf.put(z.encode(z.SimClock(step, t, dt)))
+            lockstep.wait(step, {"mainframe"}, processes, participant_timeout_s)
+            # 3. the cars' trigger
+            trigger = z.encode(z.SimClock(step, t, dt))
+            clock_cars.put(trigger)
+            ready = lockstep.wait(step, names, processes, participant_timeout_s,
+                                  resend=(lambda tr=trigger: clock_cars.put(tr))
+                                  if faults is not None and faults.faults else None)
+        except SimError as exc:
+            aborted = f"{exc} (t = {t:.2f} s)"
+            break
         for c in cars:
-            c.serial_bytes = ready[c.car_id].serial_bytes_written
+            if c.car_id in ready:
+                c.serial_bytes = ready[c.car_id].serial_bytes_written
             _record(c, city, t)
             if entry[c.car_id] is None:
                 entry[c.car_id] = city.first_entry_station(c.road, c.trace.station[0])
@@ -387,7 +775,8 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
         if run_over(step, t, dt, duration, all_done_step):
             break
     bar.close()
-    return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0}
+    return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0, "aborted": aborted,
+            "faults": [faults.outcome(k) for k in range(len(faults.faults))] if faults is not None else []}
 
 
 def run_over(step: int, t: float, dt: float, duration: float, all_done_step: int | None) -> bool:

@@ -43,17 +43,51 @@ class Body:
 def unicycle_step(x_m: Any, y_m: Any, yaw_rad: Any, v_left_mps: Any, v_right_mps: Any, track_m: float,
                   dt_s: float) -> tuple[Any, Any, Any, Any, Any]:
     """The exact unicycle step for constant wheel speeds, for one body (floats) or a fleet (arrays):
-    the one kinematics of both engines. Returns (x, y, yaw, v, omega)."""
+    the one kinematics of both engines (:func:`unicycle_steps` runs it for many substeps at once).
+    Returns (x, y, yaw, v, omega)."""
     # kinematics with the track width (REFERENCE §1 erratum): v = (vR + vL)/2, w = (vR - vL)/d
     v = 0.5 * (np.asarray(v_left_mps) + v_right_mps)
     w = (np.asarray(v_right_mps) - v_left_mps) / track_m
     yaw1 = yaw_rad + w * dt_s
+    s1, c1 = np.sin(yaw1), np.cos(yaw1)
+    dx, dy = _unicycle_increments(v, w, np.sin(yaw_rad), np.cos(yaw_rad), s1, c1, dt_s)
+    return x_m + dx, y_m + dy, np.arctan2(s1, c1), v, w
+
+
+def unicycle_steps(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, v_left_mps: np.ndarray,
+                   v_right_mps: np.ndarray, track_m: float, dt_s: float) -> tuple[np.ndarray, ...]:
+    """K consecutive :func:`unicycle_step` calls for a fleet of n bodies, the wheel speeds given as
+    (K, n) arrays; returns (x, y, yaw, v, omega), each (K, n): the state after every substep.
+
+    The same arithmetic, elementwise and in the same order, so the results are bit-identical
+    to the loop; only the heading recursion runs substep by substep, the rest is done for all
+    K substeps in one numpy call each (the in-process engine integrates 20 substeps per step)."""
+    v = 0.5 * (v_left_mps + v_right_mps)
+    w = (v_right_mps - v_left_mps) / track_m
+    wdt = w * dt_s
+    yaw = np.empty((v.shape[0] + 1, *v.shape[1:]))
+    yaw[0] = yaw_rad
+    yaw1, s1, c1 = np.empty_like(v), np.empty_like(v), np.empty_like(v)
+    for yaw_k, wdt_k, yaw1_k, s1_k, c1_k, yaw_next in zip(yaw[:-1], wdt, yaw1, s1, c1, yaw[1:], strict=True):
+        np.add(yaw_k, wdt_k, out=yaw1_k)
+        np.sin(yaw1_k, out=s1_k)
+        np.cos(yaw1_k, out=c1_k)
+        np.arctan2(s1_k, c1_k, out=yaw_next)
+    dx, dy = _unicycle_increments(v, w, np.sin(yaw[:-1]), np.cos(yaw[:-1]), s1, c1, dt_s)
+    # x_k+1 = x_k + dx_k: add.accumulate adds strictly in order (no pairwise summation)
+    x = np.add.accumulate(np.concatenate([np.asarray(x_m, float)[None], dx]), axis=0)[1:]
+    y = np.add.accumulate(np.concatenate([np.asarray(y_m, float)[None], dy]), axis=0)[1:]
+    return x, y, yaw[1:], v, w
+
+
+def _unicycle_increments(v: Any, w: Any, s0: Any, c0: Any, s1: Any, c1: Any, dt_s: float) -> tuple[Any, Any]:
+    """(dx, dy) of one exact unicycle step from the sines/cosines of the headings before (s0, c0)
+    and after (s1, c1): a straight line when |omega| is ~0, else the arc."""
     straight = np.abs(w) < 1e-9
     safe_w = np.where(straight, 1.0, w)
-    x = np.where(straight, x_m + v * dt_s * np.cos(yaw_rad), x_m + v / safe_w * (np.sin(yaw1) - np.sin(yaw_rad)))
-    y = np.where(straight, y_m + v * dt_s * np.sin(yaw_rad), y_m - v / safe_w * (np.cos(yaw1) - np.cos(yaw_rad)))
-    yaw = np.arctan2(np.sin(yaw1), np.cos(yaw1))
-    return x, y, yaw, v, w
+    dx = np.where(straight, v * dt_s * c0, v / safe_w * (s1 - s0))
+    dy = np.where(straight, v * dt_s * s0, -(v / safe_w * (c1 - c0)))
+    return dx, dy
 
 
 @dataclass(frozen=True)
@@ -120,6 +154,14 @@ def battery_current_a(p: BatteryParams, pwm: np.ndarray, speeds_mps: np.ndarray)
     return p.electronics_current_a + motor_currents_a(p, pwm, speeds_mps).sum(axis=-1)
 
 
+def drawn_after_substeps(p: BatteryParams, drawn_mah: np.ndarray, pwm: np.ndarray, speeds_mps: np.ndarray,
+                         dt_s: float) -> np.ndarray:
+    """Charge drawn after K substeps of dt_s, ``pwm``/``speeds_mps`` (K, n, 2): the same sum as K calls
+    of ``drawn += battery_current_a(...) * dt_s / 3.6`` (added in order), in a few numpy calls."""
+    inc = battery_current_a(p, pwm, speeds_mps) * dt_s / 3.6
+    return np.add.accumulate(np.concatenate([np.asarray(drawn_mah, float)[None], inc]), axis=0)[-1]
+
+
 @dataclass(frozen=True)
 class MocapParams:
     rate_hz: float = 100.0
@@ -162,13 +204,14 @@ class VirtualMocap:
 
     def capture(self, t_s: float, bodies: list[Body]) -> None:
         """Call at every integration substep: takes the frames whose capture time has come."""
+        pos, yaw = self.params.noise_pos_m, self.params.noise_yaw_rad
         while self._next_capture_s <= t_s + 1e-12:
             tc = self._next_capture_s
-            for i, b in enumerate(bodies):
-                nx, ny, nyaw = self.rng.normal(0.0, 1.0, 3)
-                self._pending.append(MocapFrame(
-                    i, tc, b.x_m + nx * self.params.noise_pos_m, b.y_m + ny * self.params.noise_pos_m,
-                    wrap_angle(b.yaw_rad + nyaw * self.params.noise_yaw_rad)))
+            # one draw for all bodies: the same stream as three normals per body, in body order
+            noise = self.rng.normal(0.0, 1.0, (len(bodies), 3)).tolist()
+            for i, (b, (nx, ny, nyaw)) in enumerate(zip(bodies, noise, strict=True)):
+                self._pending.append(MocapFrame(i, tc, b.x_m + nx * pos, b.y_m + ny * pos,
+                                                wrap_angle(b.yaw_rad + nyaw * yaw)))
             self._next_capture_s = round((tc + 1.0 / self.params.rate_hz) * 1e9) / 1e9
 
     def deliver(self, t_s: float) -> list[MocapFrame]:

@@ -185,3 +185,14 @@ void emu_step_fleet(emu_t **es, uint32_t count, uint32_t n, uint8_t *tx, uint32_
         wheels[4 * i + 3] = e->pwm[1];
     }
 }
+
+/* `substeps` fleet substeps of n ticks each in one call (one call per control step instead of one
+ * per 1 ms substep): exactly emu_step_fleet repeated, the wheels after substep k written to
+ * wheels[4 * (count * k + i) .. + 3]. The firmware does not read the bodies, so its part of a
+ * step does not wait for the world's integration. */
+void emu_step_fleet_substeps(emu_t **es, uint32_t count, uint32_t n, uint32_t substeps, uint8_t *tx,
+                             uint32_t tx_stride, uint32_t *tx_len, double *wheels) {
+    for (uint32_t k = 0; k < substeps; k++) {
+        emu_step_fleet(es, count, n, tx, tx_stride, tx_len, wheels + (size_t)4 * count * k);
+    }
+}

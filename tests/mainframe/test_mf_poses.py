@@ -59,6 +59,15 @@ def test_that_a_source_gone_quiet_is_reported_stale() -> None:
     assert p.car_id == "a" and not p.valid and p.flags == ("missing",)
 
 
+def test_that_a_car_quiet_for_longer_than_forget_after_s_is_no_longer_published_until_seen_again() -> None:
+    gates = PoseGates(PosesConfig(missing_timeout_s=0.1, forget_after_s=5.0))
+    gates.from_input(Pose("a", 1.0, 0.0, 0.0, 0.0))
+    assert len(gates.stale(5.9)) == 1  # missing, still published
+    assert gates.stale(6.1) == [] and gates.stale(60.0) == []  # gone: bounded
+    gates.from_input(Pose("a", 61.0, 0.0, 0.0, 0.0))  # back on the mat
+    assert gates.stale(61.05) == [] and len(gates.stale(61.2)) == 1
+
+
 def test_that_yaw_comes_from_the_quaternion_about_z() -> None:
     for yaw in (-3.0, -1.0, 0.0, 0.5, 2.9):
         w, z = math.cos(yaw / 2), math.sin(yaw / 2)
@@ -130,6 +139,37 @@ def test_that_the_adapter_maps_bodies_to_cars_and_flags_missing_and_jumping_ones
     assert by[1]["car2"].flags == ("missing",) and by[1]["car1"].valid
     assert by[2]["car1"].flags == ("jump",) and by[2]["car2"].valid
     assert mapper.unknown_bodies == {"wand"}
+
+
+class DroppingMocap(FakeMocap):
+    """A server that sends its frames and then drops the connection (the library raises)."""
+
+    def waitForNextFrame(self) -> None:  # noqa: N802 (the library's name)
+        if not self._frames:
+            raise RuntimeError("connection reset by peer")
+        self.rigidBodies = self._frames.pop(0)
+
+
+def test_that_the_stream_reconnects_when_the_server_drops_it() -> None:
+    servers = [DroppingMocap([{"b": body("b", 0.0, 0.0)}] * 3), FakeMocap([{"b": body("b", 0.1, 0.0)}] * 2)]
+    calls = []
+
+    def connect(kind: str, params: dict[str, str]) -> FakeMocap:
+        calls.append(kind)
+        if len(calls) == 2:
+            raise RuntimeError("connection refused")  # the server is still restarting
+        return servers.pop(0)
+
+    got: list[MocapFrame] = []
+    last = servers[1]
+    stream = MocapStream(MocapConfig(bodies={"b": "car1"}, reconnect_period_s=0.05), got.append,
+                         connect=connect).start()
+    try:
+        assert last.done.wait(10.0)
+    finally:
+        stream.close()
+    assert len(calls) == 3 and stream.reconnects == 1
+    assert [f.bodies["b"][0] for f in got] == [0.0, 0.0, 0.0, 0.1, 0.1]
 
 
 def test_that_the_adapter_applies_the_mocap_to_map_transform() -> None:

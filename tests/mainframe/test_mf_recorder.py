@@ -11,12 +11,13 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 from mf_helpers import Collector, open_client, wait_matching
 
 from mainframe.cli import record_run
 from mainframe.config import RouterConfig
-from mainframe.recorder import Recorder, iter_recorded_poses, read_messages, replay
+from mainframe.recorder import Recorder, RecordingError, iter_recorded_poses, read_messages, replay
 from mainframe.router import open_router
 from protocol.zenoh_v1 import (
     KEY_SAFETY_EVENTS,
@@ -173,3 +174,76 @@ def test_that_udssc_replay_publishes_a_recording_and_rejects_a_bad_speed(tmp_pat
         assert got.wait_for(lambda ps: len(ps) == 5)
     assert "replayed 5 samples" in capsys.readouterr().out
     assert replay_main([str(path), "--speed", "0"]) == 2
+
+
+def test_that_no_payload_stops_the_writer_a_deeply_nested_one_included(tmp_path: Path, endpoint: str) -> None:
+    out = tmp_path / "nested.mcap"
+    nested = b"[" * 50_000 + b"]" * 50_000  # 100 KB of JSON nested deeper than the parser's stack
+    with open_router(RouterConfig(listen=(endpoint,))) as router, open_client(endpoint) as client:
+        with Recorder(router, out) as rec:
+            pub = client.declare_publisher(key_telemetry("car0"))
+            assert wait_matching(pub)
+            pub.put(nested)
+            pub.put(encode(Pose("car0", 1.0, 0.0, 0.0, 0.0)))
+            assert rec.wait_received(2, 5.0)
+        stats = rec.stats
+    assert stats is not None and stats.received == stats.written == 2 and rec.unclassified == 1
+    back = list(read_messages(out))
+    assert [m.data for m in back] == [nested, encode(Pose("car0", 1.0, 0.0, 0.0, 0.0))]
+
+
+KILLED_RECORDER = """
+import sys, time, zenoh
+from mainframe.recorder import Recorder
+from protocol import zenoh_v1 as z
+with zenoh.open(z.make_config("peer")) as s:
+    rec = Recorder(s, sys.argv[1], flush_period_s=0.1).start()
+    pub = s.declare_publisher(z.key_pose("car1"))
+    for k in range(300):
+        pub.put(z.encode(z.Pose("car1", 1.0 + k / 100, 0.0, 0.0, 0.0)))
+    rec.wait_received(300, 10.0)
+    print("received", rec.received, flush=True)
+    while rec.written < 300:
+        time.sleep(0.01)
+    time.sleep(0.5)  # several flush periods
+    print("flushed", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_that_a_recorder_killed_by_sigkill_leaves_a_file_readable_up_to_its_last_flush(tmp_path: Path) -> None:
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_RECORDER, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().split() == ["received", "300"]
+        assert proc.stdout.readline().strip() == "flushed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        proc.kill()
+    back = list(read_messages(out))  # no summary: read by salvage up to the last complete chunk
+    assert [json.loads(m.data)["t_capture_s"] for m in back] == [1.0 + k / 100 for k in range(300)]
+    assert [p.t_capture_s for _, p in iter_recorded_poses(out)] == [1.0 + k / 100 for k in range(300)]
+
+
+def test_that_a_cut_recording_is_read_up_to_its_last_complete_record(tmp_path: Path, endpoint: str) -> None:
+    out = tmp_path / "full.mcap"
+    with open_router(RouterConfig(listen=(endpoint,))) as router, open_client(endpoint) as client, \
+            Recorder(router, out, flush_period_s=0.05) as rec:
+        pub = client.declare_publisher(key_pose("car1"))
+        assert wait_matching(pub)
+        for k in range(100):
+            pub.put(encode(Pose("car1", 1.0 + k, 0.0, 0.0, 0.0)))
+            time.sleep(0.002)
+        assert rec.wait_received(100, 5.0)
+    data = out.read_bytes()
+    full = [m.data for m in read_messages(out)]
+    for cut in (len(data) // 3, len(data) // 2, len(data) - 10):
+        (tmp_path / "cut.mcap").write_bytes(data[:cut])
+        got = [m.data for m in read_messages(tmp_path / "cut.mcap")]
+        assert got == full[:len(got)]  # a prefix, never a wrong message
+    assert len(got) > 0
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    with pytest.raises(RecordingError, match="not an MCAP"):
+        list(read_messages(tmp_path / "empty.mcap"))

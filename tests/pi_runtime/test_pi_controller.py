@@ -47,3 +47,59 @@ def test_that_an_incompatible_firmware_is_a_fault_no_start_clears() -> None:
     assert out.state == "fault" and isinstance(out.command, Stop)
     out = car.tick(CarInputs(0.04, LINK, poses=[pose(0.04)], fleet=[z.FleetCommand("start", 0.0)]))
     assert out.state == "fault" and car.counters["start_refused"] == 1
+
+
+def _queue(t: float, seq: int, *cars: str) -> z.QueueSnapshot:
+    entries = tuple(z.QueueEntry(c, i + 1, 1, "main", t) for i, c in enumerate(cars))
+    return z.QueueSnapshot("merge", t, seq, entries)
+
+
+def test_that_a_snapshot_from_the_far_future_is_rejected_and_real_ones_keep_coming() -> None:
+    car = CarController(CFG)
+    car.tick(CarInputs(1.0, LINK, queues=[_queue(1.0, 5, "c1")]))
+    forged = _queue(1e9, 10**9, "x9", "c1")  # one forged snapshot: seq 1e9 from the year 2001 + 31 years
+    car.tick(CarInputs(1.02, LINK, queues=[forged]))
+    assert car.queues["merge"].seq == 5 and car.counters["queue_from_future"] == 1
+    car.tick(CarInputs(1.1, LINK, queues=[_queue(1.1, 6, "c1", "c2")]))
+    assert [e.car_id for e in car.queues["merge"].entries] == ["c1", "c2"]
+
+
+def test_that_a_restarted_mainframe_whose_seq_starts_again_is_followed() -> None:
+    car = CarController(CFG)
+    car.tick(CarInputs(5.0, LINK, queues=[_queue(5.0, 900, "c1")]))
+    car.tick(CarInputs(5.5, LINK, queues=[_queue(5.5, 1, "c2", "c1")]))  # newer time, seq reset
+    assert car.queues["merge"].seq == 1
+
+
+def test_that_a_pose_and_an_info_set_from_the_future_are_rejected_so_staleness_still_works() -> None:
+    car = CarController(CFG)
+    t = 0.02
+    car.tick(CarInputs(t, LINK, poses=[pose(t)], fleet=[z.FleetCommand("start", 0.0)]))
+    assert car.state == "running"
+    future = z.InfoSet("c2", 1e6, "secondary", 0, "merge", "control", 0.1, 0.2, 1, 2, 0.0, 0.0, 0.0)
+    car.tick(CarInputs(t + 0.02, LINK, poses=[pose(1e9)], infos=[future]))  # a pose that would never age
+    assert car.counters["pose_from_future"] == 1 and car.counters["info_from_future"] == 1
+    for k in range(100):
+        car.tick(CarInputs(t + 0.04 + 0.02 * k, LINK))
+    assert car.state == "stopped" and car.stop_reason == "pose stale"
+
+
+def test_that_telemetry_reports_the_compute_time_percentiles_of_the_last_500_ticks() -> None:
+    clock = iter(range(10**6))
+    times: list[float] = []
+
+    def perf() -> float:  # each tick takes (k * 37 mod 1000) us: not in order, so the sort matters
+        k = next(clock)
+        if k % 2 == 0:
+            times.append(((k // 2) * 37 % 1000) * 1e-6)
+            return 0.0
+        return times[-1]
+
+    car = CarController(CFG, perf_counter=perf)
+    for k in range(700):
+        car.tick(CarInputs(0.02 * (k + 1), LINK))
+    recent = sorted(times[-500:])
+    tel = car.telemetry(14.0)
+    assert tel.counters["tick_compute_us_p50"] == round(1e6 * recent[250])
+    assert tel.counters["tick_compute_us_p99"] == round(1e6 * recent[495])
+    assert list(car.compute_times_s) == times[-500:]

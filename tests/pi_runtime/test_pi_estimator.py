@@ -94,3 +94,37 @@ def test_that_poses_older_than_the_history_are_dropped() -> None:
     t = drive(est, 1.0, np.random.default_rng(6))
     assert est.add_pose(t - 0.35, 0.0, 0.0, 0.0, t) == "too_old"
     assert est.add_pose(t, math.nan, 0.0, 0.0, t) == "rejected"
+
+
+def test_that_the_gate_distance_is_the_mahalanobis_distance_of_the_pose() -> None:
+    # the gate's 3x3 Cholesky against numpy's solve, on covariances the filter produces
+    from pi_runtime.estimator import _mahalanobis2_3
+
+    est = PoseEstimator()
+    rng = np.random.default_rng(7)
+    t = drive(est, 1.0, rng)
+    cfg = EstimatorConfig()
+    r = (cfg.pose_sigma_m**2, cfg.pose_sigma_m**2, cfg.pose_sigma_yaw_rad**2)
+    for _ in range(50):
+        y = tuple(rng.normal(0.0, 0.005, 3))
+        p = est.ekf.P[:3, :3]
+        want = float(np.asarray(y) @ np.linalg.solve(p + np.diag(r), np.asarray(y)))
+        assert _mahalanobis2_3(y, p.tolist(), r) == pytest.approx(want, rel=1e-9)
+        t = drive(est, t + 0.02, rng, t_start=t)
+    assert _mahalanobis2_3((1.0, 0.0, 0.0), [[-1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], (0.0, 0.0, 0.0)) == math.inf
+
+
+def test_that_a_replayed_late_pose_leaves_the_kept_states_untouched() -> None:
+    # the history keeps the filter's arrays without copies: a rewind must not write into them
+    est = PoseEstimator()
+    rng = np.random.default_rng(8)
+    t = drive(est, 1.0, rng)
+    kept = {id(e): (e.x.copy(), e.p.copy()) for e in est.events if e.x is not None and e.p is not None}
+    x, y, th = truth(t - 0.05)
+    assert est.add_pose(t - 0.05, x, y, th, t) == "accepted"
+    assert est.counters["pose_replayed"] == 1
+    before = [e for e in est.events if e.t_s < t - 0.05]
+    assert before
+    for e in before:
+        x0, p0 = kept[id(e)]
+        assert np.array_equal(e.x, x0) and np.array_equal(e.p, p0)

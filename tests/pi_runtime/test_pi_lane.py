@@ -46,3 +46,18 @@ def test_that_the_virtual_robot_moves_on_the_centre_line_with_omega_v_kappa() ->
     vr2 = VirtualRobot(lane(), 8.8, 0.2)
     vr2.advance(0.2)
     assert vr2.s_m == pytest.approx(0.2 - (8.9107 - 8.8), abs=0.01)  # wraps on the loop
+
+
+def test_that_the_reference_follows_every_change_of_the_virtual_robot() -> None:
+    # reference() is remembered for its (s, v); the controller also sets s and v directly
+    ln = lane()
+    vr = VirtualRobot(ln, 2.7, 0.3)
+    first = vr.reference()
+    assert vr.reference() is first
+    vr.s_m = 3.0
+    x, y, _, _ = ln.point(3.0)
+    assert (vr.reference().x_m, vr.reference().y_m) == (x, y)
+    vr.v_mps = 0.1
+    assert vr.reference().v_mps == 0.1
+    vr.step(0.02, 0.5)
+    assert vr.reference() == VirtualRobot(ln, vr.s_m, vr.v_mps).reference()

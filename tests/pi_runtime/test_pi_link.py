@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
-from collections.abc import Iterator
+import threading
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 from fake_firmware import FakeFirmware
 
-from pi_runtime.link import FirmwareLink, LinkParams, LinkTimeout, PySerialTransport
+from pi_runtime.link import FirmwareLink, LinkError, LinkParams, LinkTimeout, PySerialTransport
 from protocol.serial_messages import Ack, Configure, Nack, SetWheelSpeeds, Stop
 
 PARAMS = LinkParams(kp_milli=700, watchdog_ms=250, telemetry_hz=50, ack_timeout_s=0.5, hello_timeout_s=0.3,
@@ -105,3 +109,112 @@ def test_that_the_link_reconnects_when_the_port_vanishes_and_reappears(tmp_path:
     finally:
         link.close()
         second.unplug()
+
+
+class _WriteFails:
+    """A real pty transport whose writes fail with EIO once ``broken`` is set (a USB device that
+    stops accepting data; reads go on) -- the write-error path of the link."""
+
+    def __init__(self, port: str, broken: threading.Event) -> None:
+        self.inner = PySerialTransport(port)
+        self.broken = broken
+
+    def read(self, max_bytes: int) -> bytes:
+        return self.inner.read(max_bytes)
+
+    def write(self, data: bytes) -> int:
+        if self.broken.is_set():
+            raise OSError(errno.EIO, "Input/output error")
+        return self.inner.write(data)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def _returns_within(fn: Callable[[], object], timeout_s: float) -> bool:
+    done = threading.Event()
+
+    def run() -> None:
+        with contextlib.suppress(Exception):
+            fn()
+        done.set()
+
+    threading.Thread(target=run, daemon=True).start()
+    return done.wait(timeout_s)
+
+
+@pytest.mark.timeout(30)  # the bug this guards against was a deadlock: fail, don't hang
+def test_that_a_write_error_drops_the_link_and_it_recovers_instead_of_deadlocking(fake: FakeFirmware) -> None:
+    broken = threading.Event()
+    link = FirmwareLink(lambda: _WriteFails(fake.port, broken), PARAMS)
+    link.start()
+    try:
+        assert link.wait_connected(5.0)
+        broken.set()
+        with pytest.raises(LinkError, match="write failed"):
+            link.send(SetWheelSpeeds(100, 100))
+        assert link.counters["tx_error"] == 1 and link.counters["disconnects"] == 1
+        # the next send must fail at once (link down), not block on the transmit lock
+        assert _returns_within(lambda: link.send(SetWheelSpeeds(100, 100)), 5.0)
+        broken.clear()  # the device works again: the reader re-opens and handshakes
+        assert link.wait_connected(5.0)
+        assert isinstance(link.command(SetWheelSpeeds(50, 50)), Ack)
+    finally:
+        assert _returns_within(link.close, 5.0), "close() hung"
+
+
+@pytest.mark.timeout(30)
+def test_that_a_pty_whose_other_end_vanishes_mid_write_never_hangs_the_link() -> None:
+    fw = FakeFirmware()
+    link = open_link(fw.start())
+    try:
+        assert link.wait_connected(5.0)
+        fw.unplug()  # the master side is closed: the slave's writes and reads fail with EIO
+
+        def hammer() -> None:
+            for _ in range(200):
+                with contextlib.suppress(LinkError):
+                    link.send(SetWheelSpeeds(10, 10))
+
+        assert _returns_within(hammer, 10.0), "send() hung after the device vanished"
+        assert link.wait_state(("connecting",), 5.0)
+    finally:
+        assert _returns_within(link.close, 5.0), "close() hung"
+
+
+def test_that_a_one_way_link_shows_as_overdue_replies_although_telemetry_flows(fake: FakeFirmware) -> None:
+    with open_link(fake.port) as link:
+        assert link.wait_connected(5.0)
+        assert isinstance(link.command(SetWheelSpeeds(20, 20)), Ack)
+        assert link.reply_overdue_s() == 0.0
+        fake.silent = True  # commands are lost on the way out; telemetry still comes in
+        link.send(SetWheelSpeeds(20, 20))
+        deadline = time.monotonic() + 5.0
+        while link.reply_overdue_s() < 0.3 and time.monotonic() < deadline:
+            fake.send_telemetry(fake.fw_time_ms + 20)
+            time.sleep(0.02)
+        assert link.reply_overdue_s() >= 0.3 and link.telemetry_age_s() < 0.3
+        fake.silent = False
+        assert link.ping(1.0) > 0
+        assert link.reply_overdue_s() == 0.0
+
+
+def test_that_the_service_stops_a_car_whose_commands_go_unanswered(fake: FakeFirmware) -> None:
+    from pi_runtime.config import config_from_dict
+    from pi_runtime.service import Service
+
+    cfg = config_from_dict({"id": "c1", "map": {"road": "main", "start_station_m": 0.0}})
+    with open_link(fake.port) as link:
+        assert link.wait_connected(5.0)
+        svc = Service(cfg, link)
+        fake.send_telemetry(20)
+        assert link.wait_fw_time(20, 2.0) is not None
+        assert svc.link_ok()
+        fake.silent = True
+        link.send_ping()
+        deadline = time.monotonic() + 5.0
+        while svc.link_ok() and time.monotonic() < deadline:
+            fake.send_telemetry(fake.fw_time_ms + 20)
+            time.sleep(0.02)
+        assert not svc.link_ok() and link.telemetry_age_s() < cfg.serial.link_timeout_s
+        assert svc.counters["link_one_way"] == 1

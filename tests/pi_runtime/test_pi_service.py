@@ -28,6 +28,7 @@ class FakeLink:
         self.bytes_written = 0
         self.counters: Counter[str] = Counter()
         self.age_s = 0.0
+        self.overdue_s = 0.0
 
     @property
     def connected(self) -> bool:
@@ -35,6 +36,9 @@ class FakeLink:
 
     def telemetry_age_s(self) -> float:
         return self.age_s
+
+    def reply_overdue_s(self) -> float:
+        return self.overdue_s
 
     def send(self, msg: object) -> int:
         self.sent.append(msg)
@@ -141,18 +145,42 @@ def test_that_a_stop_command_brakes_at_u_min_then_sends_stop(cmd: str) -> None:
     assert tel.state == "stopped" and cmd in tel.stop_reason
 
 
-def test_that_a_stale_pose_stops_the_car_and_resume_needs_a_fresh_pose_and_start() -> None:
+def test_that_a_stale_pose_stops_the_car_and_it_resumes_after_poses_are_fresh_for_0_2_s() -> None:
     w = started_world()
     for _ in range(11):  # 220 ms without a pose
         w.step(pose=False)
     assert w.svc.state in ("stopping", "stopped") and w.svc.stop_reason == "pose stale"
     while w.svc.state == "stopping":
         w.step(pose=False)
-    w.step()  # a fresh pose alone does not resume
-    assert w.svc.state == "stopped"
+    assert w.link.sent[-1] == Stop()
+    for _ in range(9):  # fresh again, but not yet for 10 ticks in a row
+        w.step()
+        assert w.svc.state == "stopped"
+    w.step()
+    assert w.svc.state == "running" and w.svc.controller.counters["auto_resumed"] == 1
+
+
+def test_that_a_commanded_stop_never_resumes_by_itself() -> None:
+    w = started_world()
+    w.command("stop")
+    while w.svc.state != "stopped":
+        w.step()
+    for _ in range(50):
+        w.step()
+    assert w.svc.state == "stopped" and w.svc.controller.counters["auto_resumed"] == 0
     w.command("start")
     w.step()
     assert w.svc.state == "running"
+
+
+def test_that_an_operator_stop_during_a_stale_stop_cancels_the_auto_resume() -> None:
+    w = started_world()
+    while w.svc.state != "stopped":
+        w.step(pose=False)
+    w.command("estop")
+    for _ in range(30):
+        w.step()
+    assert w.svc.state == "stopped" and w.svc.stop_reason.startswith("estop")
 
 
 def test_that_a_lost_link_is_reported() -> None:

@@ -176,6 +176,31 @@ def test_lane_offsets_count_in_the_clearance() -> None:
         parse_map(data)
 
 
+def _project_by_definition(road, x: float, y: float, heading: float, near_s: float, window_m: float):
+    """The windowed projection spelled out: every segment within the window (station_distance),
+    the closest point wins, the first on a tie (what Road.project computes with its shortcuts)."""
+    best = None
+    for i, (seg, s0) in enumerate(zip(road.segments, road._starts(), strict=True)):
+        if road.station_distance(near_s, s0, s0 + seg.length_m) > window_m:
+            continue
+        ds, lat, dist = seg.closest(x, y)
+        if best is None or dist < best[4] - 1e-12:
+            best = (s0 + ds, lat, seg.point_at(ds).heading_rad, i, dist)
+    if best is None:
+        return road.project(x, y, heading)
+    s, lat, h, i, _ = best
+    return citymap.Projection(road.normalize(s), lat, citymap.wrap_angle(heading - h), i)
+
+
+@settings(max_examples=400)
+@given(st.sampled_from(sorted(MERGE.roads)), st.floats(-1.0, 4.0), st.floats(-2.0, 3.0), st.floats(-4.0, 4.0),
+       st.floats(-1.0, 10.0), st.sampled_from([0.0, 0.05, 0.3, 0.5, 2.2, 5.0]))
+def test_that_the_windowed_projection_is_exactly_its_definition(road_id, x, y, heading, near_s, window_m) -> None:
+    road = MERGE.road(road_id)
+    assert road.project(x, y, heading, near_s=near_s, window_m=window_m) == _project_by_definition(
+        road, x, y, heading, near_s, window_m)
+
+
 def test_zone_position_reports_control_and_merge_regions() -> None:
     entry = MERGE.merging_zones[0].entry_for("main").merge_start_m
     assert MERGE.zone_position("main", entry - 1.5) is None

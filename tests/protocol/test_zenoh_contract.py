@@ -108,3 +108,19 @@ def test_key_expressions_and_car_ids() -> None:
                 z.key_sim_pose_input("c1")):
         assert z.car_id_from_key(key) == "c1"
     assert z.valid_car_id("car_07") and not z.valid_car_id("car/7") and not z.valid_car_id("")
+
+
+@pytest.mark.parametrize("payload", SAMPLES, ids=lambda p: type(p).__name__)
+def test_that_the_compiled_encoder_writes_the_field_order_and_json_of_the_dataclass(payload) -> None:
+    """The per-type encoder (built for speed) against the dataclass read field by field."""
+    def generic(v):
+        if z.is_dataclass(v):
+            return {f.name: generic(getattr(v, f.name)) for f in z.fields(v)}
+        if isinstance(v, tuple | list):
+            return [generic(x) for x in v]
+        if isinstance(v, dict):
+            return {k: generic(x) for k, x in v.items()}
+        return v
+
+    expected = json.dumps({"schema": type(payload).SCHEMA, **generic(payload)}, separators=(",", ":")).encode()
+    assert z.encode(payload) == expected

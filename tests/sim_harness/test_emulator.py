@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 import serial
 
 from protocol import serial as ps
 from protocol import serial_messages as sm
-from sim_harness.firmware import EmulatedFirmware
+from sim_harness.firmware import EmulatedFirmware, EmulatedFleet
 from sim_harness.link import FrameLink
 from sim_harness.simavr import SimavrTarget
 from sim_harness.target import FirmwareTarget, GroundTruth
@@ -104,3 +105,30 @@ def test_that_unit_mistakes_in_the_vehicle_model_are_caught() -> None:
         MotorModel(720.0, m.time_constant_s, m.stiction_mps, m.nominal_battery_mv, m.gain)
     with pytest.raises(ValueError, match="ms"):
         MotorModel(m.free_speed_mps, 35.0, m.stiction_mps, m.nominal_battery_mv, m.gain)
+
+
+def _fleet(n: int) -> tuple[list[EmulatedFirmware], EmulatedFleet]:
+    fws = [EmulatedFirmware(pty=False) for _ in range(n)]
+    for fw in fws:
+        fw.start()
+        fw.feed(ps.encode_frame(sm.RequestHello(), 1))
+    return fws, EmulatedFleet(fws)
+
+
+def test_that_a_fleet_step_of_many_substeps_is_the_substeps_one_by_one() -> None:
+    # the in-process engine runs a control step's 20 firmware substeps in one C call
+    (fws_a, a), (fws_b, b) = _fleet(3), _fleet(3)
+    try:
+        for k, fw in enumerate(fws_a + fws_b):
+            fw.feed(ps.encode_frame(sm.SetWheelSpeeds(100 + 50 * (k % 3), 250 - 40 * (k % 3)), 2))
+        for _ in range(10):
+            wheels = a.step_substeps(0.001, 20)
+            for k in range(20):
+                b.step(0.001)
+                assert np.array_equal(wheels[k], b.wheels)
+            assert np.array_equal(a.wheels, b.wheels)
+            assert a.take_outputs() == b.take_outputs()
+        assert wheels[-1, 0, 0] > 0.05  # the wheels did turn
+    finally:
+        for fw in fws_a + fws_b:
+            fw.stop()

@@ -7,7 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
+from sim_harness.world import (
+    Battery,
+    BatteryParams,
+    Body,
+    MocapParams,
+    VirtualMocap,
+    battery_current_a,
+    drawn_after_substeps,
+    unicycle_step,
+    unicycle_steps,
+)
 
 TRACK_M = 0.09
 
@@ -89,3 +99,53 @@ def test_that_holding_still_under_power_costs_more_than_cruising() -> None:
     idle.step((0, 0), (0.0, 0.0), 3600.0)
     assert idle.drawn_mah == pytest.approx(1000 * params.electronics_current_a)
     assert idle.soc == pytest.approx(1 - params.electronics_current_a * 1000 / params.capacity_mah)
+
+
+def test_that_many_substeps_at_once_are_bit_identical_to_the_one_step_loop() -> None:
+    # the in-process engine integrates a control step's 20 substeps in one call: same numbers
+    rng = np.random.default_rng(7)
+    k_steps, n = 20, 6
+    v_left = rng.uniform(-0.4, 0.4, (k_steps, n))
+    v_right = v_left + rng.choice([0.0, 1e-12, 1e-3, 0.05], (k_steps, n)) * rng.uniform(-1, 1, (k_steps, n))
+    x, y, yaw = rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.uniform(-math.pi, math.pi, n)
+    xs, ys, yaws, vs, ws = unicycle_steps(x, y, yaw, v_left, v_right, TRACK_M, 0.001)
+    for k in range(k_steps):
+        x, y, yaw, v, w = unicycle_step(x, y, yaw, v_left[k], v_right[k], TRACK_M, 0.001)
+        for got, want in ((xs[k], x), (ys[k], y), (yaws[k], yaw), (vs[k], v), (ws[k], w)):
+            assert np.array_equal(got, want)
+
+
+def test_that_the_fleet_and_the_single_body_kinematics_agree_exactly() -> None:
+    body = Body(0.3, -0.2, 2.9)
+    x, y, yaw = np.array([0.3]), np.array([-0.2]), np.array([2.9])
+    for k in range(500):
+        left, right = 0.2 + 0.001 * (k % 7), 0.2 - 0.002 * (k % 5)
+        body.integrate(left, right, TRACK_M, 0.001)
+        x, y, yaw, _, _ = unicycle_step(x, y, yaw, np.array([left]), np.array([right]), TRACK_M, 0.001)
+    assert (body.x_m, body.y_m, body.yaw_rad) == (x[0], y[0], yaw[0])
+
+
+def test_that_the_charge_over_substeps_is_the_sum_of_the_substeps_in_order() -> None:
+    p = BatteryParams.load()
+    rng = np.random.default_rng(8)
+    pwm = rng.integers(-400, 401, (20, 5, 2)).astype(float)
+    speeds = rng.uniform(-0.5, 0.5, (20, 5, 2))
+    drawn0 = rng.uniform(0.0, 100.0, 5)
+    drawn = drawn0.copy()
+    for k in range(20):
+        drawn += battery_current_a(p, pwm[k], speeds[k]) * 0.001 / 3.6
+    assert np.array_equal(drawn_after_substeps(p, drawn0, pwm, speeds, 0.001), drawn)
+
+
+def test_that_a_capture_draws_three_normals_per_body_in_body_order() -> None:
+    # the frames do not depend on drawing the fleet's noise at once or body by body
+    params = MocapParams(rate_hz=100.0, noise_pos_m=0.001, noise_yaw_rad=0.01, latency_s=0.0)
+    bodies = [Body(0.1 * i, -0.1 * i, 0.5 * i) for i in range(4)]
+    mocap = VirtualMocap(params, np.random.default_rng(9))
+    mocap.capture(0.0, bodies)
+    frames = mocap.deliver(0.0)
+    rng = np.random.default_rng(9)
+    for f, b in zip(frames, bodies, strict=True):
+        nx, ny, nyaw = rng.normal(0.0, 1.0, 3)
+        assert (f.x_m, f.y_m) == (b.x_m + nx * 0.001, b.y_m + ny * 0.001)
+        assert f.yaw_rad == math.atan2(math.sin(b.yaw_rad + nyaw * 0.01), math.cos(b.yaw_rad + nyaw * 0.01))

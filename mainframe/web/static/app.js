@@ -1,0 +1,278 @@
+// udssc operator page: draws the map once (/api/map), then the state pushed over /ws.
+// SVG user units are metres; #world flips y so map coordinates are used as they are.
+"use strict";
+
+const SVG_NS = "http://www.w3.org/2000/svg";
+const $ = (id) => document.getElementById(id);
+let MAP = null;
+let ws = null;
+let retryMs = 250;
+let lastState = null;
+
+// ---------------------------------------------------------------- token (only when the server asks)
+
+function takeTokenFromUrl() {
+  const m = location.hash.match(/token=([^&]+)/);
+  if (m) {
+    sessionStorage.setItem("udssc-token", decodeURIComponent(m[1]));
+    history.replaceState(null, "", location.pathname);  // keep it out of the address bar
+  }
+}
+const token = () => sessionStorage.getItem("udssc-token") || "";
+function authHeaders() {
+  return token() ? { Authorization: "Bearer " + token() } : {};
+}
+function askToken() {
+  $("token-box").hidden = false;
+  $("token-input").focus();
+}
+$("token-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  sessionStorage.setItem("udssc-token", $("token-input").value);
+  $("token-box").hidden = true;
+  start();
+});
+
+// ---------------------------------------------------------------- drawing helpers
+
+function el(name, attrs, parent) {
+  const e = document.createElementNS(SVG_NS, name);
+  for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+const pts = (list) => list.map(([x, y]) => `${x},${y}`).join(" ");
+const fmt = (v, d = 2) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
+
+function drawMap(map) {
+  MAP = map;
+  $("city-name").textContent = "— " + map.name;
+  const [x0, y0, x1, y1] = map.bounds;
+  $("map").setAttribute("viewBox", `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`);
+  for (const g of ["roads", "zones", "refs", "cars", "labels"]) $(g).replaceChildren();
+  for (const road of map.roads) {
+    const [left, right] = road.edges;
+    const ring = (p) => "M" + p.map(([x, y]) => `${x},${y}`).join("L") + "Z";
+    if (road.closed) {  // a loop: the surface is the area between its two edges (even-odd)
+      el("path", { d: ring(left) + ring(right), class: "road-surface", "fill-rule": "evenodd" }, $("roads"));
+    } else {
+      el("polygon", { points: pts([...left, ...right.slice().reverse()]), class: "road-surface" }, $("roads"));
+    }
+    for (const edge of road.edges) el(road.closed ? "polygon" : "polyline", { points: pts(edge), class: "road-edge" }, $("roads"));
+    for (const lane of road.lanes) el(road.closed ? "polygon" : "polyline", { points: pts(lane), class: "lane" }, $("roads"));
+  }
+  for (const zone of map.zones) {
+    for (const band of zone.bands) {
+      el("polygon", { points: pts(band.outline), class: "zone-" + band.kind, "data-zone": zone.id,
+                      "data-road": band.road }, $("zones"));
+    }
+  }
+  $("legend").replaceChildren(...Object.entries(map.modes).map(([mode, color]) => {
+    const s = document.createElement("span");
+    s.textContent = mode;
+    s.style.setProperty("--c", color);
+    return s;
+  }));
+}
+
+function carNode(id) {
+  let g = $("cars").querySelector(`g.car[data-car="${CSS.escape(id)}"]`);
+  if (g) return g;
+  const [len, wid] = MAP.car_size_m;
+  g = el("g", { class: "car", "data-car": id, id: "car-" + id }, $("cars"));
+  el("rect", { class: "body", x: -len / 2, y: -wid / 2, width: len, height: wid, rx: 0.01 }, g);
+  el("polygon", { class: "nose", points: `${len / 2 - 0.025},${-wid / 2 + 0.01} ${len / 2},0 ${len / 2 - 0.025},${wid / 2 - 0.01}`,
+                  fill: "#fff" }, g);
+  el("text", { class: "car-label", "data-car": id, "text-anchor": "middle" }, $("labels"));
+  el("circle", { class: "ref", "data-car": id, r: 0.015 }, $("refs"));
+  return g;
+}
+
+function drawCars(cars) {
+  const seen = new Set();
+  for (const c of cars) {
+    if (c.x === null) continue;
+    seen.add(c.id);
+    const g = carNode(c.id);
+    const color = MAP.modes[c.mode] || "#ccc";
+    const deg = (c.yaw * 180) / Math.PI;
+    g.setAttribute("transform", `translate(${c.x} ${c.y}) rotate(${deg})`);
+    g.dataset.x = c.x;
+    g.dataset.y = c.y;
+    g.dataset.yaw = c.yaw;
+    g.dataset.mode = c.mode;
+    g.classList.toggle("invalid", c.valid === false);
+    g.querySelector("rect.body").setAttribute("fill", color);
+    const label = $("labels").querySelector(`text[data-car="${CSS.escape(c.id)}"]`);
+    label.setAttribute("x", c.x);
+    label.setAttribute("y", -c.y - 0.085);
+    const q = c.queue_i ? ` (${c.queue_i},${c.queue_j})` : "";
+    label.textContent = `${c.id}${q}${c.t_m_s > 0 ? " t_m " + fmt(c.t_m_s) : ""}`;
+    const ref = $("refs").querySelector(`circle[data-car="${CSS.escape(c.id)}"]`);
+    if (c.ref) {
+      ref.setAttribute("cx", c.ref.x);
+      ref.setAttribute("cy", c.ref.y);
+      ref.setAttribute("fill", color);
+      ref.style.display = "";
+    } else {
+      ref.style.display = "none";
+    }
+  }
+  for (const g of $("cars").querySelectorAll("g.car")) {
+    const hide = !seen.has(g.dataset.car);
+    g.style.display = hide ? "none" : "";
+  }
+}
+
+function cell(tr, text, cls) {
+  const td = document.createElement("td");
+  td.textContent = text;
+  if (cls) td.className = cls;
+  tr.appendChild(td);
+}
+
+function drawFleet(cars) {
+  const rows = cars.map((c) => {
+    const tr = document.createElement("tr");
+    tr.dataset.car = c.id;
+    cell(tr, c.id);
+    cell(tr, c.alive === null ? "?" : c.alive ? "yes" : "no", c.alive === false ? "bad" : c.alive ? "ok" : "");
+    cell(tr, c.state || "?", c.state === "fault" ? "bad" : "");
+    cell(tr, c.mode);
+    cell(tr, c.battery_mv ? fmt(c.battery_mv / 1000) + " V" : "–", c.battery_mv && c.battery_mv < 4800 ? "bad" : "");
+    cell(tr, c.fw_version || "–");
+    cell(tr, c.sw_version || "–");
+    cell(tr, c.link_ok === null ? "?" : c.link_ok ? "ok" : "down", c.link_ok === false ? "bad" : "");
+    cell(tr, String(c.link_errors), c.link_errors ? "bad" : "");
+    cell(tr, c.valid === null ? c.source || "–" : c.valid ? "ok" : c.flags.join(",") || "invalid", c.valid === false ? "bad" : "");
+    cell(tr, c.stop_reason || "");
+    return tr;
+  });
+  $("fleet").tBodies[0].replaceChildren(...rows);
+  const sel = $("target");
+  const have = new Set([...sel.options].map((o) => o.value));
+  for (const c of cars) {
+    if (!have.has(c.id)) sel.appendChild(new Option(c.id, c.id));
+  }
+}
+
+function drawQueues(queues) {
+  $("queues").replaceChildren(...(queues.length ? queues : []).map((q) => {
+    const div = document.createElement("div");
+    div.className = "queue";
+    div.dataset.zone = q.zone_id;
+    const entries = [...q.entries].sort((a, b) => a.i - b.i);
+    div.textContent = `${q.zone_id} (seq ${q.seq}): ` +
+      (entries.length ? entries.map((e) => `${e.i}. ${e.car_id} j=${e.j}`).join(" · ") : "empty");
+    return div;
+  }));
+  if (!queues.length) $("queues").textContent = "no queue yet";
+}
+
+function drawList(id, items, text) {
+  $(id).replaceChildren(...items.map((it) => {
+    const li = document.createElement("li");
+    li.className = it.kind || it.cmd || "";
+    li.textContent = text(it);
+    return li;
+  }));
+}
+
+function render(state) {
+  lastState = state;
+  if (!MAP) return;
+  drawCars(state.cars);
+  drawFleet(state.cars);
+  drawQueues(state.queues);
+  drawList("events", state.events, (e) => `t=${fmt(e.t_s)} s ${e.kind} ${e.car_a}–${e.car_b} ${fmt(e.distance_m, 3)} m`);
+  drawList("commands", state.commands, (c) => `${c.cmd} → ${c.key.split("/").pop()} (seq ${c.seq}) ${c.reason}`);
+  const rej = Object.entries(state.decode.rejected).map(([k, n]) => `${k} ${n}`).join(", ");
+  $("decode").textContent = `decoded ${state.decode.ok}` + (rej ? `, rejected: ${rej}` : "");
+}
+
+// ---------------------------------------------------------------- connection
+
+function setConn(up, text) {
+  const c = $("conn");
+  c.className = "pill " + (up ? "up" : "down");
+  c.dataset.state = up ? "up" : "down";
+  c.textContent = text;
+}
+
+async function start() {
+  try {
+    const r = await fetch("/api/map", { headers: authHeaders(), cache: "no-store" });
+    if (r.status === 401) return askToken();
+    if (!r.ok) throw new Error("map: HTTP " + r.status);
+    drawMap(await r.json());
+    connect();
+  } catch (err) {
+    setConn(false, "server unreachable — retrying");
+    setTimeout(start, Math.min((retryMs *= 2), 2000));
+  }
+}
+
+function connect() {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  const q = token() ? "?token=" + encodeURIComponent(token()) : "";
+  ws = new WebSocket(`${proto}//${location.host}/ws${q}`);
+  ws.onopen = () => {
+    retryMs = 250;
+    setConn(true, "live");
+  };
+  ws.onmessage = (ev) => render(JSON.parse(ev.data));
+  ws.onclose = () => {
+    setConn(false, "disconnected — reconnecting…");
+    ws = null;
+    // the server may have restarted with another map: start over from /api/map
+    setTimeout(start, Math.min((retryMs *= 2), 2000));
+  };
+  ws.onerror = () => ws && ws.close();
+}
+
+// ---------------------------------------------------------------- buttons
+
+async function command(cmd) {
+  const car = $("target").value;
+  $("cmd-result").textContent = `${cmd}…`;
+  try {
+    const r = await fetch("/api/command", {
+      method: "POST",
+      headers: { "Content-Type": "application/json", ...authHeaders() },
+      body: JSON.stringify({ cmd, car_id: car || null }),
+    });
+    const body = await r.json();
+    $("cmd-result").textContent = r.ok ? `${cmd} sent to ${body.key} (seq ${body.seq})` : `${cmd} failed: ${body.error}`;
+    if (r.status === 401) askToken();
+  } catch (err) {
+    $("cmd-result").textContent = `${cmd} failed: ${err}`;
+  }
+}
+$("btn-estop").addEventListener("click", () => command("estop"));  // one click, no question
+$("btn-stop").addEventListener("click", () => command("stop"));
+$("btn-start").addEventListener("click", () => {
+  const who = $("target").value || "every car";
+  if (confirm(`Start ${who}? The cars will drive.`)) command("start");
+});
+
+// for tests and the console: where a map point is in the window (CSS pixels, like getBoundingClientRect)
+window.udssc = {
+  toPage(x, y) {
+    const svg = $("map");
+    const p = svg.createSVGPoint();
+    p.x = x;
+    p.y = -y;
+    const q = p.matrixTransform(svg.getScreenCTM());
+    return [q.x, q.y];
+  },
+  state: () => lastState,
+};
+
+window.addEventListener("hashchange", () => {
+  if (!/token=/.test(location.hash)) return;
+  takeTokenFromUrl();
+  if (ws) ws.close();  // reconnects with the new token
+  else start();
+});
+takeTokenFromUrl();
+start();
