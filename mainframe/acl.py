@@ -19,7 +19,8 @@ Roles:
 * **operator** (``udssc estop``, ``start``, ``stop``, ``record``): puts fleet commands; reads
   everything.
 * **sim** (``sim_harness``, lockstep only; no simulator in the lab): puts virtual motion capture,
-  the sim clocks and fleet commands; reads everything (SimReady, InfoSets, its recorder). Only
+  the sim clocks and fleet commands; reads everything (SimReady, InfoSets, its recorder) and
+  watches the cars' liveliness. Only
   with a simulator may cars answer ``sim/ready/<id>`` and read the cars' clock.
 """
 
@@ -120,7 +121,9 @@ def acl_config(car_ids: Iterable[str], *, mainframe_cn: str = "mainframe",
         # the world's session also carries the run's recorder: it reads everything
         b.subject("sim", sim_cns,
                   writes=[z.KEY_ALL_SIM_MOCAP, z.KEY_SIM_CLOCK_MAINFRAME, z.KEY_SIM_CLOCK_CARS, fleet_cmds],
-                  reads=[z.KEY_ALL])
+                  reads=[z.KEY_ALL],
+                  # faults: after a mainframe restart the world waits until every car's token is back
+                  watches=[z.KEY_ALL_LIVELINESS])
     return {"enabled": True, "default_permission": "deny", "rules": b.rules, "subjects": b.subjects,
             "policies": b.policies}
 

@@ -58,7 +58,6 @@ log = logging.getLogger(__name__)
 PARTICIPANT = "mainframe"
 KEY_ALL_SIM = "udssc/v1/sim/**"
 _SIM_MOCAP_PREFIX = KEY_ALL_SIM_MOCAP.removesuffix("*")
-COALESCE_S = 0.002
 
 
 class Mainframe:
@@ -250,10 +249,6 @@ class Mainframe:
                 batch = [self._q.get(timeout=timeout)]
             except queue.Empty:
                 batch = []
-            if wall and batch:
-                # let the rest of a motion-capture frame arrive: one batch per frame, not a wake-up per
-                # pose (35 cars x 100 Hz); costs COALESCE_S of pose latency
-                time.sleep(COALESCE_S)
             while True:
                 try:
                     batch.append(self._q.get_nowait())

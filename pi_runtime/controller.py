@@ -201,6 +201,7 @@ class CarController:
         dt = 0.0 if self._last_t is None else min(max(now_s - self._last_t, 0.0), 0.1)
         self._last_t = now_s
         self.counters["ticks"] += 1
+        state_before = self.state
         self._take_inputs(inp)
         if fw.telemetry is not None:
             v, w = _odometry(fw.telemetry.speed_left_mmps, fw.telemetry.speed_right_mmps, self.cfg.vehicle.track_m)
@@ -245,7 +246,9 @@ class CarController:
         ref = self.vr.reference()
         err = math.hypot(ref.x_m - est.x_m, ref.y_m - est.y_m) if est.initialized else 0.0
         info = self._info_due(now_s, est, pos_est)
-        tel_due = now_s - self._last_tel_t >= 1.0 / self.cfg.service.telemetry_pub_hz - 1e-9
+        # periodic, and at once when the state changes (the fleet view and an operator's e-stop see it now)
+        tel_due = (now_s - self._last_tel_t >= 1.0 / self.cfg.service.telemetry_pub_hz - 1e-9
+                   or self.state != state_before)
         if tel_due:
             self._last_tel_t = now_s
         compute_s = self._perf() - t_start

@@ -54,10 +54,10 @@ def test_that_a_killed_car_restarts_and_rejoins_and_a_car_losing_mocap_stops_and
 
 
 @pytest.mark.slow
-def test_that_the_mainframe_restarts_under_a_noisy_serial_line_and_the_queue_reforms(tmp_path: Path) -> None:
+def test_that_a_secure_mainframe_restarts_under_a_noisy_serial_line_and_the_queue_reforms(tmp_path: Path) -> None:
     faults = (parse_fault("kill-mainframe,at=4"), parse_fault("serial-errors,car=m2,rate=1e-2"))
     rep = run_merge(_small(2, 1), controller="optimal", out_dir=tmp_path, progress=False, record=False,
-                    faults=faults, participant_timeout_s=20.0)
+                    faults=faults, participant_timeout_s=20.0, secure=True)  # mTLS + access control too
     assert rep["aborted"] == ""
     assert rep["collisions"] == 0 and rep["all_merged"]
     restart, noise = rep["faults"]

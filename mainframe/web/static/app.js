@@ -135,6 +135,7 @@ function drawFleet(cars) {
   const rows = cars.map((c) => {
     const tr = document.createElement("tr");
     tr.dataset.car = c.id;
+    tr.dataset.state = c.state || "";
     cell(tr, c.id);
     cell(tr, c.alive === null ? "?" : c.alive ? "yes" : "no", c.alive === false ? "bad" : c.alive ? "ok" : "");
     cell(tr, c.state || "?", c.state === "fault" ? "bad" : "");
