@@ -31,6 +31,7 @@ def coordinator() -> list[Result]:
     need_poses = CARS * POSE_HZ
     pipe = mb.bench_pipeline()
     e2e = mb.bench_end_to_end()
+    mocap = mb.bench_end_to_end_mocap()
     rec = mb.bench_recorder()
     info = _info_decodes_per_s()
     return [
@@ -38,10 +39,14 @@ def coordinator() -> list[Result]:
                "gate + coordinator + safety in-process; limit = 35 cars x 100 Hz (ratio > 1: headroom)"),
         Result("coord.e2e_poses_out_per_s", e2e["e2e_poses_out_per_s"], "poses/s", need_poses, CMD,
                "mainframe process through the router, 35 cars at 100 Hz"),
-        Result("coord.e2e_mainframe_cpu_share", e2e["e2e_mainframe_cpu_share"], "cores", 1.0, CMD,
-               "CPU of the mainframe process at 35 x 100 Hz (2-core machine)"),
+        Result("coord.e2e_mainframe_cpu_share", e2e["e2e_mainframe_cpu_share"], "cores", 0.3, CMD,
+               "CPU of the mainframe process at 35 x 100 Hz, poses in over Zenoh (sim source); limit = issue 'Trust'"),
         Result("coord.e2e_pose_latency_p99", e2e["e2e_latency_p99_ms"], "ms", 10.0, CMD,
                "mocap in -> pose out; limit = one 100 Hz frame"),
+        Result("coord.mocap_mainframe_cpu_share", mocap["mocap_mainframe_cpu_share"], "cores", 0.3, CMD,
+               "the lab's configuration: motion-capture frames in, pose/* out, 35 x 100 Hz; limit = issue 'Trust'"),
+        Result("coord.mocap_pose_latency_p99", mocap["mocap_latency_p99_ms"], "ms", 10.0, CMD,
+               "motion-capture frame -> pose at a client; limit = one 100 Hz frame"),
         Result("coord.info_sets_per_cpu_s", info, "info/s", CARS * INFO_HZ, CMD,
                "strict InfoSet decodes per CPU second; limit = 35 cars x 50 Hz"),
         Result("recorder.samples_per_s", rec["recorder_samples_per_s"], "samples/s",

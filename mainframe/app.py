@@ -1,9 +1,12 @@
 """The mainframe process: router + pose pipeline + coordinator + safety monitor + fleet view.
 
 The logic is :class:`mainframe.core.MainframeCore` (gates, coordinator, safety, fleet; no I/O);
-this module is its I/O. Threads: Zenoh callbacks and pose-source readers only decode and enqueue;
-one loop thread owns the core and does all publishing, so nothing is shared and
-no callback ever blocks or calls Zenoh.
+this module is its I/O. Threads: Zenoh callbacks decode and enqueue; one loop thread steps the
+core. With the wall clock a pose (Zenoh sim input or a motion-capture frame) is gated and
+relayed on the thread it arrived on, under the state lock the loop also holds: a hand-over per
+pose to the loop cost half the CPU at 35 cars x 100 Hz. Publishing from a Zenoh callback is
+allowed (zenoh's own ping/pong examples do it); the lock is held for microseconds per pose and
+for one coordinator/safety step (about a millisecond) at most.
 
 Clock: ``clock = "wall"`` processes poses as they come and republishes queues at
 ``queue_rate_hz``; ``clock = "sim"`` follows the lockstep of ``protocol.zenoh_v1``: the mocap
@@ -77,6 +80,8 @@ class Mainframe:
         self._mocap_connect = mocap_connect
         self._wall = clock
         self._q: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        # the core and the publishers: the loop thread's, and (wall clock) the pose sources' while they relay
+        self._state_lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._subs: list[Any] = []
@@ -108,7 +113,7 @@ class Mainframe:
             # delivered before the first of 20 interleaved clocks)
             self._subs.append(s.declare_subscriber(KEY_ALL_SIM, ordered(self._on_sim)))
         if self.config.poses.source == "mocap":
-            self._mocap = MocapStream(self.config.poses.mocap, lambda f: self._q.put(("frame", f)),
+            self._mocap = MocapStream(self.config.poses.mocap, self._on_frame,
                                       connect=self._mocap_connect, clock=self._wall)
             try:
                 self._mocap.start()
@@ -180,7 +185,25 @@ class Mainframe:
         if self._key_car(sample.key_expr) != pose.car_id:
             self.decode_stats.rejected["key"] += 1
             return
-        self._q.put(("pose", pose))
+        if self.config.clock == "wall":
+            self._relay_now(lambda: self.core.on_pose(pose))
+        else:
+            self._q.put(("pose", pose))
+
+    def _on_frame(self, frame: Any) -> None:
+        if self.config.clock == "wall":
+            self._relay_now(lambda: self.core.on_frame(frame))
+        else:
+            self._q.put(("frame", frame))
+
+    def _relay_now(self, take: Callable[[], None]) -> None:
+        """Wall clock: a pose (or a motion-capture frame) is gated and relayed on the thread it
+        arrived on, under the state lock. Handing each one to the loop thread cost a wake-up, a GIL
+        hand-over and a queue per pose: about half of the mainframe's CPU at 35 cars x 100 Hz."""
+        with self._state_lock:
+            take()
+            for pose in self.core.relay(self.now()):
+                self._put(key_pose(pose.car_id), pose)
 
     def _on_clock(self, sample: Any) -> None:
         clk = self.decode_stats.decode(SimClock, sample.payload.to_bytes())
@@ -254,16 +277,17 @@ class Mainframe:
                     batch.append(self._q.get_nowait())
                 except queue.Empty:
                     break
-            for ev in batch:
-                self._handle(ev)
-            if wall:
-                now = self.now()
-                if now >= next_step:
-                    self._step(now)
-                    next_step = max(next_step + step_period, now)
-                else:
-                    for pose in self.core.relay(now):
-                        self._put(key_pose(pose.car_id), pose)
+            with self._state_lock:
+                for ev in batch:
+                    self._handle(ev)
+                if wall:
+                    now = self.now()
+                    if now >= next_step:
+                        self._step(now)
+                        next_step = max(next_step + step_period, now)
+                    else:
+                        for pose in self.core.relay(now):  # (the replay source's poses)
+                            self._put(key_pose(pose.car_id), pose)
 
     def _handle(self, ev: tuple) -> None:
         kind = ev[0]

@@ -3,7 +3,7 @@
 1. pipeline: gate + coordinator + safety monitor for 35 cars at 100 Hz, in-process, CPU time only;
 2. end to end: the mainframe as its own process (router, sim pose source, wall clock) fed 35 cars
    at 100 Hz by a client; reports the mainframe process's CPU share (from /proc) and the poses
-   that came out;
+   that came out; and the same with a motion-capture source (the lab's configuration);
 3. recorder: samples/s a Recorder writes when a client publishes as fast as it can.
 """
 
@@ -85,6 +85,14 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _latency_ms(prefix: str, latencies: list[float]) -> dict[str, float]:
+    ordered = sorted(latencies)
+    if not ordered:
+        return {f"{prefix}_latency_median_ms": float("nan"), f"{prefix}_latency_p99_ms": float("nan")}
+    return {f"{prefix}_latency_median_ms": 1000 * ordered[len(ordered) // 2],
+            f"{prefix}_latency_p99_ms": 1000 * ordered[int(len(ordered) * 0.99)]}
+
+
 def bench_end_to_end(seconds: float = 10.0) -> dict[str, float]:
     import zenoh
 
@@ -130,14 +138,86 @@ def bench_end_to_end(seconds: float = 10.0) -> dict[str, float]:
             cpu = _cpu_s(proc.pid) - cpu0
             tick.wait(0.3)
             del tokens
-        latencies.sort()
-        return {
-            "e2e_poses_in_per_s": n * CARS / elapsed,
-            "e2e_poses_out_per_s": received / elapsed,
-            "e2e_mainframe_cpu_share": cpu / elapsed,
-            "e2e_latency_median_ms": 1000 * latencies[len(latencies) // 2] if latencies else float("nan"),
-            "e2e_latency_p99_ms": 1000 * latencies[int(len(latencies) * 0.99)] if latencies else float("nan"),
-        }
+        return {"e2e_poses_in_per_s": n * CARS / elapsed, "e2e_poses_out_per_s": received / elapsed,
+                "e2e_mainframe_cpu_share": cpu / elapsed, **_latency_ms("e2e", latencies)}
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+_MOCAP_CHILD = r"""
+import math, sys, time
+from dataclasses import dataclass
+from mainframe.app import Mainframe
+from mainframe.bench import CARS, RATE_HZ, _trajectories
+from mainframe.config import MainframeConfig, MocapConfig, PosesConfig, RouterConfig
+from protocol.citymap import load_map
+
+city, cars = load_map("merge"), _trajectories(CARS)
+
+@dataclass
+class Quat:
+    w: float
+    x: float
+    y: float
+    z: float
+
+@dataclass
+class Body:
+    name: str
+    position: tuple
+    rotation: Quat
+
+class Frames:  # libmotioncapture's interface: 35 rigid bodies at RATE_HZ, paced by the wall clock
+    def __init__(self):
+        self.n, self.t0, self.rigidBodies = 0, time.monotonic(), {}
+    def waitForNextFrame(self):
+        self.n += 1
+        time.sleep(max(self.t0 + self.n / RATE_HZ - time.monotonic(), 0.0))
+        out = {}
+        for k, (road, s0) in enumerate(cars):
+            p = city.road(road).point_at(s0 + 0.2 * self.n / RATE_HZ)
+            out[f"b{k}"] = Body(f"b{k}", (p.x_m, p.y_m, 0.03), Quat(math.cos(p.heading_rad / 2), 0.0, 0.0,
+                                                                   math.sin(p.heading_rad / 2)))
+        self.rigidBodies = out
+
+cfg = MainframeConfig(router=RouterConfig(listen=(sys.argv[1],)), poses=PosesConfig(
+    source="mocap", mocap=MocapConfig(bodies={f"b{k}": f"c{k}" for k in range(CARS)})))
+mf = Mainframe(cfg, mocap_connect=lambda kind, params: Frames()).start()
+print("mainframe listening", flush=True)
+time.sleep(float(sys.argv[2]))
+mf.stop()
+"""
+
+
+def bench_end_to_end_mocap(seconds: float = 10.0) -> dict[str, float]:
+    """The lab's configuration: poses from motion capture (a double of libmotioncapture with 35
+    bodies at 100 Hz, in the mainframe process as the library's reader would deliver them) ->
+    pose/* to a client. The mainframe process's CPU share and the frame -> client latency."""
+    import zenoh
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    proc = subprocess.Popen([sys.executable, "-c", _MOCAP_CHILD, ep, str(seconds + 5.0)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().startswith("mainframe listening")
+        latencies: list[float] = []
+        received = [0]
+
+        def on_pose(sample: Any) -> None:
+            received[0] += 1
+            if received[0] % 20 == 0:
+                latencies.append(time.time() - json.loads(sample.payload.to_bytes())["t_capture_s"])
+
+        with zenoh.open(client_config([ep])) as c:
+            c.declare_subscriber(KEY_ALL_POSES, on_pose)
+            threading.Event().wait(2.0)
+            cpu0, t0, n0 = _cpu_s(proc.pid), time.monotonic(), received[0]
+            latencies.clear()
+            threading.Event().wait(seconds)
+            cpu, elapsed, n = _cpu_s(proc.pid) - cpu0, time.monotonic() - t0, received[0] - n0
+        return {"mocap_poses_out_per_s": n / elapsed, "mocap_mainframe_cpu_share": cpu / elapsed,
+                **_latency_ms("mocap", latencies)}
     finally:
         proc.terminate()
         proc.wait(10)
@@ -170,6 +250,7 @@ def main() -> None:
     out: dict[str, float] = {"cars": CARS, "rate_hz": RATE_HZ}
     out.update(bench_pipeline())
     out.update(bench_end_to_end())
+    out.update(bench_end_to_end_mocap())
     out.update(bench_recorder())
     print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}, indent=1))
 

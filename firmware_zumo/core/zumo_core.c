@@ -40,7 +40,8 @@ uint16_t zumo_core_tx_pop(zumo_core_t *z, uint8_t *out, uint16_t max)
 
 /* ------------------------------------------------------------------ replies */
 
-static void send_hello(zumo_core_t *z)
+/* seq: 0 for the boot hello, the request's own seq for the answer to request_hello (as every reply) */
+static void send_hello(zumo_core_t *z, uint8_t seq)
 {
     udssc_hello_t m = {
         .protocol_version = UDSSC_PROTO_VERSION,
@@ -51,7 +52,7 @@ static void send_hello(zumo_core_t *z)
         .reset_cause = z->reset_cause,
     };
     uint8_t p[UDSSC_LEN_HELLO];
-    send(z, UDSSC_MSG_HELLO, 0, p, udssc_hello_encode(&m, p));
+    send(z, UDSSC_MSG_HELLO, seq, p, udssc_hello_encode(&m, p));
 }
 
 static void send_ack(zumo_core_t *z, uint8_t seq, uint8_t type)
@@ -205,7 +206,7 @@ static uint8_t apply_command(zumo_core_t *z, uint8_t type, uint8_t seq, const ui
         break;
     }
     case UDSSC_MSG_REQUEST_HELLO:
-        send_hello(z);
+        send_hello(z, seq);
         break;
     default:
         break;
@@ -286,7 +287,7 @@ void zumo_core_init(zumo_core_t *z, uint8_t reset_cause, uint32_t build_id)
     z->reset_cause = reset_cause;
     z->rx_overflow = 0;
     z->bootloader = 0;
-    send_hello(z);
+    send_hello(z, 0);
 }
 
 void zumo_core_rx_byte(zumo_core_t *z, uint8_t byte)

@@ -70,8 +70,10 @@ static inline void pins_tick_init(void)
 
 static inline void pins_uart_init(void)
 {
-    UBRR1 = (uint16_t)(F_CPU / 8 / UART_BAUD - 1); /* U2X: 16 MHz / 8 / 250 000 - 1 = 7, exact */
+    /* U2X first: simavr fixes the byte time when UBRR1 is written (with U2X still 0 it simulated
+     * 88 us a byte instead of 40); the hardware does not mind the order */
     UCSR1A = (1 << U2X1);                         /* double speed: 8 clocks per bit sample */
+    UBRR1 = (uint16_t)(F_CPU / 8 / UART_BAUD - 1); /* U2X: 16 MHz / 8 / 250 000 - 1 = 7, exact */
     UCSR1C = (1 << UCSZ11) | (1 << UCSZ10);        /* 8 data bits, no parity, 1 stop bit */
     UCSR1B = (1 << RXCIE1) | (1 << RXEN1) | (1 << TXEN1); /* UDRIE1 is set while bytes wait */
 }

@@ -122,10 +122,12 @@ def test_that_firmware_says_hello_at_boot_and_on_request(link: FrameLink) -> Non
         assert hello[0].reset_cause & PORF, "power-on reset cause"
         assert hello[0].protocol_version == sm.PROTOCOL_VERSION
     since = len(link.frames)
-    link.send(sm.RequestHello())
+    seq = link.send(sm.RequestHello())
     again = response_to(link, since)
     assert isinstance(again, sm.Hello)
     assert again.protocol_version == sm.PROTOCOL_VERSION
+    frame = next(r for r in link.frames[since:] if isinstance(r.msg, sm.Hello))
+    assert frame.seq == seq != 0, "the hello that answers request_hello carries the request's seq"
 
 
 def test_that_every_message_type_round_trips(link: FrameLink) -> None:
