@@ -107,9 +107,17 @@ def test_the_page_shows_every_car_and_stops_them(router: tuple[Any, str], client
         page.stop()
         assert wait_until(lambda: conn_state(browser) == "down"), "the page did not notice the restart"
         page = OperatorPage(session, CITY, port=page_port).start()
-        poses = publish_cars(pub, 6.0)
         assert wait_until(lambda: conn_state(browser) == "up", timeout=15), "the page did not reconnect"
-        cars = wait_until(lambda: (d := drawn_cars(browser)) and set(d) == set(CARS) and d, timeout=10)
+
+        def shown_again() -> dict | None:
+            # the fleet keeps publishing (as cars do): the client drops its first puts until it has
+            # learned of the new page's subscriber
+            publish_cars(pub, 6.0)
+            d = drawn_cars(browser)
+            return d if set(d) == set(CARS) else None
+
+        poses = publish_cars(pub, 6.0)
+        cars = wait_until(shown_again, timeout=15, interval=0.2)
         assert set(cars) == set(CARS)
         assert (cars["s2"]["x"], cars["s2"]["y"]) == pytest.approx((poses["s2"].x_m, poses["s2"].y_m))
         browser.save_screenshot(str(tmp_path / "operator-page-after-restart.png"))
