@@ -62,9 +62,12 @@ def test_that_a_second_car_with_a_taken_id_is_refused(tmp_path: Path) -> None:
     cfg_path = tmp_path / "car.toml"
     write_config(cfg_path, str(tmp_path / "ttyNONE"), endpoint, "wall")
     cfg = load_config(cfg_path)
-    with zenoh.open(z.make_config("router", listen=[endpoint])), \
+    with zenoh.open(z.make_config("router", listen=[endpoint])) as router, \
             zenoh.open(z.make_config("client", connect=[endpoint])) as first:
         token = first.liveliness().declare_token(z.key_liveliness(CAR))  # the car already running
+        deadline = time.monotonic() + 10.0  # until the router has the token (its declaration travels)
+        while not list(router.liveliness().get(z.key_liveliness(CAR), timeout=0.2)):
+            assert time.monotonic() < deadline, "the router never saw the first car's token"
         result: list[int] = []
         th = threading.Thread(target=lambda: result.append(run(cfg, threading.Event())), daemon=True)
         th.start()
