@@ -96,3 +96,14 @@ def wait_until(pred: Callable[[], Any], timeout: float = 10.0, interval: float =
         if time.monotonic() > deadline:
             return got
         ev.wait(interval)
+
+
+def page_loads(browser: Any, port: int) -> bool:
+    """The operator page at this port loads in the browser (False while its server is not up)."""
+    from selenium.webdriver.common.by import By
+
+    try:
+        browser.get(f"http://127.0.0.1:{port}/")
+    except Exception:
+        return False
+    return bool(browser.find_elements(By.ID, "btn-estop"))

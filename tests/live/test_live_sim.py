@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from live_helpers import wait_until
+from live_helpers import page_loads, wait_until
 from mf_helpers import free_port
 from selenium.webdriver.common.by import By
 
@@ -31,7 +31,7 @@ def test_that_an_estop_click_during_a_run_stops_every_car_within_100_ms_of_simul
         sc, controller="optimal", out_dir=tmp_path, progress=False, realtime=True, duration_s=12.0,
         web=("127.0.0.1", port))), daemon=True)
     run.start()
-    wait_until(lambda: _page_up(browser, port), timeout=60.0)
+    wait_until(lambda: page_loads(browser, port), timeout=60.0)
     # every car is driving (the page shows them running), then one click
     wait_until(lambda: _states(browser) == {"m1": "running", "m2": "running", "s1": "running"}, timeout=60.0)
     browser.save_screenshot(str(tmp_path / "page-before-estop.png"))
@@ -56,14 +56,6 @@ def test_that_an_estop_click_during_a_run_stops_every_car_within_100_ms_of_simul
     assert set(braking) == {"m1", "m2", "s1"}
     print(f"estop at t={t_estop:.2f} s (simulated); braking: {braking}")
     assert all(t - t_estop <= 0.1 + 1e-9 for t in braking.values()), (t_estop, braking)
-
-
-def _page_up(browser: Any, port: int) -> bool:
-    try:
-        browser.get(f"http://127.0.0.1:{port}/")
-    except Exception:
-        return False
-    return bool(browser.find_elements(By.ID, "btn-estop"))
 
 
 def _states(browser: Any) -> dict[str, str]:

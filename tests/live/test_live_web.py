@@ -11,7 +11,7 @@ import urllib.request
 from typing import Any
 
 import pytest
-from live_helpers import CITY, ZONE, Publisher, info_for, station_pose, telemetry_for, wait_until
+from live_helpers import CITY, ZONE, Publisher, info_for, page_loads, station_pose, telemetry_for, wait_until
 from mf_helpers import Collector, free_port
 from selenium.webdriver.common.by import By
 
@@ -198,3 +198,34 @@ def test_the_page_asks_for_the_token_and_uses_it(router: tuple[Any, str], pub: P
         browser.get(page.url + "#token=" + token)  # a link with the token works too (and leaves the address bar)
         assert wait_until(lambda: conn_state(browser) == "up")
         assert "token" not in browser.current_url
+
+
+def _start_mainframe(endpoint: str, web_port: int, log: Any) -> Any:
+    """``udssc mainframe --web`` as its own process (what an operator runs)."""
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-m", "udssc.cli", "mainframe", "--listen", endpoint, "--pose-source",
+                             "none", "--web", f"127.0.0.1:{web_port}"], stdout=log, stderr=subprocess.STDOUT)
+
+
+@pytest.mark.timeout(120)
+def test_the_page_comes_back_after_the_mainframe_process_is_killed_and_restarted(browser: Any, tmp_path: Any) -> None:
+    import signal
+
+    endpoint, web_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    with (tmp_path / "mainframe.log").open("w") as log:
+        proc = _start_mainframe(endpoint, web_port, log)
+        try:
+            assert wait_until(lambda: page_loads(browser, web_port), timeout=30), "the page never came up"
+            assert wait_until(lambda: conn_state(browser) == "up", timeout=15)
+            proc.send_signal(signal.SIGKILL)  # the mainframe dies: router, page and all
+            proc.wait(10)
+            assert wait_until(lambda: conn_state(browser) == "down", timeout=15), "the page did not notice"
+            proc = _start_mainframe(endpoint, web_port, log)  # systemd restarts it on the same ports
+            assert wait_until(lambda: conn_state(browser) == "up", timeout=30), "the page did not reconnect"
+            assert browser.find_elements(By.CSS_SELECTOR, "#map path, #map line, svg path")  # the city is drawn
+        finally:
+            proc.kill()
+            proc.wait(10)
+
