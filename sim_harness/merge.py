@@ -542,22 +542,12 @@ class _FaultContext:
             elif f.kind == "kill-mainframe" and o.began_s is None and t >= f.at_s:
                 self._restart_mainframe(t, names, o)
             elif f.kind in ("zenoh-stall", "zenoh-cut") and o.began_s is None and t >= f.at_s:
-                proxy = cars[f.car].proxy
-                assert proxy is not None
-                if f.kind == "zenoh-stall":
-                    proxy.stall()
-                else:
-                    proxy.cut()
+                _proxy_of(cars[f.car]).fail(cut=f.kind == "zenoh-cut")
                 names.discard(f.car)
                 o.began_s = t
             elif f.kind in ("zenoh-stall", "zenoh-cut") and o.ended_s is None and o.began_s is not None \
                     and t >= f.at_s + f.duration_s:
-                proxy = cars[f.car].proxy
-                assert proxy is not None
-                if f.kind == "zenoh-stall":
-                    proxy.resume()
-                else:
-                    proxy.restore()
+                _proxy_of(cars[f.car]).heal()
                 o.ended_s = t
                 self.relinking[f.car] = t
             elif f.kind == "freeze-car" and o.began_s is None and t >= f.at_s:
@@ -657,6 +647,12 @@ def _fault_report(f: Fault, o: FaultOutcome, cars: list[SimCar], telemetry: Tele
     if f.kind == "serial-errors" and line is not None:
         out.update(bit_flips=line.flipped, bytes=line.bytes, car_counters=_error_counters(telemetry.latest.get(f.car)))
     return out
+
+
+def _proxy_of(car: SimCar) -> LinkProxy:
+    if car.proxy is None:
+        raise SimError(f"{car.car_id} has no link proxy (a zenoh-stall/cut fault needs one)")
+    return car.proxy
 
 
 def _error_counters(tel: z.CarTelemetry | None) -> dict[str, int]:

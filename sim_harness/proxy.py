@@ -95,6 +95,18 @@ class LinkProxy:
     def restore(self) -> None:
         self._cut = False
 
+    def fail(self, *, cut: bool) -> None:
+        """The link goes bad: cut (connections closed, new ones refused) or stalled (no byte moves)."""
+        if cut:
+            self.cut()
+        else:
+            self.stall()
+
+    def heal(self) -> None:
+        """The link is good again, whichever way it failed."""
+        self.restore()
+        self.resume()
+
     def close(self) -> None:
         self._stop.set()
         self._flowing.set()
