@@ -48,3 +48,34 @@ def runtime() -> list[Result]:
         Result("runtime.tick_compute_p99", p99[len(p99) // 2], "us", TICK_US, CMD, note),
         Result("runtime.tick_compute_p99_worst_car", p99[-1], "us", TICK_US, CMD, "the slowest car's p99"),
     ]
+
+
+QUOTA_CMD = ("python -m sim_harness.car_in_loop --cars-main 27 --cars-secondary 8 --spacing 0.3 --duration 30 "
+             "--cpu-quota 0.1")
+
+
+@bench("runtime_quota")
+def runtime_quota() -> list[Result]:
+    """Issue 13.8: one real car process on the wall clock inside a 35-car simulation, once without
+    and once under a CPU quota of 10 % of one core (a Pi 3 core's budget, roughly): its CPU per
+    second (target 2 % of one core here), and the 20 ms ticks it missed under the quota (floor 0)."""
+    from sim_harness.car_in_loop import run_car_in_loop
+    from sim_harness.scenario import load_scenario
+
+    sc = load_scenario("merge").with_cars(27, 8).with_spacing(0.3)
+    out: list[Result] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        free = run_car_in_loop(sc, car_id="m1", controller="optimal", out_dir=Path(tmp) / "free",
+                               duration_s=30.0)["car_in_loop"]
+        capped = run_car_in_loop(sc, car_id="m1", controller="optimal", out_dir=Path(tmp) / "quota",
+                                 duration_s=30.0, cpu_quota=0.1)["car_in_loop"]
+    lag = f"engine lag p99 {free['engine_lag_p99_ms']} / {capped['engine_lag_p99_ms']} ms"
+    out.append(Result("runtime.car_cpu_35_cars", free["car_cpu_per_wall_s"], "core", 0.02,
+                      QUOTA_CMD.replace(" --cpu-quota 0.1", ""),
+                      f"one car process, 35 cars, {free['measured_wall_s']} s wall; {lag}"))
+    out.append(Result("runtime.quota_missed_ticks", capped["missed_ticks"], "ticks", 0.0, QUOTA_CMD,
+                      f"of {capped['expected_ticks']} ticks, quota 10 % of a core: throttled in "
+                      f"{capped['throttled_periods']} of {capped['periods']} periods; {lag}"))
+    out.append(Result("runtime.quota_tick_compute_p99", capped["tick_compute_us_p99"] or 0, "us", TICK_US,
+                      QUOTA_CMD, "tick compute time under the quota (wall time, throttling included)"))
+    return out

@@ -36,11 +36,13 @@ from protocol.zenoh_v1 import (
     KEY_ALL_LIVELINESS,
     KEY_ALL_TELEMETRY,
     KEY_FLEET_STATUS,
+    KEY_INFO_DIGEST,
     KEY_SAFETY_EVENTS,
     KEY_SIM_CLOCK_MAINFRAME,
     KEY_SIM_MOCAP,
     CarTelemetry,
     DecodeStats,
+    InfoDigest,
     InfoSet,
     PayloadError,
     Pose,
@@ -350,4 +352,6 @@ def _key_of(msg: Output) -> str:
         return key_queue(msg.zone_id)
     if isinstance(msg, SafetyEvent):
         return KEY_SAFETY_EVENTS
+    if isinstance(msg, InfoDigest):
+        return KEY_INFO_DIGEST
     return KEY_FLEET_STATUS

@@ -134,6 +134,8 @@ class CoordinatorConfig:
     step_rate_hz: float = 50.0  # wall clock: entries, exits and safety this often (poses are relayed at once)
     require_liveliness: bool = True  # only cars holding a liveliness token get an identity
     exit_margin_m: float = 0.05  # a car must back out this far before the control-zone entry to lose its place
+    info_digest_hz: float = 2.0  # InfoDigest (every car's newest InfoSet) this often; 0: none (cars then
+    #                              take every car's information sets at their full rate)
     roads: dict[str, str] = field(default_factory=dict)  # car id → road id until the car's InfoSet names one
 
     def __post_init__(self) -> None:
@@ -145,6 +147,8 @@ class CoordinatorConfig:
                  f"the cars expect queue snapshots at >= 10 Hz, got {self.queue_rate_hz}")
         _require(math.isfinite(self.exit_margin_m) and 0 <= self.exit_margin_m < 1, "coordinator.exit_margin_m",
                  f"must be metres in [0, 1), got {self.exit_margin_m}")
+        _require(math.isfinite(self.info_digest_hz) and 0 <= self.info_digest_hz <= 50, "coordinator.info_digest_hz",
+                 f"must be in [0, 50] Hz (0: no digest), got {self.info_digest_hz}")
         for car in self.roads:
             _require(valid_car_id(car), f"coordinator.roads.{car}", CAR_ID_PATTERN)
 

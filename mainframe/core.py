@@ -19,9 +19,12 @@ from mainframe.fleet import FleetTracker
 from mainframe.poses import MocapFrame, MocapPoseMapper, PoseGates
 from mainframe.safety import SafetyMonitor
 from protocol.citymap import CityMap
-from protocol.zenoh_v1 import CarTelemetry, FleetStatus, InfoSet, Pose, QueueSnapshot, SafetyEvent
+from protocol.zenoh_v1 import CarTelemetry, FleetStatus, InfoDigest, InfoSet, Pose, QueueSnapshot, SafetyEvent
 
-Output = Pose | SafetyEvent | QueueSnapshot | FleetStatus
+Output = Pose | SafetyEvent | QueueSnapshot | FleetStatus | InfoDigest
+
+# a car's information set is left out of the digest once this old (the cars forget it then too)
+DIGEST_FORGET_S = 30.0
 
 
 class MainframeCore:
@@ -39,6 +42,8 @@ class MainframeCore:
         self._latest: dict[str, Pose] = {}
         self._next_queue = 0.0
         self._next_fleet = 0.0
+        self._next_digest = 0.0
+        self._infos: dict[str, InfoSet] = {}  # every car's newest information set (the digest relays them)
         self.step_count = 0
 
     # ------------------------------------------------------------------ inputs
@@ -61,6 +66,9 @@ class MainframeCore:
 
     def on_info(self, info: InfoSet) -> None:
         self.coordinator.set_info_road(info.car_id, info.road)
+        old = self._infos.get(info.car_id)
+        if old is None or info.t_s >= old.t_s:
+            self._infos[info.car_id] = info
 
     def on_telemetry(self, tel: CarTelemetry, now_s: float) -> None:
         self.fleet.on_telemetry(tel, now_s)
@@ -122,4 +130,11 @@ class MainframeCore:
             period = 1.0 / self.config.fleet.status_rate_hz
             self._next_fleet = max(self._next_fleet + period, now_s) if self._next_fleet else now_s + period
             out.append(self.fleet.status(max(now_s, 0.0)))
+        hz = self.config.coordinator.info_digest_hz
+        if hz > 0 and now_s >= self._next_digest:
+            period = 1.0 / hz
+            self._next_digest = max(self._next_digest + period, now_s) if self._next_digest else now_s + period
+            for car in [c for c, i in self._infos.items() if now_s - i.t_s > DIGEST_FORGET_S]:
+                del self._infos[car]
+            out.append(InfoDigest(max(now_s, 0.0), period, tuple(self._infos[c] for c in sorted(self._infos))))
         return out

@@ -43,6 +43,12 @@ SILENT_IN_ZONE_S = 0.3
 SILENT_OUTSIDE_S = 2.5
 SILENT_FORGET_S = 30.0
 
+# Information sets at full rate come only from the cars in the controller's interest set (see
+# CarController.info_interest); the rest of the fleet is seen through the mainframe's InfoDigest:
+INTEREST_AHEAD = 1  # the nearest cars ahead on the car's lane
+INTEREST_QUEUE = 3  # its predecessors in the zone's queue (or the queue's last cars, approaching)
+INTEREST_ZONE_M = 0.3  # cars of other roads this close to the merging zone, or inside it
+
 # how far a time in a message may lie ahead of the car's clock (wall clocks are NTP-synchronised
 # to ~10 ms on the lab network; in simulation they are equal)
 MAX_CLOCK_AHEAD_S = 0.5
@@ -71,6 +77,7 @@ class CarInputs:
     infos: Sequence[z.InfoSet] = ()
     queues: Sequence[z.QueueSnapshot] = ()
     fleet: Sequence[z.FleetCommand] = ()
+    digests: Sequence[z.InfoDigest] = ()
 
 
 @dataclass(frozen=True)
@@ -113,6 +120,13 @@ class CarController:
         self.queues: dict[str, z.QueueSnapshot] = {}
         self.infos: dict[str, z.InfoSet] = {}
         self._older_infos: dict[str, z.InfoSet | None] = {}
+        self._waiting_infos: dict[str, deque[z.InfoSet]] = {}  # of cars not of interest (see _take_inputs)
+        self.digest: dict[str, z.InfoSet] = {}  # every other car's newest Y, as the mainframe relayed it
+        self._digest_t_s = -math.inf
+        self._digest_period_s = 0.0
+        # the cars whose information sets this car takes at full rate (None: every car's; so until a
+        # digest has arrived), for the next tick: what the service subscribes to and decodes
+        self.info_interest: frozenset[str] | None = None
         self._pending_fleet: list[z.FleetCommand] = []
         if cfg.service.autostart:
             self._pending_fleet.append(z.FleetCommand("start", 0.0, "autostart"))
@@ -145,7 +159,34 @@ class CarController:
                 self.counters["queue_out_of_order"] += 1
                 continue
             self.queues[q.zone_id] = q
+        for d in inp.digests:
+            if d.t_s > latest_ok_s:
+                self.counters["digest_from_future"] += 1
+                continue
+            if d.t_s < self._digest_t_s:
+                self.counters["digest_out_of_order"] += 1
+                continue
+            self._digest_t_s, self._digest_period_s = d.t_s, d.period_s
+            self.digest = {i.car_id: i for i in d.infos
+                           if i.car_id != self.cfg.id and i.t_s <= latest_ok_s
+                           and i.t_m_s <= latest_ok_s + MAX_PLAN_AHEAD_S}
+        # Y of the cars this tick is interested in (info_interest, chosen last tick) are taken; the others'
+        # wait, the newest two per car, until the car is of interest: what the service does with the
+        # payloads it has not decoded, so every engine's controller holds the same information sets
+        interest = self.info_interest
+        infos: list[z.InfoSet] = []
+        if interest is not None:
+            for cid in [c for c in self._waiting_infos if c in interest]:
+                infos.extend(self._waiting_infos.pop(cid))
         for info in inp.infos:
+            if interest is None or info.car_id in interest:
+                infos.append(info)
+            elif info.car_id != self.cfg.id:
+                waiting = self._waiting_infos.get(info.car_id)
+                if waiting is None:
+                    waiting = self._waiting_infos[info.car_id] = deque(maxlen=2)
+                waiting.append(info)
+        for info in infos:
             if info.car_id == self.cfg.id:
                 continue
             if info.t_s > latest_ok_s or info.t_m_s > latest_ok_s + MAX_PLAN_AHEAD_S:
@@ -172,17 +213,27 @@ class CarController:
 
         In lockstep every car ticks at the same t_k in parallel: a faster car's Y(t_k) may or may
         not have arrived yet, so using it would make the run depend on process scheduling. Y(t_k-1)
-        has always arrived (it was published before that car's SimReady of step k-1)."""
+        has always arrived (it was published before that car's SimReady of step k-1).
+
+        A car of :attr:`info_interest` is seen at full rate, every other car through the mainframe's
+        digest (or by the last Y taken while it was of interest, if that is newer)."""
         for cid in [c for c, i in self.infos.items() if now_s - i.t_s > SILENT_FORGET_S]:
             del self.infos[cid]
             self._older_infos.pop(cid, None)
         out = {}
-        for cid, info in self.infos.items():
-            chosen = info if info.t_s < now_s - 1e-9 else self._older_infos.get(cid)
-            if chosen is None:
+        for cid in sorted({*self.infos, *self.digest}):  # sorted: the same order in every process
+            chosen: z.InfoSet | None = None
+            info = self.infos.get(cid)
+            if info is not None:
+                chosen = info if info.t_s < now_s - 1e-9 else self._older_infos.get(cid)
+            late_s = 0.0  # how much older than its own rate an information set may be: the digest's period
+            relayed = self.digest.get(cid)
+            if relayed is not None and relayed.t_s < now_s - 1e-9 and (chosen is None or relayed.t_s > chosen.t_s):
+                chosen, late_s = relayed, self._digest_period_s
+            if chosen is None or now_s - chosen.t_s > SILENT_FORGET_S:
                 continue
             in_zone = chosen.region in ("control", "merge")
-            if now_s - chosen.t_s > (SILENT_IN_ZONE_S if in_zone else SILENT_OUTSIDE_S):
+            if now_s - chosen.t_s > (SILENT_IN_ZONE_S if in_zone else SILENT_OUTSIDE_S) + late_s:
                 # its car went silent (process killed, link cut): its firmware has stopped it, so it is
                 # an obstacle standing where it last was (a car never reverses: for the cars behind, the
                 # last position is the conservative one) until it speaks again
@@ -190,6 +241,41 @@ class CarController:
                 self.counters["info_silent_ticks"] += 1
             out[cid] = chosen
         return out
+
+    def _update_interest(self, others: Mapping[str, z.InfoSet], pos: ZonePos | None) -> None:
+        """The cars this car may follow or yield to next tick (their Y at full rate): the nearest
+        INTEREST_AHEAD ahead on its lane, its INTEREST_QUEUE predecessors in the zone's queue (the
+        queue's last cars while approaching: it will queue behind them), and the cars of other
+        roads within INTEREST_ZONE_M of the merging zone or inside it (the lateral monitor's).
+        A superset of what the monitors and the controllers read at full rate; until the first
+        digest (or with a mainframe that sends none) every car is of interest."""
+        if self._digest_t_s == -math.inf:
+            self.info_interest = None
+            return
+        road, lane = self.cfg.map.road, self.cfg.map.lane
+        p_own = _p(pos)
+        loop_m = self.road.length_m if self.road.closed else None
+        ahead: list[tuple[float, str]] = []
+        wanted: set[str] = set()
+        for cid, o in others.items():
+            if o.road == road and o.lane == lane:
+                d = o.p_m - p_own
+                if loop_m is not None:
+                    d %= loop_m
+                if d > 0:
+                    ahead.append((d, cid))
+            elif pos is not None and o.zone_id == pos.zone.id and (
+                    o.region == "merge" or (o.region == "control"
+                                            and o.p_m >= pos.zone.control_length_m - INTEREST_ZONE_M)):
+                wanted.add(cid)
+        wanted.update(cid for _, cid in sorted(ahead)[:INTEREST_AHEAD])
+        q = self.queues.get(pos.zone.id) if pos is not None else None
+        if q is not None and q.entries:
+            mine = next((e.i for e in q.entries if e.car_id == self.cfg.id), None)
+            last = mine if mine is not None else max(e.i for e in q.entries) + 1
+            wanted.update(e.car_id for e in q.entries if last - INTEREST_QUEUE <= e.i < last)
+        wanted.discard(self.cfg.id)
+        self.info_interest = frozenset(wanted)
 
     # ------------------------------------------------------------------ the tick
 
@@ -221,11 +307,12 @@ class CarController:
 
         s_est = self._station_of(est)
         pos_est = self.cmap.zone_pos(self.cfg.map.road, s_est)  # once: merging and Y_i both use it
+        others = self._fresh_infos(now_s)
         if self.state == "running":
             pos = self.cmap.zone_pos(self.cfg.map.road, self.vr.s_m)
             zone_queue = self.queues.get(pos.zone.id) if pos else None
             lc = self.merge.step(now_s, pos, self.vr.v_mps, _p(pos_est), est.v_mps, zone_queue,
-                                 self._fresh_infos(now_s), ref_t_s=now_s - dt)
+                                 others, ref_t_s=now_s - dt)
             if lc.p_m is not None and pos is not None:
                 self.vr.set_state(max(lc.p_m - pos.p_m, 0.0), max(lc.v_mps or 0.0, 0.0))
             else:
@@ -246,6 +333,7 @@ class CarController:
         ref = self.vr.reference()
         err = math.hypot(ref.x_m - est.x_m, ref.y_m - est.y_m) if est.initialized else 0.0
         info = self._info_due(now_s, est, pos_est)
+        self._update_interest(others, pos_est)
         # periodic, and at once when the state changes (the fleet view and an operator's e-stop see it now)
         tel_due = (now_s - self._last_tel_t >= 1.0 / self.cfg.service.telemetry_pub_hz - 1e-9
                    or self.state != state_before)

@@ -124,12 +124,20 @@ class Service:
         self._publish = publish or (lambda _k, _b: None)
         self.controller = CarController(cfg, cmap)
         self.cmap = self.controller.cmap
-        self.stats = {name: z.DecodeStats() for name in ("pose", "queue", "info", "fleet", "clock")}
+        self.stats = {name: z.DecodeStats() for name in ("pose", "queue", "info", "digest", "fleet", "clock")}
         self._lock = threading.Lock()  # the buffers below are filled on Zenoh threads
         self._poses: deque[z.Pose] = deque(maxlen=64)
         self._fleet: deque[z.FleetCommand] = deque(maxlen=16)
         self._queues: list[z.QueueSnapshot] = []
         self._infos: list[z.InfoSet] = []
+        # information sets as they arrived, per car (from the key), the newest two, decoded only at the
+        # tick and only for the controller's info_interest: [payload, decoded already]
+        self._raw_infos: dict[str, deque[list[Any]]] = {}
+        self._digests: list[z.InfoDigest] = []
+        # called with the controller's new info_interest when it changes (ZenohIO, wall clock: what
+        # the car subscribes to); None: nobody follows it
+        self.on_interest: Callable[[frozenset[str] | None], None] | None = None
+        self._interest_told: frozenset[str] | bool | None = False
         self.sim_clocks: queue.Queue[z.SimClock] = queue.Queue()
         self._last_ping_t = -math.inf
         self._sim_link_fresh = True
@@ -179,11 +187,33 @@ class Service:
             with self._lock:
                 self._queues.append(q)
 
-    def on_info(self, payload: Any) -> None:
-        info = self.stats["info"].decode(z.InfoSet, payload)
-        if info is not None and info.car_id != self.cfg.id:
+    def on_info(self, payload: Any, key: str | None = None) -> None:
+        """An information set; with its ``key`` (car/<id>/info) it is kept undecoded until a tick
+        wants it (most of a 35-car fleet's 50 Hz stream is never decoded), without it decoded now."""
+        if key is None:
+            info = self.stats["info"].decode(z.InfoSet, payload)
+            if info is not None and info.car_id != self.cfg.id:
+                with self._lock:
+                    self._infos.append(info)
+            return
+        parts = key.split("/")
+        car_id = parts[-2] if len(parts) >= 3 and parts[-1] == "info" else ""
+        if not z.valid_car_id(car_id):
+            self.stats["info"].rejected["key"] += 1
+            return
+        if car_id == self.cfg.id:
+            return
+        with self._lock:
+            raw = self._raw_infos.get(car_id)
+            if raw is None:
+                raw = self._raw_infos[car_id] = deque(maxlen=2)
+            raw.append([payload, False])
+
+    def on_digest(self, payload: Any) -> None:
+        digest = self.stats["digest"].decode(z.InfoDigest, payload)
+        if digest is not None:
             with self._lock:
-                self._infos.append(info)
+                self._digests.append(digest)
 
     def on_fleet(self, payload: Any) -> None:
         cmd = self.stats["fleet"].decode(z.FleetCommand, payload)
@@ -239,8 +269,15 @@ class Service:
             fleet, self._fleet = list(self._fleet), deque(maxlen=16)
             queues, self._queues = self._queues, []
             infos, self._infos = self._infos, []
+            digests, self._digests = self._digests, []
+            wanted = self._take_raw_infos(self.controller.info_interest)
+        infos.extend(self._decode_infos(wanted))
         before = self.controller.state
-        out = self.controller.tick(CarInputs(now_s, self.firmware_status(), poses, infos, queues, fleet))
+        out = self.controller.tick(CarInputs(now_s, self.firmware_status(), poses, infos, queues, fleet, digests))
+        interest = self.controller.info_interest
+        if self.on_interest is not None and interest != self._interest_told:
+            self._interest_told = interest
+            self.on_interest(interest)
         if out.state != before:
             log.log(logging.INFO if out.state == "running" else logging.WARNING, "%s -> %s%s", before, out.state,
                     f": {self.controller.stop_reason}" if self.controller.stop_reason else "")
@@ -258,6 +295,33 @@ class Service:
         if out.telemetry_due:
             self.publish_telemetry(now_s)
         return TickResult(out.state, out.wheels_mmps, out.compute_s, out.tracking_error_m)
+
+    def _take_raw_infos(self, interest: frozenset[str] | None) -> list[tuple[str, Any]]:
+        """(car, payload) of the buffered information sets the controller wants and has not had
+        (called under the lock; the decoding happens outside it)."""
+        out = []
+        for car_id, raw in self._raw_infos.items():
+            if interest is not None and car_id not in interest:
+                continue
+            for entry in raw:
+                if not entry[1]:
+                    entry[1] = True
+                    out.append((car_id, entry[0]))
+        return out
+
+    def _decode_infos(self, raws: list[tuple[str, Any]]) -> list[z.InfoSet]:
+        stats = self.stats["info"]
+        out = []
+        for car_id, payload in raws:
+            info = stats.decode(z.InfoSet, payload)
+            if info is None:
+                continue
+            if info.car_id != car_id:  # published on another car's key: forged, or a broken car
+                stats.ok -= 1
+                stats.rejected["key_mismatch"] += 1
+                continue
+            out.append(info)
+        return out
 
     def link_ok(self) -> bool:
         if self.link is None or not self.link.connected:
@@ -414,6 +478,8 @@ class ZenohIO:
         self.session = session
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
+        self._info_subs: dict[str, Any] = {}  # key expression -> subscriber (information sets)
+        self._svc: Service | None = None
         self.token: Any = None
 
     def publish(self, key: str, payload: bytes) -> None:
@@ -430,22 +496,41 @@ class ZenohIO:
             # queue and information sets published before it (protocol/zenoh_v1.py, lockstep)
             self._subs.append(self.session.declare_subscriber(key, z.ordered(lambda s: fn(s.payload.to_bytes()))))
 
+        self._svc = svc
         sub(z.key_pose(cfg.id), svc.on_pose)
         for zone in svc.cmap.merging_zones:
             if zone.entry_for(cfg.map.road) is not None:
                 sub(z.key_queue(zone.id), svc.on_queue)
-        sub(z.KEY_ALL_INFO, svc.on_info)
+        sub(z.KEY_INFO_DIGEST, svc.on_digest)
+        self.set_info_interest(None)
+        if cfg.service.clock == "wall":
+            # on the wall clock the car subscribes to the information sets it wants; in lockstep it
+            # takes every car's (the choice of what to decode is made at the tick, the same in every
+            # engine: a subscription declared during a step would race the samples of that step)
+            svc.on_interest = self.set_info_interest
         sub(z.key_fleet_cmd(cfg.id), svc.on_fleet)
         sub(z.key_fleet_cmd(None), svc.on_fleet)
         if cfg.service.clock == "sim":
             sub(z.KEY_SIM_CLOCK_CARS, svc.on_sim_clock)
         self.token = self.session.liveliness().declare_token(z.key_liveliness(cfg.id))
 
+    def set_info_interest(self, cars: frozenset[str] | None) -> None:
+        """Subscribe to the information sets of ``cars`` (None: of every car), and to no other."""
+        svc = self._svc
+        assert svc is not None, "attach() first"
+        keys = {z.KEY_ALL_INFO} if cars is None else {z.key_info(c) for c in cars}
+        for key in [k for k in self._info_subs if k not in keys]:
+            with contextlib.suppress(Exception):
+                self._info_subs.pop(key).undeclare()
+        for key in sorted(keys - set(self._info_subs)):
+            self._info_subs[key] = self.session.declare_subscriber(
+                key, z.ordered(lambda s: svc.on_info(s.payload.to_bytes(), str(s.key_expr))))
+
     def publish_ready(self, ready: z.SimReady) -> None:
         self.publish(z.key_sim_ready(self.cfg.id), z.encode(ready))
 
     def close(self) -> None:
-        for s in self._subs:
+        for s in [*self._subs, *self._info_subs.values()]:
             with contextlib.suppress(Exception):
                 s.undeclare()
         if self.token is not None:

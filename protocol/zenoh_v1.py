@@ -77,6 +77,10 @@ KEY_ALL_POSES = f"{PREFIX}/pose/*"
 KEY_ALL_INFO = f"{PREFIX}/car/*/info"
 KEY_ALL_TELEMETRY = f"{PREFIX}/car/*/telemetry"
 KEY_ALL_QUEUES = f"{PREFIX}/coord/*/queue"
+# The mainframe's relay of every car's newest information set, a few times a second (InfoDigest):
+# a car takes 50 Hz information sets only from the cars it may follow or yield to, and sees the
+# rest of the fleet here (at 35 cars, every car decoding every 50 Hz Y_j cost a Pi 3 a core).
+KEY_INFO_DIGEST = f"{PREFIX}/coord/infos"
 KEY_ALL_LIVELINESS = f"{PREFIX}/alive/car/*"
 
 
@@ -185,6 +189,17 @@ class InfoSet:
 
 
 @dataclass(frozen=True)
+class InfoDigest:
+    """The newest information set of every car the mainframe has heard, relayed as they are
+    (the mainframe decides nothing: a car reads its neighbours and the fleet from here)."""
+
+    SCHEMA: ClassVar[str] = "udssc.info_digest/1"
+    t_s: float = field(metadata=_rng(0.0))
+    period_s: float = field(metadata=_rng(0.0, 60.0))  # the next digest is due this much later
+    infos: tuple[InfoSet, ...] = ()
+
+
+@dataclass(frozen=True)
 class CarTelemetry:
     """What a car reports about itself at 10 Hz (fleet view, recording, safety)."""
 
@@ -274,7 +289,8 @@ class SimReady:
 
 
 PAYLOADS: tuple[type, ...] = (
-    Pose, PoseBatch, QueueSnapshot, InfoSet, CarTelemetry, FleetCommand, FleetStatus, SafetyEvent, SimClock, SimReady,
+    Pose, PoseBatch, QueueSnapshot, InfoSet, InfoDigest, CarTelemetry, FleetCommand, FleetStatus, SafetyEvent,
+    SimClock, SimReady,
 )
 PAYLOADS_BY_SCHEMA = {cls.SCHEMA: cls for cls in PAYLOADS}
 

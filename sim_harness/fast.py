@@ -209,6 +209,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         for tel in telemetry_prev:
             core.on_telemetry(tel, t)
         queues: list[z.QueueSnapshot] = []
+        digests: list[z.InfoDigest] = []
         for msg in core.step(t):
             if isinstance(msg, z.Pose):
                 target = by_id.get(msg.car_id)
@@ -216,6 +217,8 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
                     target.inbox_poses.append(msg)
             elif isinstance(msg, z.QueueSnapshot):
                 queues.append(msg)
+            elif isinstance(msg, z.InfoDigest):
+                digests.append(msg)
         fleet = (z.FleetCommand("start", t, "scenario start", sc.name),) if step == start_step else ()
         # 3. the cars, each with the others' information sets of the previous step
         infos_now: list[z.InfoSet] = []
@@ -228,7 +231,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
                                     link.incompatible_message, link.fw_version)
             if target_ms > 0 and not fresh and c.controller.state != "fault":
                 link.send(c.controller.fault(f"firmware time did not reach {target_ms} ms"))
-            out = c.controller.tick(CarInputs(t, status, c.inbox_poses, infos_prev, queues, fleet))
+            out = c.controller.tick(CarInputs(t, status, c.inbox_poses, infos_prev, queues, fleet, digests))
             c.inbox_poses = []
             if link.connected:
                 if out.command is not None:

@@ -103,3 +103,55 @@ def test_that_telemetry_reports_the_compute_time_percentiles_of_the_last_500_tic
     assert tel.counters["tick_compute_us_p50"] == round(1e6 * recent[250])
     assert tel.counters["tick_compute_us_p99"] == round(1e6 * recent[495])
     assert list(car.compute_times_s) == times[-500:]
+
+
+def _info(car: str, t: float, road: str, region: str, p: float, v: float = 0.2) -> z.InfoSet:
+    return z.InfoSet(car, t, road, 0, "merge1", region, p, v, 0, 0, 0.0, 0.0, 0.0, True)
+
+
+def _fleet(t: float) -> list[z.InfoSet]:
+    # c1 (main, station 0) is at p = -0.5; the control zone is L = 1.0 m long
+    return [_info("a1", t, "main", "approach", -0.2), _info("a2", t, "main", "approach", -0.1),
+            _info("s9", t, "secondary", "control", 0.8), _info("s8", t, "secondary", "approach", -1.0),
+            *(_info(f"x{k}", t, "main", "control", 0.1 * k) for k in range(1, 5))]
+
+
+def test_that_without_a_digest_every_car_is_of_interest() -> None:
+    car = CarController(CFG)
+    car.tick(CarInputs(1.0, LINK, poses=[pose(1.0)], infos=_fleet(0.98)))
+    assert car.info_interest is None
+    assert set(car._fresh_infos(1.02)) == {i.car_id for i in _fleet(0.0)}
+
+
+def test_that_the_interest_is_the_leader_the_queue_ahead_and_the_other_road_at_the_zone() -> None:
+    """Issue 13.8: a car takes 50 Hz information sets only from the cars it may follow or yield to."""
+    car = CarController(CFG)
+    digest = z.InfoDigest(0.99, 0.5, tuple(_fleet(0.98)))
+    queue = z.QueueSnapshot("merge1", 0.99, 1, tuple(z.QueueEntry(f"x{k}", k, 1, "main", 0.5) for k in range(1, 5)))
+    car.tick(CarInputs(1.0, LINK, poses=[pose(1.0)], queues=[queue], digests=[digest]))
+    # a1: the nearest car ahead on its lane; s9: another road's car 0.2 m before the merging zone;
+    # x2..x4: the queue's last three (it will queue behind them); not a2 (behind a1), s8, x1
+    assert car.info_interest == {"a1", "s9", "x2", "x3", "x4"}
+
+
+def test_that_a_car_not_of_interest_is_seen_through_the_digest_until_it_is() -> None:
+    car = CarController(CFG)
+    car.tick(CarInputs(1.0, LINK, poses=[pose(1.0)], digests=[z.InfoDigest(0.99, 0.5, tuple(_fleet(0.98)))]))
+    assert "s8" not in (car.info_interest or ())
+    live = _info("s8", 1.01, "secondary", "approach", -0.8)
+    car.tick(CarInputs(1.02, LINK, poses=[pose(1.02)], infos=[live]))
+    assert car._fresh_infos(1.04)["s8"].t_s == 0.98  # its live Y waits: the decision sees the digest's
+    # the next digest has s8 at the merging zone: it becomes of interest, and its waiting Y is taken
+    near = _info("s8", 1.0, "secondary", "control", 0.9)
+    car.tick(CarInputs(1.04, LINK, poses=[pose(1.04)], digests=[z.InfoDigest(1.03, 0.5, (near,))]))
+    assert "s8" in (car.info_interest or ())
+    car.tick(CarInputs(1.06, LINK, poses=[pose(1.06)]))
+    assert car._fresh_infos(1.08)["s8"] == live  # newer than the digest's
+
+
+def test_that_a_digest_entry_is_not_taken_for_a_silent_car_before_its_period_has_passed() -> None:
+    car = CarController(CFG)
+    car.tick(CarInputs(1.0, LINK, poses=[pose(1.0)], digests=[z.InfoDigest(0.99, 0.5, tuple(_fleet(0.98)))]))
+    # x1 (in the control zone) is not of interest: seen through the digest, 0.98 s old Y + 0.5 s period
+    assert car._fresh_infos(1.4)["x1"].v_mps == 0.2
+    assert car._fresh_infos(1.9)["x1"].v_mps == 0.0  # older than 0.3 s + the digest's 0.5 s: silent

@@ -235,3 +235,36 @@ def test_that_a_sim_tick_is_timed() -> None:
     w = started_world()
     assert len(w.svc.compute_times_s) > 100
     assert sorted(w.svc.compute_times_s)[len(w.svc.compute_times_s) // 2] < 0.01
+
+
+def _info_set(car: str, t: float, region: str = "approach", p: float = -1.0, road: str = "secondary") -> bytes:
+    return z.encode(z.InfoSet(car, t, road, 0, "merge1", region, p, 0.2, 0, 0, 0.0, 0.0, 0.0, True))
+
+
+def test_that_information_sets_are_decoded_only_for_the_cars_of_interest() -> None:
+    """Issue 13.8: a 35-car fleet's 50 Hz information sets cost a Pi 3 more than a core to decode;
+    the service keeps them undecoded and decodes, at the tick, only the controller's interest."""
+    w = World()
+    w.step()
+    digest = z.InfoDigest(0.0, 0.5, (z.decode(z.InfoSet, _info_set("near", 0.0, "control", 0.9)),
+                                     z.decode(z.InfoSet, _info_set("far", 0.0))))
+    w.svc.on_digest(z.encode(digest))
+    w.step()
+    assert w.svc.controller.info_interest == {"near"}
+    for k in range(5):
+        for car in ("near", "far"):
+            w.svc.on_info(_info_set(car, w.t + 0.001 * k, "control", 0.9), z.key_info(car))
+    w.step()
+    assert w.svc.stats["info"].ok == 2  # near's newest two; none of far's
+    assert w.svc.controller.infos["near"].t_s == pytest.approx(w.t - DT + 0.004)
+
+
+def test_that_an_information_set_on_another_cars_key_is_rejected_and_counted() -> None:
+    w = World()
+    w.step()
+    w.svc.on_info(_info_set("x1", w.t), z.key_info("x2"))  # interest is every car until a digest came
+    w.svc.on_info(_info_set("x3", w.t), "udssc/v1/car/no such car/info")
+    w.step()
+    st = w.svc.stats["info"]
+    assert st.ok == 0 and st.rejected["key_mismatch"] == 1 and st.rejected["key"] == 1
+    assert "x1" not in w.svc.controller.infos

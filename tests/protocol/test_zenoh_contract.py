@@ -19,8 +19,10 @@ QUEUE = z.QueueSnapshot(
     "merge1", 2.0, 7, (z.QueueEntry("a", 1, 1, "main", 1.0), z.QueueEntry("b", 2, 2, "secondary", 1.5))
 )
 BATCH = z.PoseBatch(12.52, (POSE, z.Pose("car4", 12.51, 1.0, 2.0, -1.0, False, ("missing",), 12.52)))
+DIGEST = z.InfoDigest(3.5, 0.5, (INFO, z.InfoSet("car4", 3.4, "secondary", 0, "merge1", "approach", -0.3, 0.2, 0, 0,
+                                                  0.0, 0.0, 0.0, True)))
 SAMPLES = [
-    POSE, INFO, TELEM, QUEUE, BATCH,
+    POSE, INFO, TELEM, QUEUE, BATCH, DIGEST,
     z.FleetCommand("estop", 1.0, "test"),
     z.SafetyEvent("near_miss", 1, "a", "b", 0.12),
     z.FleetStatus(1.0, (z.FleetCar("a", True, "1.0.0", "0.1.0", 7400, "running", 0.9),)),
@@ -59,6 +61,8 @@ def _mutated(payload, **changes) -> bytes:
         (_mutated(TELEM, counters={"crc": 1.5}), "wrong_type"),
         (_mutated(BATCH, poses=[json.loads(z.encode(POSE)) | {"yaw_rad": 4.0}]), "out_of_range"),
         (_mutated(BATCH, poses={"car3": json.loads(z.encode(POSE))}), "wrong_type"),
+        (_mutated(DIGEST, period_s=-0.5), "out_of_range"),
+        (_mutated(DIGEST, infos=[json.loads(z.encode(INFO)) | {"region": "parking"}]), "out_of_range"),
     ],
 )
 def test_that_bad_payloads_are_rejected_with_a_typed_kind(payload, kind) -> None:
@@ -113,6 +117,8 @@ def test_that_arbitrary_json_objects_are_decoded_or_rejected_never_crash(obj) ->
         (_mutated(QUEUE, entries=[json.loads(json.dumps(z._encoder(z.QueueEntry)(QUEUE.entries[0]))) | {"j": 3}]),
          z.QueueSnapshot, "QueueSnapshot.entries[0].j = 3 is outside [1, 2]"),
         (_mutated(INFO, v_mps=9.5), z.InfoSet, "InfoSet.v_mps = 9.5 is outside [-2.0, 2.0]"),
+        (_mutated(DIGEST, infos=[json.loads(z.encode(INFO)), json.loads(z.encode(INFO)) | {"lane": 99}]),
+         z.InfoDigest, "InfoDigest.infos[1].lane = 99 is outside [0, 16]"),
     ],
 )
 def test_that_a_rejection_names_the_field_where_it_is_nested(payload, cls, message) -> None:
