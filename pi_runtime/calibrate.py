@@ -16,12 +16,18 @@ counts per revolution) as the unit of the encoder travel e_L, e_R:
 * gains: the steady encoder speed over the commanded one per wheel (what the firmware's wheel
   loop achieves), g = Σ c·s / Σ c² over the segments.
 
-The results go to the ``[calibration]`` table of the car's TOML (the rest of the file is kept).
-The firmware's ``configure`` message carries only kp_milli, watchdog_ms and telemetry_hz, so no
-calibration reaches the firmware: ``udssc car`` applies it on the Pi (:class:`CalibratedService`):
-commands are divided by g·ρ per wheel, the firmware's wheel speeds are multiplied by ρ before the
-estimator sees them, the track width replaces ``vehicle.track_m``, and each pose is moved from the
-marker to the axle centre.
+The results go to the ``[calibration]`` table of the car's TOML (the rest of the file is kept) and
+to the firmware in ``configure_wheels`` (serial 0x07, :func:`pi_runtime.link.wheels_message`: per wheel
+the ground distance per count ρ and the command gain 1/g, in 1/10000). The firmware then measures,
+regulates and reports ground speeds and maps a commanded ground speed to its loop's target;
+``udssc car`` sends the same message in every handshake. Before driving, the run puts the firmware
+back on the nominal wheel, since the estimate is in the firmware's nominal units.
+
+What stays on the Pi (:class:`CalibratedService`): the track width replaces ``vehicle.track_m``, the
+mean radius ``vehicle.wheel_radius_m``, and each pose is moved from the marker to the axle centre. The
+wheels are corrected on the Pi only for a firmware that predates 0x07 (it answers nack unknown_type,
+``link_wheels_unsupported``): commands divided by g·ρ per wheel, the firmware's wheel speeds
+multiplied by ρ before the estimator sees them (:class:`CalibratedLink`).
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from pi_runtime.config import CalibrationConfig, CarConfig, ConfigError, load_config
-from pi_runtime.link import LinkError
+from pi_runtime.link import NOMINAL_WHEELS, LinkError, wheels_message
 from pi_runtime.service import FirmwareLinkLike, Service
 from protocol import serial as ps
 from protocol import zenoh_v1 as z
@@ -413,7 +419,9 @@ def wheel_factors(cal: CalibrationConfig) -> tuple[float, float, float, float]:
 
 class CalibratedLink:
     """A firmware link seen in ground units: the commands the controller means (ground mm/s) are
-    divided by k per wheel, the firmware's wheel speeds multiplied by rho; the rest is the link's."""
+    divided by k per wheel, the firmware's wheel speeds multiplied by rho; the rest is the link's.
+    Only while the firmware has not taken the calibration itself (``link.wheels_in_firmware`` not
+    True: a firmware that predates configure_wheels); otherwise it passes everything through."""
 
     def __init__(self, link: Any, cal: CalibrationConfig) -> None:
         self._link = link
@@ -425,8 +433,15 @@ class CalibratedLink:
         return getattr(self._link, name)
 
     @property
+    def corrects(self) -> bool:
+        """True while the Pi applies the wheel calibration (the firmware does not)."""
+        return getattr(self._link, "wheels_in_firmware", None) is not True
+
+    @property
     def telemetry(self) -> Telemetry | None:
         raw = self._link.telemetry
+        if not self.corrects:
+            return raw
         if raw is not self._raw:  # once per frame, not per tick
             self._raw = raw
             self._scaled = None if raw is None else replace(
@@ -440,7 +455,7 @@ class CalibratedLink:
         return SetWheelSpeeds(one(left_mmps, self._k_l), one(right_mmps, self._k_r))
 
     def send(self, msg: Any) -> int:
-        if isinstance(msg, SetWheelSpeeds):
+        if isinstance(msg, SetWheelSpeeds) and self.corrects:
             msg = self.firmware_command(msg.left_mmps, msg.right_mmps)
         return int(self._link.send(msg))
 
@@ -465,10 +480,15 @@ def calibrated_config(cfg: CarConfig) -> CarConfig:
 
 class CalibratedService(Service):
     """:class:`Service` with ``[calibration]`` applied at its edges (module docstring): the same
-    controller, fed ground units and axle poses. Without ``calibration.enabled`` it is a Service."""
+    controller, fed ground units and axle poses. The wheels go to the firmware (``configure_wheels``
+    in the link's handshake, the nominal wheel without ``calibration.enabled``); a firmware that
+    predates it gets them corrected here. Without ``calibration.enabled`` it is a Service."""
 
     def __init__(self, cfg: CarConfig, link: FirmwareLinkLike | None, **kwargs: Any) -> None:
         self.calibration = cfg.calibration
+        set_wheels = getattr(link, "set_wheels", None)
+        if set_wheels is not None:  # (before the handshake in lockstep: it goes with its Configure)
+            set_wheels(wheels_message(cfg.calibration))
         if cfg.calibration.enabled and link is not None:
             link = CalibratedLink(link, cfg.calibration)  # type: ignore[assignment]
         super().__init__(calibrated_config(cfg), link, **kwargs)
@@ -508,7 +528,8 @@ def write_calibration(path: Path, cal: CalibrationConfig) -> None:
                  "marker_y_m", "marker_yaw_rad", "fit_rms_m"):
         values.append((name, repr(float(getattr(cal, name)))))
     values.append(("date", f'"{cal.date}"'))
-    out += ["", "[calibration]  # written by `udssc calibrate`; applied by `udssc car` (pi_runtime/calibrate.py)"]
+    out += ["", "[calibration]  # written by `udssc calibrate`; `udssc car` sends the wheels to the firmware "
+                "(configure_wheels) and applies the rest (pi_runtime/calibrate.py)"]
     out += [f"{k} = {v}" for k, v in values]
     tmp = path.with_name(f".{path.name}.calibrate")
     tmp.write_text("\n".join(out) + "\n")
@@ -586,24 +607,44 @@ def calibrate_run(cfg: CarConfig, config_path: Path | None, *, plan: Plan, safet
             mismatch = svc.build_mismatch()
             if mismatch:
                 raise CalibrationError(mismatch.replace("refusing to drive", "refusing to calibrate"))
+            # the estimate is in the firmware's nominal units: a firmware left calibrated by an earlier
+            # run goes back to the nominal wheel first (unanswered: the link reconnects and sends it)
+            if link.set_wheels(NOMINAL_WHEELS) is None and not link.wait_connected(link_timeout_s):
+                raise CalibrationError("the firmware did not take the nominal wheel (configure_wheels)")
             t_wait = time.monotonic() + pose_timeout_s
             while poses.latest() is None and time.monotonic() < t_wait and not stop.wait(0.05):
                 pass
             out(f"calibrating {cfg.id}: {len(plan.segments)} segments, about {plan.total_s:.0f} s; "
                 f"keep {safety.radius_m} m around the car free")
             data = drive(link, poses, plan, wait=stop.wait, safety=safety, baud=cfg.serial.baud, progress=out)
+            res = estimate(data)
+            out(format_result(cfg, res))
+            if config_path is None:
+                out("dry run: nothing written; the firmware keeps the nominal wheel")
+                return res
+            cal = res.to_config(datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"))
+            write_calibration(config_path, cal)
+            out(f"wrote [calibration] to {config_path}")
+            out(firmware_outcome(link, wheels_message(cal)))
         finally:
             link.close()
             with contextlib.suppress(Exception):
                 sub.undeclare()
-    res = estimate(data)
-    out(format_result(cfg, res))
-    out("the firmware's configure message has no calibration fields (kp_milli, watchdog_ms, telemetry_hz only): "
-        "`udssc car` applies the calibration on the Pi")
-    if config_path is not None:
-        write_calibration(config_path, res.to_config(datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")))
-        out(f"wrote [calibration] to {config_path}")
     return res
+
+
+def firmware_outcome(link: Any, msg: Any) -> str:
+    """Send the calibration to the firmware (``configure_wheels``); what happened, for the operator."""
+    fields = (f"wheel scale {msg.left_wheel_scale / 1e4:.4f} / {msg.right_wheel_scale / 1e4:.4f}, "
+              f"command gain {msg.left_cmd_gain / 1e4:.4f} / {msg.right_cmd_gain / 1e4:.4f}")
+    got = link.set_wheels(msg)
+    if got is True:
+        return (f"sent configure_wheels to the firmware ({fields}), acked: it measures, regulates and reports "
+                "ground speeds; `udssc car` sends it in every handshake")
+    if got is False:
+        return (f"firmware {link.fw_version} predates configure_wheels (nack): `udssc car` applies the wheel "
+                "calibration on the Pi")
+    return "the firmware did not answer configure_wheels: `udssc car` sends it in its handshake"
 
 
 def _floats(text: str) -> tuple[float, ...]:

@@ -18,7 +18,7 @@ from typing import Any
 
 from pi_runtime.calibrate import CalibratedService
 from pi_runtime.config import CarConfig, ConfigError, load_config
-from pi_runtime.link import FirmwareLink, LinkParams, PySerialTransport
+from pi_runtime.link import FirmwareLink, LinkParams, PySerialTransport, wheels_message
 from pi_runtime.sdnotify import notify
 from pi_runtime.service import ZenohIO, build_id_of
 from protocol import zenoh_v1 as z
@@ -53,7 +53,10 @@ def make_link(cfg: CarConfig) -> FirmwareLink:
                         if cfg.service.clock == "sim" and not cfg.service.sim_telemetry_grace_s
                         else s.hello_timeout_s,
                         hello_attempts=0 if cfg.service.clock == "sim" else 4,
-                        reconnect_period_s=s.reconnect_period_s)
+                        reconnect_period_s=s.reconnect_period_s,
+                        # the wheel calibration, in every handshake (the nominal wheel without one: a
+                        # firmware left calibrated by an earlier run is reset); handshake_messages()
+                        wheels=wheels_message(cfg.calibration))
     return CarLink(lambda: PySerialTransport(s.port, s.baud), params)
 
 

@@ -317,8 +317,10 @@ class FirmwareConfig:
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """What ``udssc calibrate`` measured on this car with motion capture; ``udssc car`` applies it
-    between its controller and the firmware while ``enabled`` (pi_runtime/calibrate.py)."""
+    """What ``udssc calibrate`` measured on this car with motion capture; while ``enabled``, ``udssc car``
+    sends the wheels to the firmware (``configure_wheels``: radii and gains; corrected on the Pi for a
+    firmware that predates it) and applies the track, the mean radius and the marker itself
+    (pi_runtime/calibrate.py)."""
 
     enabled: bool = False
     left_gain: float = 1.0  # steady wheel speed the encoders measure / commanded (the firmware's wheel loop)

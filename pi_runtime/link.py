@@ -1,12 +1,20 @@
 """The serial link to the Zumo firmware (protocol/serial_v1.toml).
 
 A reader thread owns the port: it opens it, does the handshake (``request_hello`` -> ``hello``,
-protocol-version check, ``configure`` acked), then streams frames through a
+protocol-version check, ``configure`` and, when set, ``configure_wheels`` sent back to back and
+answered), then streams frames through a
 :class:`protocol.serial.StreamDecoder`. When the port vanishes (USB unplug: read/write raise
 ``OSError``/``SerialException``) it closes it and re-opens it every ``reconnect_period_s`` until
 it reappears, then handshakes again. Commands carry a sequence number; ``command()`` awaits the
 ack/nack with a timeout, ``send()`` fires and tracks the outcome in counters. ``ping()`` measures
 the round trip. The port is behind the :class:`SerialTransport` protocol so tests use a pty.
+
+Wheel calibration (``[calibration]``, ``udssc calibrate``) goes to the firmware in ``configure_wheels``
+(0x07): :func:`handshake_messages` is the handshake's sequence for a car config (also for the
+in-process engine's link). A firmware that predates 0x07 answers nack ``unknown_type``: the link is
+connected all the same, ``wheels_in_firmware`` is False, ``link_wheels_unsupported`` counts it (a
+warning is logged when the calibration is not the nominal one) and the Pi applies the calibration
+itself (:class:`pi_runtime.calibrate.CalibratedLink`).
 """
 
 from __future__ import annotations
@@ -17,14 +25,18 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Protocol
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Protocol
 
 from protocol.serial import PROTOCOL_VERSION, StreamDecoder, UnsupportedVersion, encode_frame
 from protocol.serial_messages import (
+    DEFAULT_CMD_GAIN,
+    DEFAULT_WHEEL_SCALE,
     NACK_REASONS,
+    NACK_UNKNOWN_TYPE,
     Ack,
     Configure,
+    ConfigureWheels,
     Hello,
     Nack,
     Ping,
@@ -34,7 +46,43 @@ from protocol.serial_messages import (
     Telemetry,
 )
 
+if TYPE_CHECKING:
+    from pi_runtime.config import CalibrationConfig, CarConfig
+
 log = logging.getLogger("udssc.car.link")
+
+# the wheel the firmware assumes (firmware_zumo/core/vel_avg.h: 2*pi*16 mm per 909.7 counts)
+FIRMWARE_WHEEL_RADIUS_M = 0.016
+NOMINAL_WHEELS = ConfigureWheels(DEFAULT_WHEEL_SCALE, DEFAULT_WHEEL_SCALE, DEFAULT_CMD_GAIN, DEFAULT_CMD_GAIN)
+
+
+def _e4(value: float, what: str) -> int:
+    raw = round(value * 10000)
+    lo, hi = ConfigureWheels.FIELDS[0].min, ConfigureWheels.FIELDS[0].max  # (all four share the range)
+    if not lo <= raw <= hi:
+        raise ValueError(f"{what} {value:.4f} is outside configure_wheels' {lo / 1e4}..{hi / 1e4}")
+    return raw
+
+
+def wheels_message(cal: CalibrationConfig) -> ConfigureWheels:
+    """The ``configure_wheels`` of a ``[calibration]`` (:class:`pi_runtime.config.CalibrationConfig`):
+    wheel scale = effective rolling radius / the firmware's 16 mm, command gain = 1 / the wheel
+    loop's measured gain (1/10000). Not ``enabled``: the nominal wheel (the firmware's boot state)."""
+    if not cal.enabled:
+        return NOMINAL_WHEELS
+    return ConfigureWheels(
+        _e4(cal.left_wheel_radius_m / FIRMWARE_WHEEL_RADIUS_M, "left wheel scale"),
+        _e4(cal.right_wheel_radius_m / FIRMWARE_WHEEL_RADIUS_M, "right wheel scale"),
+        _e4(1.0 / cal.left_gain, "left command gain"), _e4(1.0 / cal.right_gain, "right command gain"))
+
+
+def handshake_messages(cfg: CarConfig) -> list[Configure | ConfigureWheels]:
+    """What a link sends once the firmware's hello is in (a :class:`pi_runtime.config.CarConfig`):
+    ``configure`` from ``[serial]``, then ``configure_wheels`` from ``[calibration]`` (the nominal
+    wheel when it is not enabled, so a firmware left calibrated by an earlier run is reset). Both are
+    acked; a nack ``unknown_type`` of the second is an old firmware (module docstring)."""
+    s = cfg.serial
+    return [Configure(s.kp_milli, s.watchdog_ms, s.telemetry_hz), wheels_message(cfg.calibration)]
 
 
 class SerialTransport(Protocol):
@@ -107,6 +155,7 @@ class LinkParams:
     hello_timeout_s: float = 0.5
     hello_attempts: int = 4  # then close and re-open the port; 0 = keep asking (lockstep simulation)
     reconnect_period_s: float = 0.25
+    wheels: ConfigureWheels | None = None  # sent after Configure in every handshake (None: not sent)
 
 
 @dataclass
@@ -149,6 +198,9 @@ class FirmwareLink:
         self.bytes_written = 0  # over the link's life (the lockstep simulator waits for them)
         self.configure_end_bytes: int | None = None  # bytes_written just after the handshake's Configure
         self.request_end_bytes = 0  # bytes_written just after the latest RequestHello
+        # True: the firmware acked the wheels message in force; False: it nacked it (an old firmware:
+        # the Pi corrects); None: none sent on this connection
+        self.wheels_in_firmware: bool | None = None
         self._unanswered_since_s: float | None = None  # first acked command/ping sent since the last reply
 
     # ------------------------------------------------------------------ lifecycle
@@ -264,48 +316,61 @@ class FirmwareLink:
     def _send(self, msg: Any) -> tuple[int, _Pending | None]:
         """Send; returns the sequence number and, for acked messages, the record its ack completes
         (taken here: the reader may complete and drop it before the caller could look it up)."""
-        pending: _Pending | None = None
+        return self._send_all([msg])[0]
+
+    def _send_all(self, msgs: list[Any]) -> list[tuple[int, _Pending | None]]:
+        """Send several frames in one write (the handshake's: in lockstep they must reach the
+        firmware in the same step, whatever the threads' timing)."""
+        out: list[tuple[int, _Pending | None]] = []
         with self._tx_lock:
             transport = self._transport
             if transport is None or self.state not in ("connected", "handshake"):
                 self.counters["tx_dropped"] += 1
                 raise LinkError(f"link is {self.state}")
-            with self._lock:
-                self._seq = (self._seq + 1) & 0xFF
-                seq = self._seq
-                if (getattr(msg, "ACK", False) or isinstance(msg, Ping)) and self._unanswered_since_s is None:
-                    self._unanswered_since_s = self._clock()
-                if getattr(msg, "ACK", False):
-                    old = self._pending.pop(seq, None)
-                    if old is not None and old.result is None:
-                        self.counters["ack_lost"] += 1
-                    pending = self._pending[seq] = _Pending(msg.ID, self._clock(), threading.Event())
-            frame = encode_frame(msg, seq)
+            frames = bytearray()
+            for msg in msgs:
+                pending: _Pending | None = None
+                with self._lock:
+                    self._seq = (self._seq + 1) & 0xFF
+                    seq = self._seq
+                    if (getattr(msg, "ACK", False) or isinstance(msg, Ping)) and self._unanswered_since_s is None:
+                        self._unanswered_since_s = self._clock()
+                    if getattr(msg, "ACK", False):
+                        old = self._pending.pop(seq, None)
+                        if old is not None and old.result is None:
+                            self.counters["ack_lost"] += 1
+                        pending = self._pending[seq] = _Pending(msg.ID, self._clock(), threading.Event())
+                frames += encode_frame(msg, seq)
+                out.append((seq, pending))
             try:
-                written = transport.write(frame)
+                written = transport.write(bytes(frames))
             except OSError as exc:
                 self.counters["tx_error"] += 1
                 failure: OSError | None = exc
             else:
                 failure = None
                 self.bytes_written += written
-                self.counters[f"tx_{msg.NAME}"] += 1
-                if isinstance(msg, Configure | RequestHello):
+                for msg in msgs:
+                    self.counters[f"tx_{msg.NAME}"] += 1
+                if any(isinstance(msg, Configure | ConfigureWheels | RequestHello) for msg in msgs):
                     with self._cond:
-                        if isinstance(msg, Configure):
-                            self.configure_end_bytes = self.bytes_written
-                        else:
+                        if isinstance(msgs[-1], RequestHello):
                             self.request_end_bytes = self.bytes_written
+                        else:  # the handshake's Configure (and configure_wheels) written
+                            self.configure_end_bytes = self.bytes_written
                         self._cond.notify_all()
         if failure is not None:
             # outside _tx_lock: dropping the transport takes it (holding it here deadlocked the car)
             self._lost(f"write failed: {failure}", transport)
             raise LinkError(f"write failed: {failure}") from failure
-        return seq, pending
+        return out
 
     def command(self, msg: Any, timeout_s: float | None = None) -> Ack | Nack:
         """Send an acked command and wait for its ack or nack; raises LinkTimeout."""
         seq, pending = self._send(msg)
+        return self._await(msg, seq, pending, timeout_s)
+
+    def _await(self, msg: Any, seq: int, pending: _Pending | None, timeout_s: float | None) -> Ack | Nack:
         if pending is None:
             raise LinkError(f"{msg.NAME} is not acknowledged by the protocol")
         if not pending.event.wait(self.params.ack_timeout_s if timeout_s is None else timeout_s):
@@ -313,6 +378,42 @@ class FirmwareLink:
             raise LinkTimeout(f"no ack for {msg.NAME} seq {seq}")
         assert pending.result is not None
         return pending.result
+
+    def set_wheels(self, msg: ConfigureWheels, timeout_s: float | None = None) -> bool | None:
+        """Make ``msg`` the wheel calibration of every handshake from now on and, when the link is
+        connected, send it now. Returns :attr:`wheels_in_firmware`; None: not connected, or the
+        firmware did not answer (perhaps applied, perhaps not: the link then reconnects, and the
+        handshake sends it again, so what the firmware holds is known again)."""
+        with self._lock:
+            self.params = replace(self.params, wheels=msg)
+            now = self.state == "connected"
+        if not now:
+            return None
+        try:
+            reply = self.command(msg, self.params.ack_timeout_s * 3 if timeout_s is None else timeout_s)
+        except LinkError as exc:
+            self.counters["wheels_unanswered"] += 1
+            self.wheels_in_firmware = None
+            self._lost(f"configure_wheels unanswered ({exc}): reconnecting to send it in the handshake")
+            return None
+        self._wheels_reply(msg, reply)
+        return self.wheels_in_firmware
+
+    def _wheels_reply(self, msg: ConfigureWheels, reply: Ack | Nack) -> None:
+        """Note what the firmware said to a configure_wheels (False: the Pi must correct)."""
+        if isinstance(reply, Ack):
+            self.wheels_in_firmware = True
+            return
+        self.wheels_in_firmware = False
+        self.counters["wheels_unsupported" if reply.reason == NACK_UNKNOWN_TYPE else "wheels_refused"] += 1
+        if reply.reason == NACK_UNKNOWN_TYPE:
+            what = f"firmware {self.fw_version} predates configure_wheels (nack unknown_type)"
+        else:
+            what = f"the firmware refused {msg} ({NACK_REASONS.get(reply.reason)}, field {reply.field_index})"
+        if msg != NOMINAL_WHEELS:
+            log.warning("%s: the wheel calibration is applied on the Pi instead", what)
+        else:
+            log.info("%s (the nominal wheel: nothing to correct)", what)
 
     def stop_motors(self, timeout_s: float = 0.2) -> bool:
         """Send Stop and wait for its ack; True if acked (the firmware watchdog stops it anyway)."""
@@ -430,19 +531,49 @@ class FirmwareLink:
                 return
             p = self.params
             try:
-                reply = self.command(Configure(p.kp_milli, p.watchdog_ms, p.telemetry_hz), p.ack_timeout_s * 3)
+                # back to back in one write (one round trip, in lockstep one step), answered in order
+                msgs = self.handshake_messages(p)
+                sent = list(zip(msgs, self._send_all(msgs), strict=True))
+                replies = [self._await(m, seq, pend, p.ack_timeout_s * 3) for m, (seq, pend) in sent]
             except LinkError:
                 self.counters["configure_failed"] += 1
                 continue
-            if isinstance(reply, Nack):
+            if isinstance(replies[0], Nack):
                 self.counters["configure_nacked"] += 1
                 continue
+            self.wheels_in_firmware = None
+            if len(sent) > 1:
+                self._wheels_reply(sent[1][0], replies[1])
+            if not self._connect_with_wheels(p.wheels):
+                self.counters["configure_failed"] += 1
+                continue
             self.counters["handshakes"] += 1
-            self._set_state("connected")
             self.connected_event.set()
             log.info("firmware %s connected", self.fw_version)
             return
         self._lost("handshake failed (no hello or configure not acked)")
+
+    def _connect_with_wheels(self, sent: ConfigureWheels | None) -> bool:
+        """Go connected, unless set_wheels() changed the wheels since the handshake wrote them: then
+        send the new ones first (checked and switched under the lock set_wheels takes). False: the
+        firmware did not answer."""
+        while True:
+            with self._cond:
+                want = self.params.wheels
+                if want is None or want is sent:
+                    self.state = "connected"
+                    self._cond.notify_all()
+                    return True
+            try:
+                self._wheels_reply(want, self.command(want, self.params.ack_timeout_s * 3))
+            except LinkError:
+                return False
+            sent = want
+
+    def handshake_messages(self, params: LinkParams | None = None) -> list[Any]:
+        """What this link's handshake sends after the hello: Configure, then the wheels when set."""
+        p = params or self.params
+        return [Configure(p.kp_milli, p.watchdog_ms, p.telemetry_hz)] + ([p.wheels] if p.wheels is not None else [])
 
     def _incompatible(self, fw_version: int, hello: Hello | None) -> None:
         what = f" (firmware {hello.fw_major}.{hello.fw_minor}.{hello.fw_patch})" if hello else ""

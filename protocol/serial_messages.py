@@ -34,10 +34,13 @@ STATUS_SATURATED_RIGHT = 0x0008
 STATUS_LOW_BATTERY = 0x0010
 STATUS_RX_OVERFLOW = 0x0020
 STATUS_BOOTED = 0x0040
+STATUS_WHEELS_CALIBRATED = 0x0080
 
 DEFAULT_KP_MILLI = 600
 DEFAULT_WATCHDOG_MS = 200
 DEFAULT_TELEMETRY_HZ = 50
+DEFAULT_WHEEL_SCALE = 10000
+DEFAULT_CMD_GAIN = 10000
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,27 @@ class RequestHello:
     STRUCT: ClassVar[str] = '<'
     FIELDS: ClassVar[tuple[FieldSpec, ...]] = (
     )
+
+
+@dataclass(frozen=True)
+class ConfigureWheels:
+    """Per-wheel calibration: speeds in ground mm/s (wheel scale), command gain to the loop target."""
+
+    ID: ClassVar[int] = 0x07
+    NAME: ClassVar[str] = 'configure_wheels'
+    DIRECTION: ClassVar[str] = 'host_to_fw'
+    ACK: ClassVar[bool] = True
+    STRUCT: ClassVar[str] = '<HHHH'
+    FIELDS: ClassVar[tuple[FieldSpec, ...]] = (
+        FieldSpec('left_wheel_scale', 'H', 'ground mm per nominal mm', 0.0001, 5000, 20000),
+        FieldSpec('right_wheel_scale', 'H', 'ground mm per nominal mm', 0.0001, 5000, 20000),
+        FieldSpec('left_cmd_gain', 'H', 'loop target per commanded mm/s', 0.0001, 5000, 20000),
+        FieldSpec('right_cmd_gain', 'H', 'loop target per commanded mm/s', 0.0001, 5000, 20000),
+    )
+    left_wheel_scale: int = 0
+    right_wheel_scale: int = 0
+    left_cmd_gain: int = 0
+    right_cmd_gain: int = 0
 
 
 @dataclass(frozen=True)
@@ -282,6 +306,7 @@ ALL_MESSAGES = (
     Ping,
     EnterBootloader,
     RequestHello,
+    ConfigureWheels,
     Hello,
     Telemetry,
     Ack,

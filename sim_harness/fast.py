@@ -27,10 +27,11 @@ from mainframe.config import config_from_dict as mainframe_config_from_dict
 from mainframe.core import MainframeCore
 from pi_runtime.config import CarConfig
 from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
+from pi_runtime.link import handshake_messages
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from protocol.serial import PROTOCOL_VERSION, StreamDecoder, encode_frame
-from protocol.serial_messages import Ack, Configure, Hello, Nack, Ping, RequestHello, Telemetry
+from protocol.serial_messages import Ack, Configure, ConfigureWheels, Hello, Nack, Ping, RequestHello, Telemetry
 from sim_harness.firmware import EmulatedFirmware
 from sim_harness.merge import SUBSTEP_S, _attach_reference, _mainframe_config, _Progress, _record, run_over
 from sim_harness.report import CarTrace, build_report
@@ -48,7 +49,8 @@ from sim_harness.world import (
 
 class MemoryLink:
     """The car's side of the serial link, in memory: the handshake of :class:`pi_runtime.link.FirmwareLink`
-    (request_hello -> hello -> configure acked -> connected), sequence numbers, telemetry."""
+    (request_hello -> hello -> :func:`pi_runtime.link.handshake_messages` (configure, configure_wheels)
+    answered -> connected), sequence numbers, telemetry."""
 
     def __init__(self, cfg: CarConfig, firmware: EmulatedFirmware) -> None:
         self.cfg = cfg
@@ -59,7 +61,8 @@ class MemoryLink:
         self.hello: Hello | None = None
         self.incompatible_message = ""
         self._seq = 0
-        self._configure_seq: int | None = None
+        self._handshake: dict[int, object] = {}  # seq -> handshake message not answered yet
+        self.wheels_in_firmware: bool | None = None  # as FirmwareLink's: the firmware took the calibration
         self._ping_token = 0
         self.bytes_written = 0
 
@@ -94,16 +97,18 @@ class MemoryLink:
                 if msg.protocol_version != PROTOCOL_VERSION:
                     self.state = "incompatible"
                     self.incompatible_message = f"incompatible firmware: serial protocol v{msg.protocol_version}"
-                elif self.state == "handshake" and self._configure_seq is None:
-                    s = self.cfg.serial
-                    self._configure_seq = self.send(Configure(s.kp_milli, s.watchdog_ms, s.telemetry_hz))
+                elif self.state == "handshake" and not self._handshake:
+                    for m in handshake_messages(self.cfg):
+                        self._handshake[self.send(m)] = m
             elif isinstance(msg, Ack | Nack) and self.state == "handshake":
                 seq = msg.acked_seq if isinstance(msg, Ack) else msg.nacked_seq
-                if seq == self._configure_seq:
-                    if isinstance(msg, Ack):
-                        self.state = "connected"
-                    else:
-                        self._configure_seq = None
+                sent = self._handshake.pop(seq, None)
+                if isinstance(sent, Configure) and isinstance(msg, Nack):
+                    self._handshake.clear()  # wait for the next hello, as the link does
+                elif isinstance(sent, ConfigureWheels):
+                    self.wheels_in_firmware = isinstance(msg, Ack)
+                if sent is not None and not self._handshake:
+                    self.state = "connected"
 
 
 @dataclass

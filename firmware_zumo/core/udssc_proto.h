@@ -25,11 +25,14 @@
 #define UDSSC_STATUS_LOW_BATTERY 0x0010u
 #define UDSSC_STATUS_RX_OVERFLOW 0x0020u
 #define UDSSC_STATUS_BOOTED 0x0040u
+#define UDSSC_STATUS_WHEELS_CALIBRATED 0x0080u
 
 /* defaults after reset */
 #define UDSSC_DEFAULT_KP_MILLI 600u
 #define UDSSC_DEFAULT_WATCHDOG_MS 200u
 #define UDSSC_DEFAULT_TELEMETRY_HZ 50u
+#define UDSSC_DEFAULT_WHEEL_SCALE 10000u
+#define UDSSC_DEFAULT_CMD_GAIN 10000u
 
 /* little-endian field access: explicit byte order, never packed structs */
 static inline void udssc_put_u16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
@@ -184,6 +187,46 @@ static inline void udssc_request_hello_decode(const uint8_t *buf, udssc_request_
 /* 0 when every field is in range, else 1 + the index of the first offending field */
 static inline uint8_t udssc_request_hello_check_range(const udssc_request_hello_t *m) {
     (void)m;
+    return 0u;
+}
+
+/* configure_wheels (0x07, host_to_fw): Per-wheel calibration: speeds in ground mm/s (wheel scale), command gain to the loop target. */
+#define UDSSC_MSG_CONFIGURE_WHEELS 0x07u
+#define UDSSC_LEN_CONFIGURE_WHEELS 8u
+#define UDSSC_ACK_CONFIGURE_WHEELS 1u
+#define UDSSC_CONFIGURE_WHEELS_LEFT_WHEEL_SCALE_MIN 5000  /* [ground mm per nominal mm] x0.0001 */
+#define UDSSC_CONFIGURE_WHEELS_LEFT_WHEEL_SCALE_MAX 20000
+#define UDSSC_CONFIGURE_WHEELS_RIGHT_WHEEL_SCALE_MIN 5000  /* [ground mm per nominal mm] x0.0001 */
+#define UDSSC_CONFIGURE_WHEELS_RIGHT_WHEEL_SCALE_MAX 20000
+#define UDSSC_CONFIGURE_WHEELS_LEFT_CMD_GAIN_MIN 5000  /* [loop target per commanded mm/s] x0.0001 */
+#define UDSSC_CONFIGURE_WHEELS_LEFT_CMD_GAIN_MAX 20000
+#define UDSSC_CONFIGURE_WHEELS_RIGHT_CMD_GAIN_MIN 5000  /* [loop target per commanded mm/s] x0.0001 */
+#define UDSSC_CONFIGURE_WHEELS_RIGHT_CMD_GAIN_MAX 20000
+typedef struct {
+    uint16_t left_wheel_scale;  /* [ground mm per nominal mm] */
+    uint16_t right_wheel_scale;  /* [ground mm per nominal mm] */
+    uint16_t left_cmd_gain;  /* [loop target per commanded mm/s] */
+    uint16_t right_cmd_gain;  /* [loop target per commanded mm/s] */
+} udssc_configure_wheels_t;
+static inline uint8_t udssc_configure_wheels_encode(const udssc_configure_wheels_t *m, uint8_t *buf) {
+    udssc_put_u16(buf + 0, (uint16_t)m->left_wheel_scale);
+    udssc_put_u16(buf + 2, (uint16_t)m->right_wheel_scale);
+    udssc_put_u16(buf + 4, (uint16_t)m->left_cmd_gain);
+    udssc_put_u16(buf + 6, (uint16_t)m->right_cmd_gain);
+    return 8u;
+}
+static inline void udssc_configure_wheels_decode(const uint8_t *buf, udssc_configure_wheels_t *m) {
+    m->left_wheel_scale = (uint16_t)udssc_get_u16(buf + 0);
+    m->right_wheel_scale = (uint16_t)udssc_get_u16(buf + 2);
+    m->left_cmd_gain = (uint16_t)udssc_get_u16(buf + 4);
+    m->right_cmd_gain = (uint16_t)udssc_get_u16(buf + 6);
+}
+/* 0 when every field is in range, else 1 + the index of the first offending field */
+static inline uint8_t udssc_configure_wheels_check_range(const udssc_configure_wheels_t *m) {
+    if (m->left_wheel_scale < UDSSC_CONFIGURE_WHEELS_LEFT_WHEEL_SCALE_MIN || m->left_wheel_scale > UDSSC_CONFIGURE_WHEELS_LEFT_WHEEL_SCALE_MAX) return 1u;
+    if (m->right_wheel_scale < UDSSC_CONFIGURE_WHEELS_RIGHT_WHEEL_SCALE_MIN || m->right_wheel_scale > UDSSC_CONFIGURE_WHEELS_RIGHT_WHEEL_SCALE_MAX) return 2u;
+    if (m->left_cmd_gain < UDSSC_CONFIGURE_WHEELS_LEFT_CMD_GAIN_MIN || m->left_cmd_gain > UDSSC_CONFIGURE_WHEELS_LEFT_CMD_GAIN_MAX) return 3u;
+    if (m->right_cmd_gain < UDSSC_CONFIGURE_WHEELS_RIGHT_CMD_GAIN_MIN || m->right_cmd_gain > UDSSC_CONFIGURE_WHEELS_RIGHT_CMD_GAIN_MAX) return 4u;
     return 0u;
 }
 

@@ -9,6 +9,13 @@ void vel_avg_init(vel_avg_t *v)
     v->primed = 0;
     v->sum = 0;
     v->last_total = 0;
+    v->mmps_per_sum_q11 = (uint16_t)(VEL_AVG_MMPS_PER_SUM_Q12 / 2);
+}
+
+void vel_avg_set_scale(vel_avg_t *v, uint16_t scale_e4)
+{
+    /* 18106 * 20000 < 2^29; 10000 -> 18106 exactly, 20000 -> 36212 */
+    v->mmps_per_sum_q11 = (uint16_t)(((uint32_t)(VEL_AVG_MMPS_PER_SUM_Q12 / 2) * scale_e4 + 5000u) / 10000u);
 }
 
 void vel_avg_step(vel_avg_t *v, int32_t total)
@@ -37,6 +44,8 @@ int16_t vel_avg_counts(const vel_avg_t *v)
 
 int16_t vel_avg_mmps(const vel_avg_t *v)
 {
-    /* |sum| <= 25 * 127, times 36212 fits in int32; >> is arithmetic for signed on gcc */
-    return (int16_t)(((int32_t)v->sum * VEL_AVG_MMPS_PER_SUM_Q12 + 2048) >> 12);
+    /* |sum| <= 25 * 127, times at most 36212 (Q11) fits in int32; >> is arithmetic for signed on gcc.
+     * Nominal: sum * 18106 + 1024 >> 11 == sum * 36212 + 2048 >> 12, the estimate before 0x07 */
+    int32_t mmps = ((int32_t)v->sum * (int32_t)v->mmps_per_sum_q11 + 1024) >> 11;
+    return (int16_t)(mmps > 32767 ? 32767 : (mmps < -32768 ? -32768 : mmps));
 }

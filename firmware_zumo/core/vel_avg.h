@@ -6,6 +6,10 @@
  *   mm/s = sum * (2*pi*16 mm / 909.7 counts) / 0.0125 s = sum * 8.8408
  * One count per window is 8.84 mm/s: the resolution of the estimate (about 3 % of 300 mm/s; the
  * wheel loop's integrator averages it out in steady state).
+ *
+ * configure_wheels gives each wheel its ground distance per count relative to the nominal one
+ * (scale, 1/10000): the factor becomes 36212 * scale / 10000 and the speed is in ground mm/s
+ * (kept in Q11: 18106 nominal, the same product as before bit for bit).
  */
 #ifndef VEL_AVG_H
 #define VEL_AVG_H
@@ -22,6 +26,8 @@ typedef struct {
     uint8_t primed;                /* 0 until the first total is seen (no bogus first delta) */
     int16_t sum;
     int32_t last_total;
+    uint16_t mmps_per_sum_q11;     /* VEL_AVG_MMPS_PER_SUM_Q12 / 2 * scale (nominal after init; Q11
+                                      keeps it in 16 bits up to scale 2: a 16 x 16 bit product) */
 } vel_avg_t;
 
 void vel_avg_init(vel_avg_t *v);
@@ -32,7 +38,10 @@ void vel_avg_step(vel_avg_t *v, int32_t total);
 /* counts in the window (the raw estimate) */
 int16_t vel_avg_counts(const vel_avg_t *v);
 
-/* speed in mm/s, rounded */
+/* speed in mm/s, rounded (saturated to the int16 range) */
 int16_t vel_avg_mmps(const vel_avg_t *v);
+
+/* the wheel's ground distance per count over the nominal, 1/10000 (5000..20000; 10000 = nominal) */
+void vel_avg_set_scale(vel_avg_t *v, uint16_t scale_e4);
 
 #endif /* VEL_AVG_H */

@@ -38,9 +38,20 @@
 /* feed-forward duty per mm/s in Q16 at battery_mv: (400 / 720) * 7400 * 65536 / battery_mv */
 #define WHEEL_CTRL_FF_NUM 269425778UL
 
+/* configure_wheels: speeds in ground mm/s. A wheel whose ground distance per count is `scale`
+ * times the nominal one (1 / inv) needs 1/scale of the duty per ground mm/s, and its error in ground
+ * mm/s is scale times the nominal one: kp and ff are divided by scale, so the loop in ground units is
+ * exactly the nominal loop (same dynamics, same tuning). Nominal: inv_scale_q14 = 16384, and kp_q10,
+ * ff_q16 are the nominal ones bit for bit (ff_q16_hi 0). */
+#define WHEEL_CTRL_INV_SCALE_ONE 16384u
+
 typedef struct {
-    int16_t kp_q10;   /* kp in duty per mm/s, Q10 (kp_milli * 1024 / 1000) */
-    uint16_t ff_q16;  /* feed-forward duty per mm/s, Q16 */
+    int16_t kp_q10;         /* kp in duty per (ground) mm/s, Q10 (kp_milli * 1024 / 1000 / scale) */
+    uint16_t ff_q16;        /* feed-forward duty per (ground) mm/s, Q16: the low 16 bits, */
+    uint8_t ff_q16_hi;      /* and bit 16 (up to 2 * 48986 at 5.5 V for the smallest wheel) */
+    int16_t kp_base_q10;    /* the nominal wheel's */
+    uint16_t ff_base_q16;
+    uint16_t inv_scale_q14; /* 16384 / scale (scale 0.5..2: 8192..32768) */
 } wheel_ctrl_params_t;
 
 typedef struct {
@@ -54,6 +65,11 @@ void wheel_ctrl_params_init(wheel_ctrl_params_t *p, uint16_t kp_milli, uint16_t 
 void wheel_ctrl_params_set_kp(wheel_ctrl_params_t *p, uint16_t kp_milli);
 /* battery outside 5500..9000 mV (not measured, USB power) uses the nominal 7400 mV */
 void wheel_ctrl_params_set_battery(wheel_ctrl_params_t *p, uint16_t battery_mv);
+/* the nominal feed-forward for a battery voltage (one division), and setting it: two wheels share one */
+uint16_t wheel_ctrl_ff_base(uint16_t battery_mv);
+void wheel_ctrl_params_set_ff_base(wheel_ctrl_params_t *p, uint16_t ff_base_q16);
+/* the wheel's ground distance per count over the nominal, in 1/10000 (5000..20000; 10000 nominal) */
+void wheel_ctrl_params_set_scale(wheel_ctrl_params_t *p, uint16_t scale_e4);
 
 void wheel_ctrl_init(wheel_ctrl_t *c);
 

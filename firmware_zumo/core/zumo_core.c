@@ -130,6 +130,9 @@ static uint16_t status_flags(const zumo_core_t *z)
     if (z->time_ms < ZUMO_BOOTED_MS) {
         f |= UDSSC_STATUS_BOOTED;
     }
+    if (z->wheels_calibrated) {
+        f |= UDSSC_STATUS_WHEELS_CALIBRATED;
+    }
     return f;
 }
 
@@ -173,22 +176,70 @@ static void stop_motors(zumo_core_t *z)
 {
     z->target_left_mmps = 0;
     z->target_right_mmps = 0;
+    z->loop_left_mmps = 0;
+    z->loop_right_mmps = 0;
     wheel_ctrl_init(&z->ctrl_left);
     wheel_ctrl_init(&z->ctrl_right);
 }
 
-/* a changed target takes effect now, not at the next 2 ms control period (the loop keeps its
+/* the loop's target for a command: cmd * gain, rounded half away from zero (Q15 gain 32768: the
+ * command itself; a non-zero command never becomes 0, since the gain is >= 0.5). The product is
+ * 16 x 16 -> 32 bits and the >> 15 a shift by one and a byte move: this is on the path of every
+ * set_wheel_speeds to the PWM (firmware README, "Command latency") */
+static int16_t loop_target(int16_t cmd, uint16_t gain_q15)
+{
+    if (gain_q15 == 32768u) {
+        return cmd; /* nominal */
+    }
+    uint16_t mag = (uint16_t)(cmd < 0 ? -cmd : cmd);     /* <= 800 */
+    uint32_t p = (uint32_t)mag * gain_q15 + 16384u;      /* < 2^26 */
+    int16_t out = (int16_t)(uint16_t)((p << 1) >> 16);
+    return (int16_t)(cmd < 0 ? -out : out);
+}
+
+/* a changed loop target takes effect now, not at the next 2 ms control period (the loop keeps its
  * period: wheel_ctrl_retarget only recomputes the output) */
+static void update_loop_targets(zumo_core_t *z)
+{
+    int16_t left = loop_target(z->target_left_mmps, z->cmd_gain_left_q15);
+    int16_t right = loop_target(z->target_right_mmps, z->cmd_gain_right_q15);
+    if (left != z->loop_left_mmps) {
+        z->loop_left_mmps = left;
+        wheel_ctrl_retarget(&z->ctrl_left, &z->ctrl_params_left, left);
+    }
+    if (right != z->loop_right_mmps) {
+        z->loop_right_mmps = right;
+        wheel_ctrl_retarget(&z->ctrl_right, &z->ctrl_params_right, right);
+    }
+}
+
 static void set_targets(zumo_core_t *z, int16_t left, int16_t right)
 {
-    if (left != z->target_left_mmps) {
-        z->target_left_mmps = left;
-        wheel_ctrl_retarget(&z->ctrl_left, &z->ctrl_params, left);
-    }
-    if (right != z->target_right_mmps) {
-        z->target_right_mmps = right;
-        wheel_ctrl_retarget(&z->ctrl_right, &z->ctrl_params, right);
-    }
+    z->target_left_mmps = left;
+    z->target_right_mmps = right;
+    update_loop_targets(z);
+}
+
+/* Q15 from 1/10000: 10000 -> 32768 exactly; 20000 (2.0, the spec's max) -> 65535 (2 - 3e-5) */
+static uint16_t e4_to_q15(uint16_t e4)
+{
+    uint32_t q = ((uint32_t)e4 * 32768u + 5000u) / 10000u;
+    return (uint16_t)(q > 65535u ? 65535u : q);
+}
+
+static void set_wheels(zumo_core_t *z, const udssc_configure_wheels_t *m)
+{
+    vel_avg_set_scale(&z->vel_left, m->left_wheel_scale);
+    vel_avg_set_scale(&z->vel_right, m->right_wheel_scale);
+    wheel_ctrl_params_set_scale(&z->ctrl_params_left, m->left_wheel_scale);
+    wheel_ctrl_params_set_scale(&z->ctrl_params_right, m->right_wheel_scale);
+    z->cmd_gain_left_q15 = e4_to_q15(m->left_cmd_gain);
+    z->cmd_gain_right_q15 = e4_to_q15(m->right_cmd_gain);
+    z->wheels_calibrated = (uint8_t)(m->left_wheel_scale != UDSSC_DEFAULT_WHEEL_SCALE ||
+                                     m->right_wheel_scale != UDSSC_DEFAULT_WHEEL_SCALE ||
+                                     m->left_cmd_gain != UDSSC_DEFAULT_CMD_GAIN ||
+                                     m->right_cmd_gain != UDSSC_DEFAULT_CMD_GAIN);
+    update_loop_targets(z); /* a wheel that is moving gets its new target at once */
 }
 
 /* expected payload length of a host->firmware type, or -1 when it is not one */
@@ -201,6 +252,7 @@ static int8_t command_length(uint8_t type)
     case UDSSC_MSG_PING: return UDSSC_LEN_PING;
     case UDSSC_MSG_ENTER_BOOTLOADER: return UDSSC_LEN_ENTER_BOOTLOADER;
     case UDSSC_MSG_REQUEST_HELLO: return UDSSC_LEN_REQUEST_HELLO;
+    case UDSSC_MSG_CONFIGURE_WHEELS: return UDSSC_LEN_CONFIGURE_WHEELS;
     default: return -1;
     }
 }
@@ -234,7 +286,8 @@ static uint8_t apply_command(zumo_core_t *z, uint8_t type, uint8_t seq, const ui
         }
         z->kp_milli = m.kp_milli;
         z->watchdog_ms = m.watchdog_ms;
-        wheel_ctrl_params_set_kp(&z->ctrl_params, m.kp_milli);
+        wheel_ctrl_params_set_kp(&z->ctrl_params_left, m.kp_milli);
+        wheel_ctrl_params_set_kp(&z->ctrl_params_right, m.kp_milli);
         cmd_wdt_set_timeout(&z->wdt, (uint16_t)(m.watchdog_ms * (ZUMO_TICK_HZ / 1000u)));
         telem_sched_set_hz(&z->telem, m.telemetry_hz);
         break;
@@ -263,6 +316,15 @@ static uint8_t apply_command(zumo_core_t *z, uint8_t type, uint8_t seq, const ui
     case UDSSC_MSG_REQUEST_HELLO:
         send_hello(z, seq);
         break;
+    case UDSSC_MSG_CONFIGURE_WHEELS: {
+        udssc_configure_wheels_t m;
+        udssc_configure_wheels_decode(payload, &m);
+        if ((bad = udssc_configure_wheels_check_range(&m)) != 0) {
+            return bad;
+        }
+        set_wheels(z, &m);
+        break;
+    }
     default:
         break;
     }
@@ -302,6 +364,7 @@ static void handle_frame(zumo_core_t *z)
     case UDSSC_MSG_STOP:
     case UDSSC_MSG_CONFIGURE:
     case UDSSC_MSG_ENTER_BOOTLOADER:
+    case UDSSC_MSG_CONFIGURE_WHEELS:
         send_ack(z, seq, type); /* the ack = true messages of the spec */
         break;
     default:
@@ -320,7 +383,8 @@ void zumo_core_init(zumo_core_t *z, uint8_t reset_cause, uint32_t build_id)
     vel_avg_init(&z->vel_right);
     wheel_ctrl_init(&z->ctrl_left);
     wheel_ctrl_init(&z->ctrl_right);
-    wheel_ctrl_params_init(&z->ctrl_params, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
+    wheel_ctrl_params_init(&z->ctrl_params_left, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
+    wheel_ctrl_params_init(&z->ctrl_params_right, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
     cmd_wdt_init(&z->wdt, (uint16_t)(UDSSC_DEFAULT_WATCHDOG_MS * (ZUMO_TICK_HZ / 1000u)));
     telem_sched_init(&z->telem, UDSSC_DEFAULT_TELEMETRY_HZ);
     z->ticks = 0;
@@ -330,6 +394,11 @@ void zumo_core_init(zumo_core_t *z, uint8_t reset_cause, uint32_t build_id)
     z->enc_right = 0;
     z->target_left_mmps = 0;
     z->target_right_mmps = 0;
+    z->loop_left_mmps = 0;
+    z->loop_right_mmps = 0;
+    z->cmd_gain_left_q15 = e4_to_q15(UDSSC_DEFAULT_CMD_GAIN);
+    z->cmd_gain_right_q15 = e4_to_q15(UDSSC_DEFAULT_CMD_GAIN);
+    z->wheels_calibrated = 0;
     z->battery_mv = 0;
     z->kp_milli = UDSSC_DEFAULT_KP_MILLI;
     z->watchdog_ms = UDSSC_DEFAULT_WATCHDOG_MS;
@@ -363,6 +432,14 @@ void zumo_core_note_rx_overflow(zumo_core_t *z)
     z->rx_overflow = 1;
 }
 
+/* (not inlined: inlined, gcc spilled the core pointer all through zumo_core_tick, ~380 bytes more AVR code) */
+__attribute__((noinline)) static void update_battery(zumo_core_t *z, uint16_t battery_mv)
+{
+    uint16_t ff = wheel_ctrl_ff_base(battery_mv); /* one division for both wheels */
+    wheel_ctrl_params_set_ff_base(&z->ctrl_params_left, ff);
+    wheel_ctrl_params_set_ff_base(&z->ctrl_params_right, ff);
+}
+
 void zumo_core_tick(zumo_core_t *z, int32_t enc_left_total, int32_t enc_right_total, uint16_t battery_mv,
                     uint16_t encoder_errors)
 {
@@ -377,7 +454,7 @@ void zumo_core_tick(zumo_core_t *z, int32_t enc_left_total, int32_t enc_right_to
     z->battery_mv = battery_mv;
     z->err_encoder = encoder_errors;
     if ((z->ticks & ZUMO_BATTERY_UPDATE_MASK) == 0) {
-        wheel_ctrl_params_set_battery(&z->ctrl_params, battery_mv);
+        update_battery(z, battery_mv);
     }
 
     if (cmd_wdt_step(&z->wdt)) {
@@ -392,8 +469,8 @@ void zumo_core_tick(zumo_core_t *z, int32_t enc_left_total, int32_t enc_right_to
         int16_t speed_left = vel_avg_mmps(&z->vel_left);
         int16_t speed_right = vel_avg_mmps(&z->vel_right);
         if (control) {
-            wheel_ctrl_step(&z->ctrl_left, &z->ctrl_params, z->target_left_mmps, speed_left);
-            wheel_ctrl_step(&z->ctrl_right, &z->ctrl_params, z->target_right_mmps, speed_right);
+            wheel_ctrl_step(&z->ctrl_left, &z->ctrl_params_left, z->loop_left_mmps, speed_left);
+            wheel_ctrl_step(&z->ctrl_right, &z->ctrl_params_right, z->loop_right_mmps, speed_right);
         }
         if (telemetry) {
             record_telemetry(z, speed_left, speed_right);

@@ -44,7 +44,6 @@ struct zumo_core {
     vel_avg_t vel_right;
     wheel_ctrl_t ctrl_left;
     wheel_ctrl_t ctrl_right;
-    wheel_ctrl_params_t ctrl_params;
     cmd_wdt_t wdt;
     telem_sched_t telem;
 
@@ -53,7 +52,7 @@ struct zumo_core {
     uint32_t build_id;
     int32_t enc_left;
     int32_t enc_right;
-    int16_t target_left_mmps;
+    int16_t target_left_mmps;   /* the command as sent (ground mm/s; telemetry reports it) */
     int16_t target_right_mmps;
     uint16_t battery_mv;
     uint16_t kp_milli;
@@ -77,6 +76,16 @@ struct zumo_core {
     uint8_t telem_pending_seq;
     uint8_t telem_held;   /* ticks it has waited */
     uint8_t telem_payload[UDSSC_LEN_TELEMETRY];
+
+    /* per wheel since configure_wheels (0x07), which scales kp and ff (kept last: the fields above
+     * keep their offsets, and so the AVR code its short addressing) */
+    wheel_ctrl_params_t ctrl_params_left;
+    wheel_ctrl_params_t ctrl_params_right;
+    int16_t loop_left_mmps;     /* the wheel loop's target: the command times its cmd gain */
+    int16_t loop_right_mmps;
+    uint16_t cmd_gain_left_q15; /* configure_wheels' cmd gain, Q15 (32768 = 1: nominal) */
+    uint16_t cmd_gain_right_q15;
+    uint8_t wheels_calibrated;  /* a configure_wheels other than nominal is in force */
 };
 
 #endif /* ZUMO_CORE_STATE_H */

@@ -36,6 +36,8 @@ def _valid_cases() -> list[tuple[str, object, int]]:
         ("ping max token", sm.Ping(0xFFFFFFFF), 8),
         ("enter_bootloader", sm.EnterBootloader(0xB007), 9),
         ("request_hello", sm.RequestHello(), 10),
+        ("configure_wheels limits", sm.ConfigureWheels(5000, 20000, 20000, 5000), 11),
+        ("configure_wheels nominal", sm.ConfigureWheels(10000, 10000, 10000, 10000), 12),
         ("hello", sm.Hello(1, 0, 1, 0, 0xDEADBEEF, 0x01), 0),
         ("hello after watchdog reset", sm.Hello(1, 2, 3, 4, 0x00000000, 0x08), 1),
         (
@@ -109,6 +111,14 @@ def _invalid_cases() -> list[dict]:
          "range", "err_range", ps.message_to_dict(sm.Nack(30, sm.Configure.ID, sm.NACK_OUT_OF_RANGE, 2))),
         ("bootloader without the magic", ps.encode_raw(1, sm.EnterBootloader.ID, 31, struct.pack("<H", 0x1234)),
          "range", "err_range", ps.message_to_dict(sm.Nack(31, sm.EnterBootloader.ID, sm.NACK_OUT_OF_RANGE, 0))),
+        ("wheel scale below 0.5", ps.encode_raw(1, sm.ConfigureWheels.ID, 32,
+                                                struct.pack("<HHHH", 4999, 10000, 10000, 10000)),
+         "range", "err_range", ps.message_to_dict(sm.Nack(32, sm.ConfigureWheels.ID, sm.NACK_OUT_OF_RANGE, 0))),
+        ("command gain above 2", ps.encode_raw(1, sm.ConfigureWheels.ID, 33,
+                                               struct.pack("<HHHH", 10000, 10000, 10000, 20001)),
+         "range", "err_range", ps.message_to_dict(sm.Nack(33, sm.ConfigureWheels.ID, sm.NACK_OUT_OF_RANGE, 3))),
+        ("configure_wheels too short", ps.encode_raw(1, sm.ConfigureWheels.ID, 34, struct.pack("<HHH", 1, 1, 1)),
+         "length", "err_length", ps.message_to_dict(sm.Nack(34, sm.ConfigureWheels.ID, sm.NACK_BAD_LENGTH, 0))),
     ]
     out = []
     for name, data, kind, counter, response in cases:

@@ -137,6 +137,7 @@ def test_that_every_message_type_round_trips(link: FrameLink) -> None:
         sm.SetWheelSpeeds(0, 0): sm.Ack,
         sm.Stop(): sm.Ack,
         sm.Configure(600, 200, 50): sm.Ack,
+        sm.ConfigureWheels(10000, 10000, 10000, 10000): sm.Ack,
         sm.Ping(0xC0FFEE): sm.Pong,
         sm.RequestHello(): sm.Hello,
         sm.SetWheelSpeeds(801, 0): sm.Nack,  # out of range, sent unchecked
@@ -313,6 +314,71 @@ def test_that_an_out_of_range_command_is_nacked_and_changes_nothing(link: FrameL
     if link.gt is not None:
         assert abs(link.gt.speed_mps[0] - before[-1].speed_mps[0]) < 0.02
         assert abs(link.gt.speed_mps[1] - before[-1].speed_mps[1]) < 0.02
+
+
+# ------------------------------------------------------------------ configure_wheels (0x07)
+NOMINAL_WHEELS = sm.ConfigureWheels(sm.DEFAULT_WHEEL_SCALE, sm.DEFAULT_WHEEL_SCALE, sm.DEFAULT_CMD_GAIN,
+                                    sm.DEFAULT_CMD_GAIN)
+
+
+@pytest.mark.parametrize(("values", "field"), [
+    ((4999, 10000, 10000, 10000), 0), ((10000, 20001, 10000, 10000), 1), ((10000, 10000, 4999, 10000), 2),
+    ((10000, 10000, 10000, 65535), 3), ((0, 65535, 0, 65535), 0)])
+def test_that_configure_wheels_out_of_range_is_nacked_naming_the_field_and_changes_nothing(
+        link: FrameLink, values: tuple[int, int, int, int], field: int) -> None:
+    before = counters(boot(link))
+    moving = drive(link, 200, 200, 0.5)
+    since = len(link.frames)
+    seq = link.send(sm.ConfigureWheels(*values), check=False)
+    nack = response_to(link, since)
+    assert isinstance(nack, sm.Nack)
+    assert (nack.nacked_seq, nack.nacked_type, nack.reason, nack.field_index) == (
+        seq, sm.ConfigureWheels.ID, sm.NACK_OUT_OF_RANGE, field)
+    still = drive(link, 200, 200, 0.3)
+    tel = next_telemetry(link)
+    assert not tel.status_flags & sm.STATUS_WHEELS_CALIBRATED
+    delta = {k: v - before[k] for k, v in counters(tel).items()}
+    assert delta == {k: int(k == "err_range") for k in delta}
+    for wheel in (0, 1):  # the wheels go on at the same speed
+        assert abs(still[-1].speed_mps[wheel] - moving[-1].speed_mps[wheel]) < 0.02
+
+
+def test_that_configure_wheels_of_the_wrong_length_is_nacked_and_counted(link: FrameLink) -> None:
+    before = counters(boot(link))
+    for n, seq in ((7, 40), (9, 41)):
+        since = len(link.frames)
+        link.send_raw(ps.encode_raw(1, sm.ConfigureWheels.ID, seq, bytes([0x10, 0x27] * 5)[:n]))
+        nack = response_to(link, since)
+        assert isinstance(nack, sm.Nack) and (nack.nacked_seq, nack.reason) == (seq, sm.NACK_BAD_LENGTH)
+    tel = next_telemetry(link)
+    assert counters(tel)["err_length"] - before["err_length"] == 2
+    assert not tel.status_flags & sm.STATUS_WHEELS_CALIBRATED
+
+
+def test_that_configure_wheels_makes_the_loop_regulate_and_report_ground_speed(
+        link: FrameLink, target: FirmwareTarget) -> None:
+    """Left wheel: 10 % more ground per count than nominal; right: 10 % less and a command gain of 1.2.
+    The simulated wheels turn at the nominal 16 mm, so their surface speed is the ground speed / scale."""
+    needs_ground_truth(target)
+    boot(link)
+    ack = command(link, sm.ConfigureWheels(11000, 9000, 10000, 12000))
+    assert isinstance(ack, sm.Ack) and ack.acked_type == sm.ConfigureWheels.ID
+    s = drive(link, 200, 200, 1.2)
+    tel = next_telemetry(link)
+    want_surface = (0.2 / 1.1, 0.2 * 1.2 / 0.9)
+    for wheel in (0, 1):
+        steady = window(s, 0.6, 1.2, wheel)
+        mean = sum(steady) / len(steady)
+        assert abs(mean - want_surface[wheel]) <= 0.02 * want_surface[wheel], f"wheel {wheel}: {mean}"
+    assert tel.status_flags & sm.STATUS_WHEELS_CALIBRATED
+    assert (tel.target_left_mmps, tel.target_right_mmps) == (200, 200)  # the command as sent
+    assert abs(tel.speed_left_mmps - 200) <= 12 and abs(tel.speed_right_mmps - 240) <= 12  # ground mm/s
+    assert isinstance(command(link, NOMINAL_WHEELS), sm.Ack)  # and back to the firmware's own units
+    s = drive(link, 200, 200, 1.0)
+    for wheel in (0, 1):
+        steady = window(s, 0.5, 1.0, wheel)
+        assert abs(sum(steady) / len(steady) - 0.2) <= 0.02 * 0.2
+    assert not next_telemetry(link).status_flags & sm.STATUS_WHEELS_CALIBRATED
 
 
 # ------------------------------------------------------------------ bootloader

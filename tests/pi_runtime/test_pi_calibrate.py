@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_pi_link import old_firmware_core
 
 from pi_runtime import calibrate as cal
 from pi_runtime.calibrate import (
@@ -24,8 +25,9 @@ from pi_runtime.calibrate import (
 )
 from pi_runtime.cli import make_link
 from pi_runtime.config import CalibrationConfig, config_from_dict, load_config
+from pi_runtime.link import NOMINAL_WHEELS, wheels_message
 from protocol import zenoh_v1 as z
-from protocol.serial_messages import SetWheelSpeeds
+from protocol.serial_messages import STATUS_WHEELS_CALIBRATED, SetWheelSpeeds
 from sim_harness.firmware import EmulatedFirmware
 from sim_harness.vehicle_model import load_vehicle_model, off_nominal
 
@@ -147,24 +149,83 @@ def test_that_axle_pose_undoes_the_marker_offset_of_the_vehicle_model() -> None:
         assert math.cos(back.yaw_rad - yaw) == pytest.approx(1.0, abs=1e-12)
 
 
-def test_that_the_calibrated_link_commands_and_reads_the_firmware_in_ground_units() -> None:
-    c = CalibrationConfig(enabled=True, left_gain=1.0, right_gain=0.98, left_wheel_radius_m=0.0176,
-                          right_wheel_radius_m=0.0152)
-    with EmulatedFirmware(realtime=True) as fw:
+C_WHEELS = CalibrationConfig(enabled=True, left_gain=1.0, right_gain=0.98, left_wheel_radius_m=0.0176,
+                             right_wheel_radius_m=0.0152)
+
+
+def _hold(link: object, send: object, left: int, right: int, seconds: float) -> object:
+    """Command (through ``send``) for ``seconds`` of firmware time, inside its watchdog; last telemetry."""
+    first = link.wait_fw_time(0, 5.0)
+    assert first is not None
+    t = first.fw_time_ms
+    while t < first.fw_time_ms + seconds * 1000:
+        send(SetWheelSpeeds(left, right))
+        t += 100
+        assert link.wait_fw_time(t, 5.0) is not None
+    return link.telemetry
+
+
+def test_that_on_a_firmware_without_configure_wheels_the_pi_corrects_commands_and_speeds(
+        tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The fallback: firmware 0.1.0 (built from git) nacks configure_wheels, so CalibratedLink does
+    the calibration's wheel part on the Pi, as it did before 0x07."""
+    c = C_WHEELS
+    with EmulatedFirmware(realtime=True, core_so=old_firmware_core(tmp_path_factory)) as fw:
         link = make_link(config_from_dict({"id": "c1", "serial": {"port": fw.port}}))
         with link:
             assert link.wait_connected(5.0)
-            first = link.wait_fw_time(0, 5.0)
-            assert first is not None
+            # the handshake sent the nominal wheel (make_link: every handshake does) and learnt it then
+            assert link.wheels_in_firmware is False and link.counters["wheels_unsupported"] == 1
+            assert link.set_wheels(wheels_message(c)) is False and link.counters["wheels_unsupported"] == 2
             wrapped = CalibratedLink(link, c)
-            wrapped.send(SetWheelSpeeds(220, 220))  # ground mm/s the controller wants
-            assert link.wait_fw_time(first.fw_time_ms + 150, 5.0) is not None  # (inside its 200 ms watchdog)
+            assert wrapped.corrects
+            _hold(link, wrapped.send, 220, 220, 0.15)  # ground mm/s the controller wants
             raw, seen = link.telemetry, wrapped.telemetry
             assert (raw.target_left_mmps, raw.target_right_mmps) == (200, round(220 / (0.95 * 0.98)))
             assert seen.speed_left_mmps == round(raw.speed_left_mmps * 1.1)
             assert seen.speed_right_mmps == round(raw.speed_right_mmps * 0.95)
             assert wrapped.fw_version == link.fw_version and wrapped.connected  # the rest is the link's
             assert wrapped.firmware_command(800, -800) == SetWheelSpeeds(727, -800)  # clamped to the protocol
+
+
+def test_that_a_firmware_with_configure_wheels_corrects_the_wheels_itself_and_the_pi_passes_through() -> None:
+    c = C_WHEELS
+    with EmulatedFirmware(realtime=True) as fw:
+        link = make_link(config_from_dict({"id": "c1", "serial": {"port": fw.port}}))
+        with link:
+            assert link.wait_connected(5.0)
+            assert link.set_wheels(wheels_message(c)) is True
+            wrapped = CalibratedLink(link, c)
+            assert not wrapped.corrects
+            tel = _hold(link, wrapped.send, 220, 220, 1.0)
+            assert wrapped.telemetry is tel  # nothing rescaled on the Pi
+            assert (tel.target_left_mmps, tel.target_right_mmps) == (220, 220)  # the command as sent
+            assert tel.status_flags & STATUS_WHEELS_CALIBRATED
+            gt = fw.ground_truth()
+            # the emulator turns the wheels at 16 mm; a wheel of 17.6 mm (15.2 mm) covers rho times that
+            ground = (gt.speed_mps[0] * 1.1 * 1000, gt.speed_mps[1] * 0.95 * 1000)
+            assert ground[0] == pytest.approx(220, rel=0.02)
+            # gain 0.98 measured, but this emulated wheel's loop has ~1: the 1/0.98 shows
+            assert ground[1] == pytest.approx(220 / 0.98, rel=0.02)
+            assert tel.speed_left_mmps == pytest.approx(ground[0], abs=12)  # ground speeds in telemetry
+            assert tel.speed_right_mmps == pytest.approx(ground[1], abs=12)
+            assert link.set_wheels(NOMINAL_WHEELS) is True  # and back: the firmware's own units again
+            tel = _hold(link, link.send, 200, 200, 1.0)
+            gt = fw.ground_truth()
+            assert not tel.status_flags & STATUS_WHEELS_CALIBRATED
+            assert gt.speed_mps[0] * 1000 == pytest.approx(200, rel=0.03)
+
+
+def test_that_the_calibrated_service_hands_the_wheels_to_its_link() -> None:
+    base = config_from_dict({"id": "c1"})
+    with EmulatedFirmware(realtime=True) as fw:
+        link = make_link(config_from_dict({"id": "c1", "serial": {"port": fw.port}}))
+        with link:
+            assert link.wait_connected(5.0)
+            cal.CalibratedService(replace(base, calibration=C_WHEELS), link)
+            assert link.params.wheels == wheels_message(C_WHEELS) and link.wheels_in_firmware is True
+            cal.CalibratedService(base, link)  # no [calibration]: the nominal wheel (a firmware left calibrated)
+            assert link.params.wheels == NOMINAL_WHEELS and link.wheels_in_firmware is True
 
 
 def test_that_the_calibration_is_written_into_the_car_toml_keeping_everything_else(tmp_path: Path) -> None:

@@ -8,13 +8,33 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from fake_firmware import FakeFirmware
 
-from pi_runtime.link import FirmwareLink, LinkError, LinkParams, LinkTimeout, PySerialTransport
-from protocol.serial_messages import Ack, Configure, Nack, SetWheelSpeeds, Stop
+from pi_runtime.link import (
+    NOMINAL_WHEELS,
+    FirmwareLink,
+    LinkError,
+    LinkParams,
+    LinkTimeout,
+    PySerialTransport,
+    handshake_messages,
+    wheels_message,
+)
+from protocol.serial import encode_frame
+from protocol.serial_messages import (
+    STATUS_WHEELS_CALIBRATED,
+    Ack,
+    Configure,
+    ConfigureWheels,
+    Nack,
+    SetWheelSpeeds,
+    Stop,
+)
 
 PARAMS = LinkParams(kp_milli=700, watchdog_ms=250, telemetry_hz=50, ack_timeout_s=0.5, hello_timeout_s=0.3,
                     reconnect_period_s=0.05)
@@ -247,6 +267,156 @@ def test_that_in_lockstep_a_hello_retry_the_simulator_has_not_delivered_does_not
         fw.take_host_bytes(link.bytes_written)
         fw.step(0.02)
         assert link.connected_event.wait(2.0)
+    finally:
+        link.close()
+        fw.stop()
+
+
+# ------------------------------------------------------------------ configure_wheels (0x07)
+# the last firmware before configure_wheels (0.1.0): built from git, the real old core, for the
+# backwards-compatibility path (it answers nack unknown_type)
+OLD_FIRMWARE_COMMIT = "07230c8eee537afa461243a6ab8884e8389b4d18"
+REPO = Path(__file__).resolve().parents[2]
+
+
+def old_firmware_core(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """libzumo_core.so of firmware 0.1.0 (before 0x07), built once per session."""
+    import subprocess
+
+    root = tmp_path_factory.getbasetemp() / "fw-0.1.0"
+    so = root / "firmware_zumo" / "build" / "host" / "libzumo_core.so"
+    if not so.exists():
+        root.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "-C", str(REPO), "archive", OLD_FIRMWARE_COMMIT, "firmware_zumo"],
+                                 check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(root)], input=archive, check=True)
+        subprocess.run(["make", "-s", "-C", str(root / "firmware_zumo"), "build/host/libzumo_core.so"], check=True)
+    return so
+
+
+def _wait_telemetry(link: FirmwareLink, pred: Callable[[object], bool], timeout_s: float = 5.0) -> object:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        tel = link.telemetry
+        if tel is not None and pred(tel):
+            return tel
+        time.sleep(0.01)
+    raise AssertionError(f"no such telemetry within {timeout_s} s (last: {link.telemetry})")
+
+
+WHEELS = ConfigureWheels(11000, 9500, 10200, 9800)
+
+
+def test_that_the_handshake_sends_the_wheels_with_configure_and_the_firmware_takes_them() -> None:
+    from sim_harness.firmware import EmulatedFirmware
+
+    with EmulatedFirmware(realtime=True) as fw:
+        link = open_link(fw.port, replace(PARAMS, wheels=WHEELS))
+        try:
+            assert link.wait_connected(5.0)
+            assert link.wheels_in_firmware is True
+            assert link.counters["tx_configure_wheels"] == 1 and link.counters["wheels_unsupported"] == 0
+            assert link.handshake_messages() == [Configure(700, 250, 50), WHEELS]
+            _wait_telemetry(link, lambda t: t.status_flags & STATUS_WHEELS_CALIBRATED)
+        finally:
+            link.close()
+
+
+def test_that_an_old_firmware_nacks_the_wheels_and_the_link_connects_counts_and_warns(
+        tmp_path_factory: pytest.TempPathFactory, caplog: pytest.LogCaptureFixture) -> None:
+    from sim_harness.firmware import EmulatedFirmware
+
+    with EmulatedFirmware(realtime=True, core_so=old_firmware_core(tmp_path_factory)) as fw:
+        link = open_link(fw.port, replace(PARAMS, wheels=WHEELS))
+        try:
+            with caplog.at_level("WARNING", logger="udssc.car.link"):
+                assert link.wait_connected(5.0)
+            assert link.wheels_in_firmware is False
+            assert link.counters["wheels_unsupported"] == 1 and link.counters["nack_unknown_type"] == 1
+            assert link.stats()["link_wheels_unsupported"] == 1
+            assert "predates configure_wheels" in caplog.text and "applied on the Pi" in caplog.text
+            assert link.counters["handshakes"] == 1 and link.counters["configure_nacked"] == 0
+            tel = _wait_telemetry(link, lambda t: True)
+            assert tel.err_unknown_type == 1 and not tel.status_flags & STATUS_WHEELS_CALIBRATED
+            assert isinstance(link.command(SetWheelSpeeds(100, 100)), Ack)  # it drives
+        finally:
+            link.close()
+
+
+def test_that_set_wheels_goes_out_at_once_and_again_in_every_later_handshake() -> None:
+    from sim_harness.firmware import EmulatedFirmware
+
+    with EmulatedFirmware(realtime=True) as fw:
+        link = open_link(fw.port)  # no wheels: the handshake sends Configure only (as before 0x07)
+        try:
+            assert link.wait_connected(5.0)
+            assert link.wheels_in_firmware is None and link.counters["tx_configure_wheels"] == 0
+            assert link.set_wheels(WHEELS) is True
+            _wait_telemetry(link, lambda t: t.status_flags & STATUS_WHEELS_CALIBRATED)
+            assert link.set_wheels(NOMINAL_WHEELS) is True
+            _wait_telemetry(link, lambda t: not t.status_flags & STATUS_WHEELS_CALIBRATED)
+            link.set_wheels(WHEELS)
+            link._lost("test: the port went away")  # reconnect: the handshake sends the wheels in force
+            assert link.wait_state(("connecting", "handshake"), 5.0)
+            assert link.wait_connected(5.0)
+            assert link.counters["handshakes"] == 2 and link.counters["tx_configure_wheels"] == 4
+            assert link.wheels_in_firmware is True
+        finally:
+            link.close()
+
+
+def test_that_set_wheels_unanswered_reconnects_so_the_handshake_settles_what_the_firmware_holds(
+        fake: FakeFirmware) -> None:
+    with open_link(fake.port) as link:
+        assert link.wait_connected(5.0)
+        fake.silent = True  # (the fake knows no configure_wheels either: it would never answer)
+        assert link.set_wheels(WHEELS, timeout_s=0.1) is None
+        assert link.counters["wheels_unanswered"] == 1 and link.wheels_in_firmware is None
+        assert link.wait_state(("connecting", "handshake"), 5.0)
+        assert not link.connected
+
+
+def test_that_the_handshake_messages_of_a_config_carry_its_calibration() -> None:
+    from pi_runtime.config import CalibrationConfig, config_from_dict
+
+    base = config_from_dict({"id": "c1", "serial": {"kp_milli": 650, "watchdog_ms": 300, "telemetry_hz": 25}})
+    assert handshake_messages(base) == [Configure(650, 300, 25), NOMINAL_WHEELS]
+    c = CalibrationConfig(enabled=True, left_gain=0.98, right_gain=1.02, left_wheel_radius_m=0.0176,
+                          right_wheel_radius_m=0.01528)
+    msgs = handshake_messages(replace(base, calibration=c))
+    assert msgs[1] == ConfigureWheels(11000, 9550, round(10000 / 0.98), round(10000 / 1.02))
+    assert wheels_message(replace(c, enabled=False)) == NOMINAL_WHEELS
+    for m in msgs:  # every one encodes (in range)
+        assert encode_frame(m, 1)
+    # the config's own limits are the message's: its extremes encode, nothing beyond gets that far
+    extreme = CalibrationConfig(enabled=True, left_gain=0.5, right_gain=1.5, left_wheel_radius_m=0.008,
+                                right_wheel_radius_m=0.032)
+    assert wheels_message(extreme) == ConfigureWheels(5000, 20000, 20000, 6667)
+    with pytest.raises(ValueError, match="outside configure_wheels"):
+        wheels_message(SimpleNamespace(enabled=True, left_gain=1.0, right_gain=1.0, left_wheel_radius_m=0.0079,
+                                       right_wheel_radius_m=0.016))
+
+
+def test_that_in_lockstep_configure_and_the_wheels_reach_the_firmware_in_one_step() -> None:
+    from sim_harness.firmware import EmulatedFirmware
+
+    fw = EmulatedFirmware()
+    port = fw.start()
+    link = open_link(port, LinkParams(kp_milli=700, watchdog_ms=250, telemetry_hz=50, ack_timeout_s=0.5,
+                                      hello_timeout_s=5.0, reconnect_period_s=0.05, wheels=WHEELS))
+    try:
+        deadline = time.monotonic() + 5
+        while link.bytes_written == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        fw.take_host_bytes(link.bytes_written)
+        fw.step(0.02)  # the hello
+        delivered = link.bytes_written
+        assert link.wait_handshake_settled(delivered, timeout_s=2.0)
+        both = len(encode_frame(Configure(700, 250, 50), 2)) + len(encode_frame(WHEELS, 3))
+        assert link.configure_end_bytes == link.bytes_written == delivered + both  # one write, both frames
+        fw.take_host_bytes(link.bytes_written)
+        fw.step(0.02)  # both acks
+        assert link.connected_event.wait(2.0) and link.wheels_in_firmware is True
     finally:
         link.close()
         fw.stop()

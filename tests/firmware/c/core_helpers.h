@@ -39,6 +39,15 @@ static inline void core_send_configure(zumo_core_t *z, uint8_t seq, uint16_t kp,
     core_send(z, UDSSC_MSG_CONFIGURE, seq, p, udssc_configure_encode(&m, p));
 }
 
+static inline void core_send_wheels(zumo_core_t *z, uint8_t seq, uint16_t scale_l, uint16_t scale_r,
+                                    uint16_t gain_l, uint16_t gain_r)
+{
+    udssc_configure_wheels_t m = {.left_wheel_scale = scale_l, .right_wheel_scale = scale_r,
+                                  .left_cmd_gain = gain_l, .right_cmd_gain = gain_r};
+    uint8_t p[UDSSC_LEN_CONFIGURE_WHEELS];
+    core_send(z, UDSSC_MSG_CONFIGURE_WHEELS, seq, p, udssc_configure_wheels_encode(&m, p));
+}
+
 /* pop everything the core queued and decode it; returns the number of frames */
 static inline int core_take_frames(zumo_core_t *z, out_frame_t *out, int max)
 {

@@ -3,6 +3,7 @@
 #include "check.h"
 #include "cmd_wdt.h"
 #include "core_helpers.h"
+#include "motor_model.h"
 #include "telem_sched.h"
 
 /* one instance, reset per test: a failing CHECK returns early and must not leak */
@@ -401,7 +402,7 @@ static int16_t nominal_ff(int16_t target)
 {
     wheel_ctrl_params_t p;
     wheel_ctrl_params_init(&p, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
-    return (int16_t)(((int32_t)target * p.ff_q16 + 32768) >> 16);
+    return (int16_t)(((int32_t)target * (int32_t)p.ff_q16 + 32768) >> 16);
 }
 
 TEST(test_that_a_new_target_drives_the_pwm_before_the_next_tick)
@@ -505,4 +506,191 @@ TEST(test_that_a_held_telemetry_leaves_after_the_hold_even_if_the_frame_never_en
     CHECK_EQ(early, 0);
     CHECK_EQ(n, 1);
     CHECK_EQ(f[0].type, UDSSC_MSG_TELEMETRY);
+}
+
+/* ------------------------------------------------------------------ configure_wheels (0x07) */
+
+TEST(test_that_configure_wheels_is_acked_and_flags_a_non_nominal_calibration)
+{
+    zumo_core_t *z = new_core();
+    out_frame_t f[4];
+    udssc_telemetry_t t;
+
+    CHECK(core_next_telemetry(z, &t, 100));
+    CHECK(!(t.status_flags & UDSSC_STATUS_WHEELS_CALIBRATED));
+    core_send_wheels(z, 9, 10800, 9500, 10100, 9900);
+    int n = core_take_frames(z, f, 4);
+
+    CHECK_EQ(n, 1);
+    CHECK_EQ(f[0].type, UDSSC_MSG_ACK);
+    CHECK_EQ(f[0].payload[0], 9);
+    CHECK_EQ(f[0].payload[1], UDSSC_MSG_CONFIGURE_WHEELS);
+    CHECK_EQ(z->last_cmd_seq, 9);
+    CHECK(core_next_telemetry(z, &t, 100));
+    CHECK(t.status_flags & UDSSC_STATUS_WHEELS_CALIBRATED);
+
+    core_send_wheels(z, 10, 10000, 10000, 10000, 10000); /* back to nominal: the flag clears */
+    core_drain(z);
+    CHECK(core_next_telemetry(z, &t, 100));
+    CHECK(!(t.status_flags & UDSSC_STATUS_WHEELS_CALIBRATED));
+}
+
+TEST(test_that_configure_wheels_out_of_range_names_the_field_and_changes_nothing)
+{
+    static const uint16_t bad[][4] = {
+        {4999, 10000, 10000, 10000}, {10000, 20001, 10000, 10000}, {10000, 10000, 0, 10000},
+        {10000, 10000, 10000, 65535}, {20001, 4999, 0, 65535}, /* several: the first is named */
+    };
+    static const uint8_t index[] = {0, 1, 2, 3, 0};
+    for (unsigned k = 0; k < sizeof bad / sizeof bad[0]; k++) {
+        zumo_core_t *z = new_core();
+        core_send_speeds(z, 1, 300, 300);
+        core_drain(z);
+        out_frame_t f[4];
+
+        core_send_wheels(z, 2, bad[k][0], bad[k][1], bad[k][2], bad[k][3]);
+        int n = core_take_frames(z, f, 4);
+
+        CHECK_EQ(n, 1);
+        CHECK_EQ(f[0].type, UDSSC_MSG_NACK);
+        CHECK_EQ(f[0].payload[0], 2);
+        CHECK_EQ(f[0].payload[1], UDSSC_MSG_CONFIGURE_WHEELS);
+        CHECK_EQ(f[0].payload[2], UDSSC_NACK_OUT_OF_RANGE);
+        CHECK_EQ(f[0].payload[3], index[k]);
+        CHECK_EQ(z->err_range, 1);
+        CHECK_EQ(z->last_cmd_seq, 1);
+        CHECK_EQ(z->wheels_calibrated, 0);
+        CHECK_EQ(z->vel_left.mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q12 / 2);
+        CHECK_EQ(z->vel_right.mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q12 / 2);
+        CHECK_EQ(z->ctrl_params_left.inv_scale_q14, WHEEL_CTRL_INV_SCALE_ONE);
+        CHECK_EQ(z->loop_left_mmps, 300);
+        CHECK_EQ(z->loop_right_mmps, 300);
+    }
+}
+
+TEST(test_that_configure_wheels_of_the_wrong_length_is_nacked_bad_length)
+{
+    zumo_core_t *z = new_core();
+    out_frame_t f[4];
+    uint8_t p[UDSSC_LEN_CONFIGURE_WHEELS + 1] = {0x10, 0x27, 0x10, 0x27, 0x10, 0x27, 0x10, 0x27, 0};
+
+    core_send(z, UDSSC_MSG_CONFIGURE_WHEELS, 4, p, UDSSC_LEN_CONFIGURE_WHEELS + 1);
+    core_send(z, UDSSC_MSG_CONFIGURE_WHEELS, 5, p, UDSSC_LEN_CONFIGURE_WHEELS - 2);
+    int n = core_take_frames(z, f, 4);
+
+    CHECK_EQ(n, 2);
+    CHECK_EQ(f[0].payload[2], UDSSC_NACK_BAD_LENGTH);
+    CHECK_EQ(f[1].payload[2], UDSSC_NACK_BAD_LENGTH);
+    CHECK_EQ(z->err_length, 2);
+}
+
+/* the same encoder motion into a nominal core and one told its wheels roll `scale` as far per count */
+TEST(test_that_the_wheel_scale_makes_telemetry_speeds_ground_speeds)
+{
+    zumo_core_t *z = new_core();
+    core_send_wheels(z, 1, 11000, 9000, 10000, 10000);
+    core_drain(z);
+    udssc_telemetry_t t = {0};
+    /* 2 counts per tick left, -1 per tick right: 50 and -25 counts per 25-tick window */
+    for (int i = 0; i < 200; i++) {
+        zumo_core_tick(z, 2 * i, -i, 7400, 0);
+        out_frame_t f[4];
+        int n = core_take_frames(z, f, 4);
+        for (int k = 0; k < n; k++) {
+            if (f[k].type == UDSSC_MSG_TELEMETRY) {
+                udssc_telemetry_decode(f[k].payload, &t);
+            }
+        }
+    }
+
+    CHECK_EQ(t.speed_left_mmps, 486); /* 50 counts * 8.8408 * 1.1 = 486.2 */
+    CHECK_NEAR(t.speed_left_mmps, 50 * 8.8408 * 1.1, 1.0);
+    CHECK_NEAR(t.speed_right_mmps, -25 * 8.8408 * 0.9, 1.0);
+}
+
+TEST(test_that_the_cmd_gain_sets_the_loop_target_and_telemetry_keeps_the_command)
+{
+    zumo_core_t *z = new_core();
+    core_send_wheels(z, 1, 10000, 12500, 12000, 8000);
+    core_send_speeds(z, 2, 300, -301);
+    int16_t l, r;
+    zumo_core_pwm(z, &l, &r);
+    core_drain(z);
+    udssc_telemetry_t t;
+
+    CHECK_EQ(z->loop_left_mmps, 360);
+    CHECK_EQ(z->loop_right_mmps, -241); /* -240.8, rounded half away from zero */
+    wheel_ctrl_params_t right;
+    wheel_ctrl_params_init(&right, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
+    wheel_ctrl_params_set_scale(&right, 12500);
+    CHECK_EQ(l, nominal_ff(360));                                            /* feed-forward at once */
+    CHECK_EQ(r, (int16_t)(((int32_t)-241 * (int32_t)right.ff_q16 + 32768) >> 16)); /* of the scaled wheel */
+    CHECK(core_next_telemetry(z, &t, 100));
+    CHECK_EQ(t.target_left_mmps, 300);
+    CHECK_EQ(t.target_right_mmps, -301);
+}
+
+TEST(test_that_configure_wheels_while_moving_retargets_at_once_and_stop_still_stops)
+{
+    zumo_core_t *z = new_core();
+    core_send_speeds(z, 1, 200, 200);
+    core_drain(z);
+    int16_t l, r;
+
+    core_send_wheels(z, 2, 10000, 10000, 15000, 10000);
+    zumo_core_pwm(z, &l, &r);
+    CHECK_EQ(z->loop_left_mmps, 300);
+    CHECK_EQ(l, nominal_ff(300));
+    CHECK_EQ(r, nominal_ff(200));
+    uint8_t none[1] = {0};
+    core_send(z, UDSSC_MSG_STOP, 3, none, 0);
+    zumo_core_pwm(z, &l, &r);
+    CHECK_EQ(l, 0);
+    CHECK_EQ(r, 0);
+    CHECK_EQ(z->loop_left_mmps, 0);
+    core_send_speeds(z, 4, 1, -1); /* the smallest command never rounds to "stop" */
+    CHECK_EQ(z->loop_left_mmps, 2);
+    CHECK_EQ(z->loop_right_mmps, -1);
+}
+
+/* a core that got the nominal configure_wheels behaves bit for bit like one that never did */
+TEST(test_that_nominal_configure_wheels_changes_no_output)
+{
+    static zumo_core_t other;
+    zumo_core_t *a = new_core();
+    zumo_core_t *b = &other;
+    memset(b, 0x5A, sizeof *b);
+    zumo_core_init(b, 0x08, 0xDEADBEEFu);
+    core_drain(b);
+    core_send_wheels(b, 0, 10000, 10000, 10000, 10000);
+    core_drain(b);
+    motor_model_t ml_a, mr_a, ml_b, mr_b;
+    motor_model_init(&ml_a, 1.0, 7400);
+    motor_model_init(&mr_a, 0.97, 7400);
+    motor_model_init(&ml_b, 1.0, 7400);
+    motor_model_init(&mr_b, 0.97, 7400);
+    int16_t la = 0, ra = 0, lb = 0, rb = 0;
+    for (int i = 0; i < 4000; i++) {
+        if (i % 40 == 0) {
+            int16_t cmd = (int16_t)(i < 2000 ? 250 : -120);
+            core_send_speeds(a, (uint8_t)i, cmd, (int16_t)(cmd / 2));
+            core_send_speeds(b, (uint8_t)i, cmd, (int16_t)(cmd / 2));
+        }
+        zumo_core_tick(a, motor_model_step(&ml_a, la), motor_model_step(&mr_a, ra), 7400, 0);
+        zumo_core_tick(b, motor_model_step(&ml_b, lb), motor_model_step(&mr_b, rb), 7400, 0);
+        zumo_core_pwm(a, &la, &ra);
+        zumo_core_pwm(b, &lb, &rb);
+        out_frame_t fa[8], fb[8];
+        int na = core_take_frames(a, fa, 8), nb = core_take_frames(b, fb, 8);
+
+        CHECK_EQ(la, lb);
+        CHECK_EQ(ra, rb);
+        CHECK_EQ(na, nb);
+        for (int k = 0; k < na; k++) {
+            CHECK_EQ(fa[k].type, fb[k].type);
+            CHECK_EQ(fa[k].len, fb[k].len);
+            CHECK(memcmp(fa[k].payload, fb[k].payload, fa[k].len) == 0);
+        }
+    }
+    CHECK(la != 0);
 }

@@ -96,3 +96,45 @@ TEST(test_that_the_estimate_survives_the_int32_wrap_of_the_totals)
 
     CHECK_EQ(vel_avg_counts(&v), 50);
 }
+
+/* configure_wheels: the wheel's ground distance per count relative to the nominal one */
+TEST(test_that_the_nominal_wheel_scale_leaves_every_estimate_bit_identical)
+{
+    vel_avg_t v;
+    vel_avg_init(&v);
+    vel_avg_set_scale(&v, 10000);
+
+    CHECK_EQ(v.mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q12 / 2);
+    for (int32_t sum = -25 * 127; sum <= 25 * 127; sum++) {
+        v.sum = (int16_t)sum;
+        CHECK_EQ(vel_avg_mmps(&v), (int16_t)(((int32_t)sum * VEL_AVG_MMPS_PER_SUM_Q12 + 2048) >> 12));
+    }
+}
+
+TEST(test_that_a_wheel_scale_turns_the_estimate_into_ground_speed)
+{
+    const uint16_t scales[] = {5000, 9137, 10800, 20000};
+    for (unsigned k = 0; k < sizeof scales / sizeof scales[0]; k++) {
+        vel_avg_t v;
+        vel_avg_init(&v);
+        vel_avg_set_scale(&v, scales[k]);
+        for (int32_t sum = -200; sum <= 200; sum++) {
+            v.sum = (int16_t)sum;
+            double want = sum * (2.0 * M_PI * 16.0 / 909.7) / 0.0125 * scales[k] / 10000.0;
+
+            CHECK_NEAR(vel_avg_mmps(&v), want, 0.5 + fabs(want) * 1e-4);
+        }
+    }
+}
+
+TEST(test_that_an_absurd_sum_at_the_largest_scale_saturates_instead_of_wrapping)
+{
+    vel_avg_t v;
+    vel_avg_init(&v);
+    vel_avg_set_scale(&v, 20000);
+
+    v.sum = 25 * 127;
+    CHECK_EQ(vel_avg_mmps(&v), 32767);
+    v.sum = -25 * 127;
+    CHECK_EQ(vel_avg_mmps(&v), -32768);
+}

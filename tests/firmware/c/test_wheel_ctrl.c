@@ -194,9 +194,14 @@ TEST(test_that_duty_saturates_at_plus_minus_400)
     CHECK_EQ(down, -400);
 }
 
+static uint32_t ff17(const wheel_ctrl_params_t *p)
+{
+    return p->ff_q16 + ((uint32_t)p->ff_q16_hi << 16);
+}
+
 static int32_t ff_of(const wheel_ctrl_params_t *p, int16_t target)
 {
-    return ((int32_t)target * p->ff_q16 + 32768) >> 16;
+    return ((int32_t)target * (int32_t)ff17(p) + 32768) >> 16;
 }
 
 TEST(test_that_a_new_target_between_periods_takes_its_feed_forward_at_once_and_keeps_the_pi_part)
@@ -239,4 +244,113 @@ TEST(test_that_a_zero_target_between_periods_stops_at_once_and_clears_the_loop)
     CHECK_EQ(c.ref_q8, 0);
     CHECK_EQ(c.integ_q10, 0);
     CHECK_EQ(from_rest, ff_of(&p, -300)); /* from rest the feed-forward alone */
+}
+
+/* ------------------------------------------------------------------ configure_wheels */
+
+TEST(test_that_the_nominal_wheel_scale_leaves_kp_and_ff_bit_identical)
+{
+    const uint16_t mvs[] = {0, 5500, 6600, 7400, 8200, 9000};
+    for (uint16_t kp = 0; kp <= 5000; kp += 25) {
+        for (unsigned b = 0; b < sizeof mvs / sizeof mvs[0]; b++) {
+            wheel_ctrl_params_t p;
+            wheel_ctrl_params_init(&p, kp, mvs[b]);
+            int16_t kp0 = p.kp_q10;
+            uint32_t ff0 = ff17(&p);
+            wheel_ctrl_params_set_scale(&p, 10000);
+
+            CHECK_EQ(p.inv_scale_q14, WHEEL_CTRL_INV_SCALE_ONE);
+            CHECK_EQ(p.kp_q10, kp0);
+            CHECK_EQ(ff17(&p), ff0);
+            CHECK_EQ(p.ff_q16_hi, 0);
+            CHECK_EQ(kp0, (int16_t)(((uint32_t)kp * 1024u + 500u) / 1000u)); /* the formula before 0x07 */
+            CHECK_EQ(ff0, (uint16_t)(WHEEL_CTRL_FF_NUM / (mvs[b] < 5500 || mvs[b] > 9000 ? 7400u : mvs[b])));
+        }
+    }
+}
+
+TEST(test_that_a_wheel_scale_divides_kp_and_ff_and_survives_kp_and_battery_updates)
+{
+    wheel_ctrl_params_t p;
+    wheel_ctrl_params_init(&p, 600, 7400);
+    uint32_t ff_nominal = ff17(&p);
+    wheel_ctrl_params_set_scale(&p, 12500);
+
+    CHECK_NEAR(ff17(&p), ff_nominal / 1.25, 1.0);
+    CHECK_NEAR(p.kp_q10, 614 / 1.25, 1.0);
+    wheel_ctrl_params_set_kp(&p, 5000);
+    CHECK_NEAR(p.kp_q10, 5120 / 1.25, 1.0);
+    wheel_ctrl_params_set_battery(&p, 5500);
+    CHECK_NEAR(ff17(&p), (WHEEL_CTRL_FF_NUM / 5500) / 1.25, 1.0);
+    wheel_ctrl_params_set_scale(&p, 5000); /* the smallest wheel: twice the duty per ground mm/s */
+    CHECK_NEAR(ff17(&p), 2.0 * (WHEEL_CTRL_FF_NUM / 5500), 2.0);
+    CHECK_EQ(p.ff_q16_hi, 1);
+    CHECK_EQ(p.kp_q10, 10240);
+    wheel_ctrl_t c;
+    wheel_ctrl_init(&c);
+    CHECK_EQ(wheel_ctrl_retarget(&c, &p, 200), ff_of(&p, 200)); /* the 17th bit counts */
+    CHECK(ff_of(&p, 200) > 290); /* 200 * 97972 / 65536 = 299: without the bit it would be 99 */
+}
+
+/* the closed loop of one wheel whose ground distance per count is `scale` times the nominal one:
+ * the motor model turns the wheel (its surface speed at the nominal 16 mm radius, which the encoder
+ * counts), the ground moves `scale` times as far; estimator and loop configured with that scale */
+static step_t run_ground_step(double gain, double scale, int16_t ground_target)
+{
+    loop_t l;
+    loop_init(&l, gain, 7400);
+    uint16_t s_e4 = (uint16_t)lround(scale * 10000);
+    vel_avg_set_scale(&l.est, s_e4);
+    wheel_ctrl_params_set_scale(&l.params, s_e4);
+    step_t s = {-1e9, 1e9, -1e9, 0};
+    int n = 0;
+    for (int i = 0; i < 2400; i++) {
+        loop_tick(&l, ground_target);
+        double v = l.motor.v_mmps * scale; /* ground */
+        s.peak = fmax(s.peak, v);
+        if (i >= 600) {
+            s.min_after_300ms = fmin(s.min_after_300ms, v);
+            s.max_after_300ms = fmax(s.max_after_300ms, v);
+        }
+        if (i >= 1200) {
+            s.mean_steady += v;
+            n++;
+        }
+    }
+    s.mean_steady /= n;
+    return s;
+}
+
+TEST(test_that_a_scaled_wheel_holds_its_ground_target_like_a_nominal_one)
+{
+    const double scales[] = {0.9, 0.95, 1.08, 1.1};
+    for (unsigned k = 0; k < sizeof scales / sizeof scales[0]; k++) {
+        for (unsigned c = 0; c < 2; c++) {
+            double gain = c ? 0.97 : 1.0;
+            step_t s = run_ground_step(gain, scales[k], 300);
+            printf("  scale %.2f gain %.2f: overshoot %.2f %%, after 300 ms [%.1f, %.1f], mean %.2f ground mm/s\n",
+                   scales[k], gain, (s.peak - 300) / 3.0, s.min_after_300ms, s.max_after_300ms, s.mean_steady);
+
+            CHECK_NEAR(s.mean_steady, 300.0, 6.0);
+            CHECK(s.peak < 300 * 1.15);
+            CHECK(s.min_after_300ms > 300 * 0.95);
+            CHECK(s.max_after_300ms < 300 * 1.05);
+        }
+    }
+}
+
+TEST(test_that_without_the_scale_a_bigger_wheel_misses_its_ground_target)
+{
+    /* the control for the test above: the same 10 % bigger wheel, the loop left nominal */
+    loop_t l;
+    loop_init(&l, 1.0, 7400);
+    double mean = 0;
+    for (int i = 0; i < 2400; i++) {
+        loop_tick(&l, 300);
+        if (i >= 1200) {
+            mean += l.motor.v_mmps * 1.1 / 1200;
+        }
+    }
+
+    CHECK(mean > 300 * 1.08);
 }
