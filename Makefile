@@ -40,6 +40,7 @@ firmware: apt-deps
 
 check-generated: venv
 	$(PY) -m protocol.gen --check
+	$(PY) -m protocol.maps --check
 
 lint: venv
 	$(VENV)/bin/ruff check .
