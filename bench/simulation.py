@@ -1,10 +1,14 @@
-"""Simulation: real-time factor (simulated s per wall s) of the 10-car merge in the fast engine, with
-the emulator and with simavr, and of 35 cars with the emulator. Limit 1.0 = real time (the fast
-engine: the issue's floor of 20x)."""
+"""Simulation: real-time factor (simulated s per wall s) of the 10-car merge in the fast engine on one
+core, with the emulator and with simavr, and of 35 cars with the emulator. Limit 1.0 = real time
+(the fast engine: the issue's floor of 20x; its figure pins the process to one core, so it measures
+the engine and not how many cores the machine has)."""
 
 from __future__ import annotations
 
+import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from bench.core import Result, bench
@@ -12,6 +16,9 @@ from bench.runtime import run_sim
 
 CMD = "python -m bench.run simulation"
 FAST_FLOOR = 20.0  # issue 11: the fast engine's real-time factor for the 10-car demo, floor 20x (aim 50x)
+FAST_AIM = 50.0
+ONE_CORE_CMD = ("python -m bench.run fast_engine  (or: taskset -c 0 udssc sim merge --engine fast --controller optimal "
+                "--no-progress --out DIR; realtime_factor in DIR/report.json)")
 
 
 @bench("simulation")
@@ -30,16 +37,40 @@ def simulation() -> list[Result]:
             rep = run_sim(Path(tmp), *args)
         out.append(Result(name, rep["realtime_factor"], "x real time", 1.0, CMD,
                           f"{note}; wall {rep['wall_s']:.1f} s for {rep['sim_time_s']:.1f} s"))
-    # the in-process engine, against the issue's floor of 20x: best of 3 (a few seconds each), as the
-    # machine's two cores are shared and one run can lose a second to a neighbour
-    reps = []
-    for _ in range(3):
-        with tempfile.TemporaryDirectory() as tmp:
-            reps.append(run_sim(Path(tmp), "--engine", "fast", "--controller", "optimal"))
-    best = max(reps, key=lambda r: r["realtime_factor"])
-    runs = ", ".join(f"{r['realtime_factor']:.1f}" for r in reps)
-    out.insert(0, Result("sim.rtf_10cars_fast_engine", best["realtime_factor"], "x real time", FAST_FLOOR, CMD,
-                         f"udssc sim merge --engine fast (in-process, one core), best of 3 ({runs}); limit = "
-                         f"the issue's floor {FAST_FLOOR:.0f}x; wall {best['wall_s']:.1f} s for "
-                         f"{best['sim_time_s']:.1f} s"))
     return out
+
+
+@bench("fast_engine")
+def fast_engine() -> list[Result]:
+    """Its own group (``python -m bench.run fast_engine``, a few seconds): the figure the issue's floor is on."""
+    return [fast_engine_on_one_core()]
+
+
+def fast_engine_on_one_core(runs: int = 5) -> Result:
+    """The in-process engine's real-time factor for the 10-car demo with this process pinned to one core
+    (as ``taskset -c CPU``), against the issue's floor of 20x. The median of ``runs`` (a few seconds
+    each): the machine's two cores are shared, and one run can lose a second to a neighbour."""
+    reps = []
+    with one_core() as cpu:
+        for _ in range(runs):
+            with tempfile.TemporaryDirectory() as tmp:
+                reps.append(run_sim(Path(tmp), "--engine", "fast", "--controller", "optimal"))
+    rtf = sorted(r["realtime_factor"] for r in reps)
+    median = rtf[len(rtf) // 2]
+    rep = next(r for r in reps if r["realtime_factor"] == median)
+    return Result("sim.rtf_10cars_fast_engine_one_core", median, "x real time", FAST_FLOOR, ONE_CORE_CMD,
+                  f"udssc sim merge --engine fast on CPU {cpu} alone, median of {runs} (min {rtf[0]:.1f}, max "
+                  f"{rtf[-1]:.1f}); limit = the issue's floor {FAST_FLOOR:.0f}x (aim {FAST_AIM:.0f}x); wall "
+                  f"{rep['wall_s']:.1f} s for {rep['sim_time_s']:.1f} simulated s")
+
+
+@contextmanager
+def one_core() -> Iterator[int]:
+    """Pin this process to one of the cores it may use (the first), as ``taskset -c`` would; restored after."""
+    allowed = os.sched_getaffinity(0)
+    cpu = min(allowed)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        yield cpu
+    finally:
+        os.sched_setaffinity(0, allowed)

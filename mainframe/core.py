@@ -53,6 +53,12 @@ class MainframeCore:
         self.counters["poses_in"] += 1
         self._pending_poses.append(self.gates.from_input(pose))
 
+    def on_mocap(self, car_id: str, t_capture_s: float, x_m: float, y_m: float, yaw_rad: float) -> None:
+        """One body of the simulated motion capture: :meth:`on_pose` of a valid Pose with these fields,
+        without making that Pose (the in-process engine hands over a fleet's captures every step)."""
+        self.counters["poses_in"] += 1
+        self._pending_poses.append(self.gates.gate(car_id).observe(t_capture_s, x_m, y_m, yaw_rad))
+
     def on_poses(self, poses: Iterable[Pose]) -> None:
         """A batch of the simulated motion capture (one step's bodies), in order."""
         for pose in poses:
@@ -107,9 +113,9 @@ class MainframeCore:
 
     def _process_poses(self, now_s: float) -> Iterable[Pose]:
         poses, self._pending_poses = self._pending_poses, []
+        t_publish = max(now_s, 0.0)
         for pose in poses:
-            yield Pose(pose.car_id, pose.t_capture_s, pose.x_m, pose.y_m, pose.yaw_rad, pose.valid, pose.flags,
-                       max(now_s, 0.0))
+            yield _stamped(pose, t_publish)
             self.counters["poses_out"] += 1
             if pose.valid:
                 self._latest[pose.car_id] = pose
@@ -138,3 +144,14 @@ class MainframeCore:
                 del self._infos[car]
             out.append(InfoDigest(max(now_s, 0.0), period, tuple(self._infos[c] for c in sorted(self._infos))))
         return out
+
+
+def _stamped(pose: Pose, t_publish_s: float) -> Pose:
+    """``pose`` with its publish time: ``dataclasses.replace`` without the frozen ``__init__`` (it sets
+    each field through ``object.__setattr__``: a fleet's poses every step), as the protocol's decoder
+    fills the payloads it has checked (the gate made ``pose``, so every field is valid)."""
+    values = dict(pose.__dict__)
+    values["t_publish_s"] = t_publish_s
+    obj = object.__new__(Pose)
+    obj.__dict__.update(values)
+    return obj

@@ -61,15 +61,18 @@ class PoseGate:
 
     def observe(self, t_s: float, x: float, y: float, yaw: float) -> Pose:
         """Judge one observation; returns the Pose to publish (valid or flagged)."""
-        if not all(math.isfinite(v) for v in (x, y, yaw)):
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)):
             return self.missing(t_s)
         self.last_observation_s = t_s
         self.forgotten = False
-        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
-        if self._good is None or self._plausible(self._good, t_s, x, y):
+        if not -math.pi <= yaw <= math.pi:  # (atan2's range: a heading already in it is kept as it is)
+            yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        good = self._good
+        if good is None or math.hypot(x - good[1], y - good[2]) <= (
+                self._cfg.max_speed_mps * max(t_s - good[0], 0.0) + self._cfg.jump_margin_m):  # _plausible
             self._good = (t_s, x, y, yaw)
             self._candidates.clear()
-            return Pose(self.car_id, t_s, x, y, yaw)
+            return _valid_pose(self.car_id, t_s, x, y, yaw)
         # a jump: collect it as a candidate track; accept once it stays consistent
         if self._candidates and not self._plausible(self._candidates[-1], t_s, x, y):
             self._candidates.clear()
@@ -93,6 +96,15 @@ class PoseGate:
     def stale(self, now_s: float) -> bool:
         """No observation for longer than ``missing_timeout_s`` (a source went quiet)."""
         return self.last_observation_s is not None and now_s - self.last_observation_s > self._cfg.missing_timeout_s
+
+
+def _valid_pose(car_id: str, t_s: float, x: float, y: float, yaw: float) -> Pose:
+    """``Pose(car_id, t_s, x, y, yaw)`` filled without its frozen ``__init__`` (a setattr per field: the
+    gate passes every body of every frame), as the protocol's decoder fills the payloads it has checked."""
+    pose = object.__new__(Pose)
+    pose.__dict__.update(car_id=car_id, t_capture_s=t_s, x_m=x, y_m=y, yaw_rad=yaw, valid=True, flags=(),
+                         t_publish_s=0.0)
+    return pose
 
 
 class PoseGates:

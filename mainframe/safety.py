@@ -9,9 +9,8 @@ one collision. Pure: poses and time come in as arguments.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping
-
-import numpy as np
 
 from mainframe.config import SafetyConfig
 from protocol.zenoh_v1 import SafetyEvent
@@ -29,14 +28,7 @@ class SafetyMonitor:
         """Check every pair of the given (valid, fresh) positions; returns the new events."""
         ids = sorted(positions)
         out: list[SafetyEvent] = []
-        if len(ids) >= 2:
-            xy = np.array([positions[c] for c in ids], dtype=float)
-            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
-            clear = self.config.near_miss_m + self.config.clear_margin_m
-            ia, ib = np.nonzero(np.triu(d < clear, k=1))
-            close = {(ids[a], ids[b]): float(d[a, b]) for a, b in zip(ia.tolist(), ib.tolist(), strict=True)}
-        else:
-            close = {}
+        close = _close_pairs(ids, positions, self.config.near_miss_m + self.config.clear_margin_m)
         # an episode ends when both cars are visible and clear; a car out of sight keeps it open
         for pair in list(self._episodes):
             if pair not in close and pair[0] in positions and pair[1] in positions:
@@ -59,3 +51,25 @@ class SafetyMonitor:
                 out.append(ev)
         self.events.extend(out)
         return out
+
+
+def _close_pairs(ids: list[str], positions: Mapping[str, tuple[float, float]], clear_m: float,
+                 ) -> dict[tuple[str, str], float]:
+    """Every pair (a, b) of ``ids`` (sorted; a before b) closer than ``clear_m``, with its centre distance,
+    in the order of ``ids`` (by a, then b). A sweep along x: a pair whose x differ by ``clear_m`` or more
+    cannot be closer, so few pairs are measured (a numpy distance matrix cost more than this whole
+    step at ten cars, and grows with the square of the fleet)."""
+    pts = [(float(positions[c][0]), float(positions[c][1])) for c in ids]
+    by_x = sorted(range(len(pts)), key=lambda k: pts[k][0])
+    found = []
+    for n, i in enumerate(by_x):
+        xi = pts[i][0]
+        for j in by_x[n + 1:]:
+            if pts[j][0] - xi >= clear_m:
+                break
+            a, b = (i, j) if i < j else (j, i)
+            d = math.hypot(pts[a][0] - pts[b][0], pts[a][1] - pts[b][1])
+            if d < clear_m:
+                found.append((a, b, d))
+    found.sort()
+    return {(ids[a], ids[b]): d for a, b, d in found}

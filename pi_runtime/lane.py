@@ -35,6 +35,8 @@ class Lane:
         """Station -> (x, y, heading, curvature) of the lane centre (offset curves: k/(1 - o k))."""
         p = self.road.point_at(s_m)
         o = self.offset_m
+        if not o:  # the centre line itself (x - 0 sin h is x)
+            return p.x_m, p.y_m, p.heading_rad, p.curvature_1pm
         x = p.x_m - o * math.sin(p.heading_rad)
         y = p.y_m + o * math.cos(p.heading_rad)
         k = p.curvature_1pm / (1.0 - o * p.curvature_1pm) if o else p.curvature_1pm

@@ -9,19 +9,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from protocol.citymap import wrap_angle
 
 
-@dataclass(frozen=True)
-class Pose2D:
+class Pose2D(NamedTuple):
+    """A planar pose. Named tuples (this, :class:`Reference`, :class:`TrackingErrors`): immutable and
+    typed like a frozen dataclass, but made without a setattr per field (every car makes them every tick)."""
+
     x_m: float
     y_m: float
     theta_rad: float
 
 
-@dataclass(frozen=True)
-class Reference:
+class Reference(NamedTuple):
     """The virtual robot: x_d, y_d, theta_d, v_d, omega_d = v_d * kappa."""
 
     x_m: float
@@ -38,8 +40,7 @@ class TrackingGains:
     v_floor_mps: float = 0.02  # |v_d| floor in k2 = (a^2 - omega_d^2)/|v_d| near a stop
 
 
-@dataclass(frozen=True)
-class TrackingErrors:
+class TrackingErrors(NamedTuple):
     e1_m: float  # along the robot's heading
     e2_m: float  # to its left
     e3_rad: float  # heading
@@ -60,13 +61,17 @@ def track(pose: Pose2D, ref: Reference, gains: TrackingGains) -> tuple[float, fl
     The law needs a > |omega_d| and v_d != 0: a is raised to 1.1|omega_d| when needed, and |v_d| is
     floored at ``v_floor_mps`` (a stopped reference with the robot on it gives (0, 0)).
     """
-    e = tracking_errors(pose, ref)
-    a = max(gains.a_radps, 1.1 * abs(ref.omega_radps))
+    # tracking_errors(pose, ref), inlined (the errors object cost as much as the law; every car, every tick)
+    dx, dy = ref.x_m - pose.x_m, ref.y_m - pose.y_m
+    c, s = math.cos(pose.theta_rad), math.sin(pose.theta_rad)
+    e1, e2, e3 = c * dx + s * dy, -s * dx + c * dy, wrap_angle(ref.theta_rad - pose.theta_rad)
+    w_d, v_d = ref.omega_radps, ref.v_mps
+    a = max(gains.a_radps, 1.1 * abs(w_d))
     k1 = k3 = 2.0 * gains.zeta * a
-    k2 = (a * a - ref.omega_radps**2) / max(abs(ref.v_mps), gains.v_floor_mps)
-    sign_v = 1.0 if ref.v_mps >= 0 else -1.0
-    v = ref.v_mps * math.cos(e.e3_rad) + k1 * e.e1_m
-    omega = ref.omega_radps + k2 * sign_v * e.e2_m + k3 * e.e3_rad
+    k2 = (a * a - w_d**2) / max(abs(v_d), gains.v_floor_mps)
+    sign_v = 1.0 if v_d >= 0 else -1.0
+    v = v_d * math.cos(e3) + k1 * e1
+    omega = w_d + k2 * sign_v * e2 + k3 * e3
     return v, omega
 
 

@@ -65,6 +65,8 @@ class MemoryLink:
         self.wheels_in_firmware: bool | None = None  # as FirmwareLink's: the firmware took the calibration
         self._ping_token = 0
         self.bytes_written = 0
+        self._version_of: Hello | None = None
+        self._fw_version = ""
 
     @property
     def connected(self) -> bool:
@@ -73,7 +75,10 @@ class MemoryLink:
     @property
     def fw_version(self) -> str:
         h = self.hello
-        return f"{h.fw_major}.{h.fw_minor}.{h.fw_patch}+{h.build_id:08x}" if h else ""
+        if h is not self._version_of:  # formatted once per hello, not every tick
+            self._version_of = h
+            self._fw_version = f"{h.fw_major}.{h.fw_minor}.{h.fw_patch}+{h.build_id:08x}" if h else ""
+        return self._fw_version
 
     def send(self, msg: object) -> int:
         self._seq = (self._seq + 1) & 0xFF
@@ -208,7 +213,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         # 2. the mainframe: mocap poses, then what the cars published in the previous step
         for frame in mocap.deliver(t):
             c = cars[frame.car_index]
-            core.on_pose(z.Pose(c.car_id, frame.t_capture_s, frame.x_m, frame.y_m, frame.yaw_rad, t_publish_s=t))
+            core.on_mocap(c.car_id, frame.t_capture_s, frame.x_m, frame.y_m, frame.yaw_rad)
         for info in infos_prev:
             core.on_info(info)
         for tel in telemetry_prev:

@@ -15,6 +15,7 @@ import select
 import threading
 import time
 import tty
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 
@@ -321,6 +322,10 @@ class EmulatedFleet:
         self._tx_len = np.zeros(n, np.uint32)
         self.wheels = np.zeros((n, 4), np.float64)
         self._n = n
+        # addresses taken once (``.ctypes.data`` makes a helper object per call) and a view of the
+        # output buffer to copy each car's bytes from (the arrays are never reallocated)
+        self._tx_len_ptr = self._tx_len.ctypes.data
+        self._tx_view = memoryview(self._tx).cast("B")
 
     def step(self, dt_s: float) -> None:
         """Advance every emulator by dt_s (a whole number of 0.5 ms ticks); updates ``wheels``."""
@@ -339,21 +344,26 @@ class EmulatedFleet:
         ticks = round(dt_s * TICK_HZ)
         if abs(ticks - dt_s * TICK_HZ) > 1e-9:
             raise TargetError(f"fleet substep {dt_s} s is not a whole number of firmware ticks")
-        if int(self._tx_len.max(initial=0)) > self.TX_STRIDE - 64 * ticks * substeps:
+        if max(self._tx_len.tolist()) > self.TX_STRIDE - 64 * ticks * substeps:
             raise TargetError("fleet output buffer full: call take_outputs() every step")
         out = np.empty((substeps, self._n, 4), np.float64)
         self._lib.emu_step_fleet_substeps(self._emus, self._n, ticks, substeps, self._tx, self.TX_STRIDE,
-                                          self._tx_len.ctypes.data, out.ctypes.data)
+                                          self._tx_len_ptr, out.ctypes.data)
         self.wheels[:] = out[-1]
         return out
+
+    def set_battery_fn(self) -> Callable[[int | None, float], None]:
+        """``emu_set_battery(core, mv)`` itself, for a stepper that sets the whole fleet's battery every
+        step (the cores are the fleet's ``_emu`` handles; no per-car lock: the fleet is lockstep)."""
+        return self._lib.emu_set_battery
 
     def take_outputs(self) -> list[bytes]:
         """Each car's bytes sent since the last call (in car order)."""
         out = []
-        base = ctypes.addressof(self._tx)
-        for i, n in enumerate(self._tx_len.tolist()):
-            out.append(ctypes.string_at(base + i * self.TX_STRIDE, n) if n else b"")
-            if not self.firmwares[i].use_pty:  # (a pty counts what it wrote, in send_to_host)
-                self.firmwares[i]._tx_written += n
+        view, stride = self._tx_view, self.TX_STRIDE
+        for i, (fw, n) in enumerate(zip(self.firmwares, self._tx_len.tolist(), strict=True)):
+            out.append(view[i * stride:i * stride + n].tobytes() if n else b"")
+            if not fw.use_pty:  # (a pty counts what it wrote, in send_to_host)
+                fw._tx_written += n
         self._tx_len[:] = 0
         return out

@@ -4,10 +4,11 @@ Stepping each car's emulator, body and battery substep by substep from Python co
 core per simulated second at ten cars: the full-stack engine's world process was its slowest
 participant. Here the firmware of the whole fleet runs the step's substeps in one C call (it
 never reads the world), then the bodies and batteries integrate all substeps as arrays with the
-world's own functions (the same arithmetic, so the same numbers as the per-substep loop), and
-the :class:`Body` objects are brought up to date for the motion capture's captures. The battery
-model's terminal voltage (charge drawn, sag under the step's current) is what each firmware's
-battery ADC reads next: its feed-forward and its LOW_BATTERY flag see the simulated battery.
+world's own functions (the same arithmetic, so the same numbers as the per-substep loop); the
+motion capture captures from those arrays at its due substeps, and the :class:`Body` objects are
+written once, at the end of the step. The battery model's terminal voltage (charge drawn, sag
+under the step's current) is what each firmware's battery ADC reads next: its feed-forward and
+its LOW_BATTERY flag see the simulated battery.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from sim_harness.firmware import EmulatedFirmware, EmulatedFleet
-from sim_harness.world import Battery, Body, VirtualMocap, battery_current_a, drawn_after_substeps, unicycle_steps
+from sim_harness.world import Battery, Body, VirtualMocap, battery_current_a, drawn_from_currents, unicycle_steps
 
 
 class FleetStepper:
@@ -36,6 +37,10 @@ class FleetStepper:
         self.batteries = list(batteries)
         self.track_m = track_m
         self.substep_s = substep_s
+        # the battery voltage into each core straight through ctypes (EmulatedFirmware.set_battery_mv
+        # takes its lock and checks the core per call: a fifth of the step's Python time at ten cars)
+        self._set_battery = self.fleet.set_battery_fn()
+        self._emus = [f._emu for f in self.firmwares]
 
     def step(self, t0_s: float, substeps: int, mocap: VirtualMocap | None = None) -> list[bytes]:
         """``substeps`` substeps from ``t0_s``; the motion capture captures at its due substeps.
@@ -48,27 +53,22 @@ class FleetStepper:
         yaw = np.array([b.yaw_rad for b in bodies])
         xs, ys, yaws, vs, ws = unicycle_steps(x, y, yaw, wheels[:, :, 0], wheels[:, :, 1], self.track_m, dt)
         params = self.batteries[0].params
-        drawn = drawn_after_substeps(params, np.array([b.drawn_mah for b in self.batteries]), wheels[:, :, 2:4],
-                                     wheels[:, :, 0:2], dt)
-        current = battery_current_a(params, wheels[-1, :, 2:4], wheels[-1, :, 0:2])  # the last substep's (sag)
+        currents = battery_current_a(params, wheels[:, :, 2:4], wheels[:, :, 0:2])  # (K, n)
+        drawn = drawn_from_currents(np.array([b.drawn_mah for b in self.batteries]), currents, dt)
         # in order, as K calls of Body.integrate would add it
         odometer0 = np.array([b.odometer_m for b in bodies])
         odometer = np.add.accumulate(np.concatenate([odometer0[None], np.abs(vs) * dt]), axis=0)[-1]
         if mocap is not None:
             for k in range(substeps):
                 ts = t0_s + (k + 1) * dt
-                if mocap.due(ts):
-                    self._sync(xs[k], ys[k], yaws[k], vs[k], ws[k])
-                    mocap.capture(ts, bodies)
-        self._sync(xs[-1], ys[-1], yaws[-1], vs[-1], ws[-1])
-        for fw, bat, d, c in zip(self.firmwares, self.batteries, drawn.tolist(), current.tolist(), strict=True):
-            bat.drawn_mah, bat.current_a = d, c
-            fw.set_battery_mv(bat.voltage_mv)  # the firmware's ADC reads the battery the world drained
-        for b, o in zip(bodies, odometer.tolist(), strict=True):
-            b.odometer_m = o
+                if mocap.next_capture_s <= ts + 1e-12:  # (mocap.due(ts)) captured from the arrays: the
+                    mocap.capture_poses(ts, xs[k].tolist(), ys[k].tolist(), yaws[k].tolist())  # bodies: below
+        set_battery = self._set_battery
+        for b, bat, emu, xi, yi, yawi, vi, wi, o, d, c in zip(
+                bodies, self.batteries, self._emus, xs[-1].tolist(), ys[-1].tolist(), yaws[-1].tolist(),
+                vs[-1].tolist(), ws[-1].tolist(), odometer.tolist(), drawn.tolist(), currents[-1].tolist(),
+                strict=True):
+            b.x_m, b.y_m, b.yaw_rad, b.v_mps, b.omega_radps, b.odometer_m = xi, yi, yawi, vi, wi, o
+            bat.drawn_mah, bat.current_a = d, c  # the current: the last substep's (the sag)
+            set_battery(emu, bat.voltage_mv)  # the firmware's ADC reads the battery the world drained
         return self.fleet.take_outputs()
-
-    def _sync(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
-        for b, xi, yi, yawi, vi, wi in zip(self.bodies, x.tolist(), y.tolist(), yaw.tolist(), v.tolist(), w.tolist(),
-                                           strict=True):
-            b.x_m, b.y_m, b.yaw_rad, b.v_mps, b.omega_radps = xi, yi, yawi, vi, wi

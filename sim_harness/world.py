@@ -13,7 +13,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -44,14 +44,25 @@ def unicycle_step(x_m: Any, y_m: Any, yaw_rad: Any, v_left_mps: Any, v_right_mps
                   dt_s: float) -> tuple[Any, Any, Any, Any, Any]:
     """The exact unicycle step for constant wheel speeds, for one body (floats) or a fleet (arrays):
     the one kinematics of both engines (:func:`unicycle_steps` runs it for many substeps at once).
-    Returns (x, y, yaw, v, omega)."""
+    Returns (x, y, yaw, v, omega); the heading is wrapped (atan2) only when it leaves [-pi, pi]
+    (:func:`_wrap_heading`)."""
     # kinematics with the track width (REFERENCE §1 erratum): v = (vR + vL)/2, w = (vR - vL)/d
     v = 0.5 * (np.asarray(v_left_mps) + v_right_mps)
     w = (np.asarray(v_right_mps) - v_left_mps) / track_m
     yaw1 = yaw_rad + w * dt_s
     s1, c1 = np.sin(yaw1), np.cos(yaw1)
     dx, dy = _unicycle_increments(v, w, np.sin(yaw_rad), np.cos(yaw_rad), s1, c1, dt_s)
-    return x_m + dx, y_m + dy, np.arctan2(s1, c1), v, w
+    return x_m + dx, y_m + dy, _wrap_heading(yaw1, s1, c1), v, w
+
+
+def _wrap_heading(yaw: Any, s: Any, c: Any) -> Any:
+    """yaw (with its sine and cosine) as it is where it lies in [-pi, pi] (atan2's range), else atan2(s, c): a heading
+    that stays in range is a plain running sum, which :func:`unicycle_steps` computes for all
+    substeps at once (wrapping every substep with atan2 forced a loop over the substeps)."""
+    inside = (yaw >= -math.pi) & (yaw <= math.pi)
+    if np.all(inside):
+        return yaw
+    return np.where(inside, yaw, np.arctan2(s, c))
 
 
 def unicycle_steps(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, v_left_mps: np.ndarray,
@@ -60,24 +71,46 @@ def unicycle_steps(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, v_left
     (K, n) arrays; returns (x, y, yaw, v, omega), each (K, n): the state after every substep.
 
     The same arithmetic, elementwise and in the same order, so the results are bit-identical
-    to the loop; only the heading recursion runs substep by substep, the rest is done for all
-    K substeps in one numpy call each (the in-process engine integrates 20 substeps per step)."""
+    to the loop. The headings are one running sum (``add.accumulate`` adds strictly in order,
+    as the loop does) unless one leaves [-pi, pi] during the step: then the heading recursion
+    runs substep by substep. The rest is done for all K substeps in one numpy call each."""
     v = 0.5 * (v_left_mps + v_right_mps)
     w = (v_right_mps - v_left_mps) / track_m
     wdt = w * dt_s
-    yaw = np.empty((v.shape[0] + 1, *v.shape[1:]))
-    yaw[0] = yaw_rad
-    yaw1, s1, c1 = np.empty_like(v), np.empty_like(v), np.empty_like(v)
-    for yaw_k, wdt_k, yaw1_k, s1_k, c1_k, yaw_next in zip(yaw[:-1], wdt, yaw1, s1, c1, yaw[1:], strict=True):
-        np.add(yaw_k, wdt_k, out=yaw1_k)
-        np.sin(yaw1_k, out=s1_k)
-        np.cos(yaw1_k, out=c1_k)
-        np.arctan2(s1_k, c1_k, out=yaw_next)
-    dx, dy = _unicycle_increments(v, w, np.sin(yaw[:-1]), np.cos(yaw[:-1]), s1, c1, dt_s)
+    yaw = np.add.accumulate(np.concatenate([np.asarray(yaw_rad, float)[None], wdt]), axis=0)
+    head = yaw[1:]
+    if np.all((head >= -math.pi) & (head <= math.pi)):
+        s, c = np.sin(yaw), np.cos(yaw)
+        s0, c0, s1, c1 = s[:-1], c[:-1], s[1:], c[1:]
+    else:  # a heading crossed +-pi: wrap it where the loop does
+        s1, c1 = _wrap_running_headings(yaw, wdt)
+        s0, c0 = np.sin(yaw[:-1]), np.cos(yaw[:-1])
+    dx, dy = _unicycle_increments(v, w, s0, c0, s1, c1, dt_s)
     # x_k+1 = x_k + dx_k: add.accumulate adds strictly in order (no pairwise summation)
     x = np.add.accumulate(np.concatenate([np.asarray(x_m, float)[None], dx]), axis=0)[1:]
     y = np.add.accumulate(np.concatenate([np.asarray(y_m, float)[None], dy]), axis=0)[1:]
     return x, y, yaw[1:], v, w
+
+
+def _wrap_running_headings(yaw: np.ndarray, wdt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Make the running sums ``yaw`` (K+1, n; row 0 the start) the loop's headings, in place: row k+1
+    is yaw1 = yaw[k] + wdt[k], wrapped by :func:`_wrap_heading` where it leaves [-pi, pi], and the
+    sum runs on from the wrapped value. Returns sin and cos of every substep's yaw1 (K, n).
+
+    Vectorized over the substeps: a pass finds, per car, the first substep whose heading is not the
+    loop's, sets it and re-sums the car's later headings from it; a pass per wrap (a car near +-pi
+    wraps once or twice a step), where the loop it replaces cost 20 rounds of numpy calls."""
+    for _ in range(yaw.shape[0]):  # a pass fixes at least one substep of each car it changes
+        yaw1 = yaw[:-1] + wdt
+        s1, c1 = np.sin(yaw1), np.cos(yaw1)
+        want = _wrap_heading(yaw1, s1, c1)
+        wrong = ~((want == yaw[1:]) | (np.isnan(want) & np.isnan(yaw[1:])))
+        if not wrong.any():
+            return s1, c1
+        for j in np.flatnonzero(wrong.any(axis=0)).tolist():
+            r = int(np.argmax(wrong[:, j]))
+            yaw[r + 1:, j] = np.add.accumulate(np.concatenate([want[r:r + 1, j], wdt[r + 1:, j]]))
+    raise AssertionError("unreachable: every pass settles a substep")
 
 
 def _unicycle_increments(v: Any, w: Any, s0: Any, c0: Any, s1: Any, c1: Any, dt_s: float) -> tuple[Any, Any]:
@@ -158,7 +191,13 @@ def drawn_after_substeps(p: BatteryParams, drawn_mah: np.ndarray, pwm: np.ndarra
                          dt_s: float) -> np.ndarray:
     """Charge drawn after K substeps of dt_s, ``pwm``/``speeds_mps`` (K, n, 2): the same sum as K calls
     of ``drawn += battery_current_a(...) * dt_s / 3.6`` (added in order), in a few numpy calls."""
-    inc = battery_current_a(p, pwm, speeds_mps) * dt_s / 3.6
+    return drawn_from_currents(drawn_mah, battery_current_a(p, pwm, speeds_mps), dt_s)
+
+
+def drawn_from_currents(drawn_mah: np.ndarray, currents_a: np.ndarray, dt_s: float) -> np.ndarray:
+    """:func:`drawn_after_substeps` from the substeps' currents (K, n), for a caller that also needs
+    the last substep's current (the stepper: the sag the firmware's ADC sees) without a second pass."""
+    inc = currents_a * dt_s / 3.6
     return np.add.accumulate(np.concatenate([np.asarray(drawn_mah, float)[None], inc]), axis=0)[-1]
 
 
@@ -180,8 +219,16 @@ class MocapParams:
             raise ValueError(f"mocap.latency_s={self.latency_s}: seconds (did you pass milliseconds?)")
 
 
-@dataclass(frozen=True)
-class MocapFrame:
+def wrap_heading(a: float) -> float:
+    """A heading in [-pi, pi] (atan2's range): as it is when it lies there, else wrap_angle's atan2 of its
+    sine and cosine (which may move an angle already in range by a rounding: the sines cost more than
+    the rest of a capture)."""
+    return a if -math.pi <= a <= math.pi else wrap_angle(a)
+
+
+class MocapFrame(NamedTuple):
+    """One body's captured pose (a named tuple: a fleet's step makes a few hundred of them)."""
+
     car_index: int
     t_capture_s: float
     x_m: float
@@ -202,20 +249,42 @@ class VirtualMocap:
         """A frame is to be captured at or before t_s (call :meth:`capture` then)."""
         return self._next_capture_s <= t_s + 1e-12
 
+    @property
+    def next_capture_s(self) -> float:
+        """When the next frame is captured (:meth:`due` at every time from it on)."""
+        return self._next_capture_s
+
     def capture(self, t_s: float, bodies: list[Body]) -> None:
         """Call at every integration substep: takes the frames whose capture time has come."""
-        pos, yaw = self.params.noise_pos_m, self.params.noise_yaw_rad
+        if self.due(t_s):
+            self.capture_poses(t_s, [b.x_m for b in bodies], [b.y_m for b in bodies], [b.yaw_rad for b in bodies])
+
+    def capture_poses(self, t_s: float, x_m: list[float], y_m: list[float], yaw_rad: list[float]) -> None:
+        """:meth:`capture` of bodies given by their poses (index-aligned lists): the fleet stepper
+        captures from its arrays, without first writing every substep's state into the bodies."""
+        pos, yaw_sigma = self.params.noise_pos_m, self.params.noise_yaw_rad
+        n = len(x_m)
+        pending = self._pending
         while self._next_capture_s <= t_s + 1e-12:
             tc = self._next_capture_s
             # one draw for all bodies: the same stream as three normals per body, in body order
-            noise = self.rng.normal(0.0, 1.0, (len(bodies), 3)).tolist()
-            for i, (b, (nx, ny, nyaw)) in enumerate(zip(bodies, noise, strict=True)):
-                self._pending.append(MocapFrame(i, tc, b.x_m + nx * pos, b.y_m + ny * pos,
-                                                wrap_angle(b.yaw_rad + nyaw * yaw)))
+            noise = self.rng.normal(0.0, 1.0, (n, 3)).tolist()
+            for i, x, y, yaw, (nx, ny, nyaw) in zip(range(n), x_m, y_m, yaw_rad, noise, strict=True):
+                h = yaw + nyaw * yaw_sigma
+                pending.append(MocapFrame(i, tc, x + nx * pos, y + ny * pos,
+                                          h if -math.pi <= h <= math.pi else wrap_angle(h)))  # wrap_heading(h)
             self._next_capture_s = round((tc + 1.0 / self.params.rate_hz) * 1e9) / 1e9
 
     def deliver(self, t_s: float) -> list[MocapFrame]:
         """Frames that have reached the mainframe by time t_s (capture + latency <= t_s)."""
-        ready = [f for f in self._pending if f.t_capture_s + self.params.latency_s <= t_s + 1e-12]
-        self._pending = [f for f in self._pending if f.t_capture_s + self.params.latency_s > t_s + 1e-12]
+        # pending frames are in capture order and share one latency: the ready ones are a prefix
+        pending = self._pending
+        latency, t_due = self.params.latency_s, t_s + 1e-12
+        k = 0
+        for f in pending:
+            if f.t_capture_s + latency > t_due:
+                break
+            k += 1
+        ready = pending[:k]
+        del pending[:k]
         return ready

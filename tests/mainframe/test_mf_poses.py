@@ -233,3 +233,12 @@ def test_that_the_real_library_reports_a_refused_connection_as_a_typed_error() -
     stream = MocapStream(MocapConfig(type="qualisys", hostname="127.0.0.1", connect_timeout_s=5.0), lambda f: None)
     with pytest.raises(MocapConnectError, match="QTM"):
         stream.start()
+
+
+def test_that_a_passed_pose_is_the_pose_of_the_observation() -> None:
+    # the gate fills the Pose it passes without its __init__: the same Pose, field for field
+    g = PoseGate("car1", CFG)
+    got = g.observe(0.5, 0.25, -0.5, 3.0)
+    assert got == Pose("car1", 0.5, 0.25, -0.5, 3.0)
+    assert type(got) is Pose and got.valid and got.flags == () and got.t_publish_s == 0.0
+    assert vars(got).keys() == vars(Pose("car1", 0.0, 0.0, 0.0, 0.0)).keys()

@@ -34,3 +34,29 @@ def test_that_an_occluded_car_does_not_restart_the_episode() -> None:
     assert len(m.step(0.0, {"a": (0.0, 0.0), "b": (0.05, 0.0)})) == 2  # near miss + collision at once
     assert m.step(0.1, {"a": (0.0, 0.0)}) == []
     assert m.step(0.2, {"a": (0.0, 0.0), "b": (0.05, 0.0)}) == []
+
+
+def test_that_the_close_pairs_are_those_of_the_full_distance_matrix() -> None:
+    # the sweep along x measures few pairs: the same pairs, distances and order as every pair measured
+    import math
+    import random
+
+    from mainframe.safety import _close_pairs
+
+    rng = random.Random(4)
+    for trial in range(200):
+        n = rng.randint(0, 40)
+        spread = rng.choice([0.3, 1.0, 4.0])
+        ids = sorted(f"c{k}" for k in range(n))
+        positions = {c: (rng.uniform(0, spread), rng.uniform(0, spread)) for c in ids}
+        if trial % 5 == 0 and n >= 2:  # same x, or exactly the clear distance apart
+            positions[ids[1]] = (positions[ids[0]][0], positions[ids[0]][1] + 0.17 * (trial % 2))
+        want = {}
+        for a in range(n):
+            for b in range(a + 1, n):
+                (xa, ya), (xb, yb) = positions[ids[a]], positions[ids[b]]
+                d = math.hypot(xa - xb, ya - yb)
+                if d < 0.17:
+                    want[(ids[a], ids[b])] = d
+        got = _close_pairs(ids, positions, 0.17)
+        assert list(got.items()) == list(want.items())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 
 import pytest
 
@@ -89,3 +90,19 @@ def test_that_saturation_keeps_the_curvature() -> None:
     assert k < 1
     v, w = wheels_to_unicycle(sl, sr, TRACK_M)
     assert w / v == pytest.approx(4.0 / 0.7)
+
+
+def test_that_the_tracking_law_is_the_law_of_the_robot_frame_errors() -> None:
+    # track() computes the errors inline: the same numbers as the law written on tracking_errors()
+    rng = random.Random(5)
+    gains = TrackingGains()
+    for _ in range(500):
+        pose = Pose2D(rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-math.pi, math.pi))
+        ref = Reference(pose.x_m + rng.gauss(0, 0.05), pose.y_m + rng.gauss(0, 0.05), rng.uniform(-math.pi, math.pi),
+                        rng.choice([0.0, 0.01, -0.1, rng.uniform(-0.5, 0.5)]), rng.uniform(-6.0, 6.0))
+        e = tracking_errors(pose, ref)
+        a = max(gains.a_radps, 1.1 * abs(ref.omega_radps))
+        k2 = (a * a - ref.omega_radps**2) / max(abs(ref.v_mps), gains.v_floor_mps)
+        want_v = ref.v_mps * math.cos(e.e3_rad) + 2.0 * gains.zeta * a * e.e1_m
+        want_w = ref.omega_radps + k2 * (1.0 if ref.v_mps >= 0 else -1.0) * e.e2_m + 2.0 * gains.zeta * a * e.e3_rad
+        assert track(pose, ref, gains) == (want_v, want_w)

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from protocol.citymap import wrap_angle
 from sim_harness.world import (
     Battery,
     BatteryParams,
@@ -17,6 +18,7 @@ from sim_harness.world import (
     drawn_after_substeps,
     unicycle_step,
     unicycle_steps,
+    wrap_heading,
 )
 
 TRACK_M = 0.09
@@ -115,6 +117,44 @@ def test_that_many_substeps_at_once_are_bit_identical_to_the_one_step_loop() -> 
             assert np.array_equal(got, want)
 
 
+def test_that_headings_crossing_pi_are_wrapped_where_the_one_step_loop_wraps_them() -> None:
+    # the running-sum path does not apply when a heading leaves [-pi, pi] during the step: the
+    # substep-by-substep path must give the loop's numbers, and the heading stays in range
+    k_steps = 20
+    yaw = np.array([math.pi - 0.004, -math.pi + 0.004, 0.3, math.pi - 1e-12])
+    # turning left, right, straight, left at 0.5-1 rad/s: three of them cross +-pi mid-step
+    w = np.array([0.5, -0.5, 0.0, 1.0]) * np.linspace(1.0, 1.5, k_steps)[:, None] * 8.0
+    v_left = np.full((k_steps, 4), 0.2) - 0.5 * w * TRACK_M
+    v_right = v_left + w * TRACK_M
+    x, y = np.zeros(4), np.zeros(4)
+    xs, ys, yaws, _, _ = unicycle_steps(x, y, yaw, v_left, v_right, TRACK_M, 0.001)
+    for k in range(k_steps):
+        x, y, yaw, _, _ = unicycle_step(x, y, yaw, v_left[k], v_right[k], TRACK_M, 0.001)
+        assert np.array_equal(xs[k], x) and np.array_equal(ys[k], y) and np.array_equal(yaws[k], yaw)
+    assert np.all((yaws >= -math.pi) & (yaws <= math.pi))
+    assert yaws[-1, 0] < 0.0 < yaws[-1, 1]  # both wrapped
+    # the exact heading, wrapped: what atan2(sin, cos) of the unwrapped sum gives
+    total = math.pi - 0.004 + float(np.sum(w[:, 0] * 0.001))
+    assert yaws[-1, 0] == pytest.approx(math.atan2(math.sin(total), math.cos(total)), abs=1e-12)
+
+
+def test_that_headings_oscillating_across_pi_match_the_loop_bit_for_bit() -> None:
+    # cars wobbling about +-pi wrap several times within a step, both ways: every substep as the loop
+    rng = np.random.default_rng(12)
+    for _ in range(50):
+        k_steps, n = 20, 5
+        yaw = rng.choice([math.pi, -math.pi], n) - np.sign(rng.uniform(-1, 1, n)) * rng.uniform(0, 2e-3, n)
+        w = rng.choice([-1.0, 1.0], (k_steps, n)) * rng.uniform(0.5, 6.0, (k_steps, n))
+        v_left = rng.uniform(0.0, 0.3, (k_steps, n)) - 0.5 * w * TRACK_M
+        v_right = v_left + w * TRACK_M
+        x, y = rng.uniform(-1, 1, n), rng.uniform(-1, 1, n)
+        xs, ys, yaws, _, _ = unicycle_steps(x, y, yaw, v_left, v_right, TRACK_M, 0.001)
+        for k in range(k_steps):
+            x, y, yaw, _, _ = unicycle_step(x, y, yaw, v_left[k], v_right[k], TRACK_M, 0.001)
+            assert np.array_equal(xs[k], x) and np.array_equal(ys[k], y) and np.array_equal(yaws[k], yaw)
+        assert np.all(np.abs(yaws) <= math.pi)
+
+
 def test_that_the_fleet_and_the_single_body_kinematics_agree_exactly() -> None:
     body = Body(0.3, -0.2, 2.9)
     x, y, yaw = np.array([0.3]), np.array([-0.2]), np.array([2.9])
@@ -148,4 +188,13 @@ def test_that_a_capture_draws_three_normals_per_body_in_body_order() -> None:
     for f, b in zip(frames, bodies, strict=True):
         nx, ny, nyaw = rng.normal(0.0, 1.0, 3)
         assert (f.x_m, f.y_m) == (b.x_m + nx * 0.001, b.y_m + ny * 0.001)
-        assert f.yaw_rad == math.atan2(math.sin(b.yaw_rad + nyaw * 0.01), math.cos(b.yaw_rad + nyaw * 0.01))
+        assert f.yaw_rad == wrap_heading(b.yaw_rad + nyaw * 0.01)
+
+
+def test_that_a_heading_is_wrapped_only_out_of_range_and_then_as_wrap_angle_wraps_it() -> None:
+    for a in (0.0, 1.0, -3.0, math.pi, -math.pi, math.pi + 1e-9, -math.pi - 0.3, 7.0, -20.0):
+        got = wrap_heading(a)
+        assert -math.pi <= got <= math.pi
+        assert got == (a if -math.pi <= a <= math.pi else wrap_angle(a))
+        assert math.cos(got) == pytest.approx(math.cos(a), abs=1e-12)
+        assert math.sin(got) == pytest.approx(math.sin(a), abs=1e-12)

@@ -1,0 +1,45 @@
+"""The mainframe's pure core: a motion-capture body handed over as fields is the same as its Pose."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import random
+
+from mainframe.config import config_from_dict
+from mainframe.core import MainframeCore, _stamped
+from protocol.citymap import load_map
+from protocol.zenoh_v1 import Pose
+
+
+def _core() -> MainframeCore:
+    cfg = config_from_dict({"map": "merge", "clock": "sim", "router": {"listen": ["tcp/127.0.0.1:0"]},
+                            "poses": {"source": "sim"},
+                            "coordinator": {"seed": 1, "roads": {"m1": "main", "s1": "secondary"}}})
+    return MainframeCore(cfg, load_map("merge"))
+
+
+def test_that_a_body_handed_over_as_fields_publishes_what_its_pose_publishes() -> None:
+    a, b = _core(), _core()
+    rng = random.Random(3)
+    t = 0.0
+    for step in range(1, 60):
+        t = round(step * 0.02, 9)
+        for car, (x0, y0) in (("m1", (0.2, 0.1)), ("s1", (0.5, -0.3))):
+            for tc in (t - 0.015, t - 0.005):
+                # a plausible track, a jump every 17 steps, a heading past pi now and then
+                x = x0 + 0.2 * tc + (1.0 if step % 17 == 0 else 0.0)
+                yaw = rng.uniform(-math.pi, math.pi) + (2 * math.pi if step % 11 == 0 else 0.0)
+                a.on_pose(Pose(car, tc, x, y0, yaw, t_publish_s=t))
+                b.on_mocap(car, tc, x, y0, yaw)
+        out_a, out_b = a.step(t), b.step(t)
+        assert out_a == out_b
+    assert a.counters == b.counters
+    assert a.counters["poses_flagged"] > 0  # the jumps were flagged
+
+
+def test_that_a_stamped_pose_is_the_pose_with_its_publish_time() -> None:
+    p = Pose("m1", 1.25, 0.5, -0.25, 3.0, valid=False, flags=("jump",))
+    got = _stamped(p, 1.5)
+    assert got == dataclasses.replace(p, t_publish_s=1.5)
+    assert type(got) is Pose and p.t_publish_s == 0.0
