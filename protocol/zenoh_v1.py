@@ -19,6 +19,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any, ClassVar, Literal, TypeVar, get_args, get_origin
 
+import orjson
+
 PREFIX = "udssc/v1"
 
 # ---------------------------------------------------------------------------- key expressions
@@ -540,15 +542,27 @@ def _from_dict(cls: type[T], data: Any) -> T:
     return obj
 
 
-def decode(cls: type[T], payload: bytes | bytearray | memoryview | str) -> T:
-    """Strictly decode ``payload`` as ``cls``; raises PayloadError."""
+def _loads(payload: bytes | bytearray | memoryview | str) -> Any:
+    """JSON text -> Python values: orjson (a car decodes a few hundred payloads a second, and the
+    json module's parse was a fifth of its tick), and for what orjson refuses the json module,
+    which names why (NaN, invalid UTF-8) or accepts what orjson does not (lone surrogates). orjson
+    reads an integer past 64 bits as a float: the field checks then refuse it (wrong_type)."""
+    try:
+        return orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        pass
     try:
         text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
-        data = json.loads(text, parse_constant=_reject_constant)
+        return json.loads(text, parse_constant=_reject_constant)
     except PayloadError:
         raise
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise PayloadError("json", f"not JSON: {exc}") from None
+
+
+def decode(cls: type[T], payload: bytes | bytearray | memoryview | str) -> T:
+    """Strictly decode ``payload`` as ``cls``; raises PayloadError."""
+    data = _loads(payload)
     if not isinstance(data, dict):
         raise PayloadError("wrong_type", "payload must be a JSON object")
     schema = data.get("schema")

@@ -174,3 +174,21 @@ def test_that_a_decoded_payload_has_its_defaults_and_stays_frozen() -> None:
     assert z.decode(z.InfoSet, json.dumps(info)) == INFO  # INFO was built with the defaults
     with pytest.raises(dataclasses.FrozenInstanceError):
         a.x_m = 1.0  # type: ignore[misc]
+
+
+def test_that_what_the_fast_parser_refuses_is_judged_as_the_json_module_judges_it() -> None:
+    """decode parses with orjson and falls back to the json module for what orjson refuses: a lone
+    surrogate is a string, NaN is named (not_finite), broken UTF-8 is not JSON. An integer past 64
+    bits is read as a float by orjson, so it is refused as one (no field holds such a number)."""
+    for payload, cls in ((_mutated(QUEUE, seq=2**70), z.QueueSnapshot), (_mutated(INFO, queue_i=2**70), z.InfoSet)):
+        with pytest.raises(z.PayloadError) as err:
+            z.decode(cls, payload)
+        assert err.value.kind == "wrong_type"
+    assert z.decode(z.QueueSnapshot, _mutated(QUEUE, seq=2**62)).seq == 2**62
+    surrogate = z.encode(INFO).replace(b'"car3"', b'"\\ud800"')
+    assert z.decode(z.InfoSet, surrogate).car_id == "\ud800"
+    for payload, kind in ((z.encode(POSE).replace(b'"x_m":0.25', b'"x_m":-Infinity'), "not_finite"),
+                          (z.encode(POSE).replace(b'"car3"', b'"\\xff"').replace(b"\\\\xff", b"\xff"), "json")):
+        with pytest.raises(z.PayloadError) as err:
+            z.decode(z.Pose, payload)
+        assert err.value.kind == kind
