@@ -43,11 +43,11 @@ import numpy as np
 
 from mainframe.config import config_from_dict as mainframe_config_from_dict
 from mainframe.core import MainframeCore
-from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
+from pi_runtime.controller import CarController
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from protocol.serial_messages import RequestHello
-from sim_harness.fast import FastCar, MemoryLink
+from sim_harness.fast import FastCar, MemoryLink, tick_cars
 from sim_harness.firmware import EmulatedFirmware
 from sim_harness.merge import SUBSTEP_S, SimError, _attach_reference, _mainframe_config, _record, free_port, write_toml
 from sim_harness.report import CarTrace, build_report
@@ -370,30 +370,10 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
         if proc.poll() is not None:
             raise CarInLoopError(f"car {ext.car_id}'s process exited with {proc.returncode}; see its log")
         # 3. the engine's cars, each with the others' information sets of the previous step
-        infos_now: list[z.InfoSet] = []
-        telemetry_now: list[z.CarTelemetry] = []
-        for c in cars:
-            link = c.link
-            target_ms = round(t * 1000) - telemetry_ms[c.car_id]
-            fresh = link.telemetry is not None and link.telemetry.fw_time_ms >= target_ms
-            status = FirmwareStatus(link.telemetry, link.connected and (fresh or target_ms <= 0),
-                                    link.incompatible_message, link.fw_version)
-            out = c.controller.tick(CarInputs(t, status, c.inbox_poses, [*infos_prev, *ext_infos], queues, fleet,
-                                              digests))
-            c.inbox_poses = []
-            if link.connected:
-                if out.command is not None:
-                    link.send(out.command)
-                if t - c.last_ping_t >= c.cfg.service.ping_period_s:
-                    c.last_ping_t = t
-                    link.send_ping()
-            if out.info is not None:
-                infos_now.append(out.info)
-                c.published.append(out.info)
-                put(z.key_info(c.car_id), shift_times(out.info, offset))
-            if out.telemetry_due:
-                telemetry_now.append(c.controller.telemetry(t))
-            _record(c, city, t)  # type: ignore[arg-type]
+        infos_now, telemetry_now = tick_cars(cars, city, t, [*infos_prev, *ext_infos], queues, fleet, digests,
+                                             telemetry_ms)
+        for info in infos_now:
+            put(z.key_info(info.car_id), shift_times(info, offset))
         _record(ext, city, t)  # type: ignore[arg-type]
         infos_prev, telemetry_prev = infos_now, telemetry_now
         if progress and step % 250 == 0:

@@ -184,6 +184,39 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
     )
 
 
+def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSet], queues: list[z.QueueSnapshot],
+              fleet: tuple[z.FleetCommand, ...], digests: list[z.InfoDigest],
+              telemetry_ms: dict[str, int]) -> tuple[list[z.InfoSet], list[z.CarTelemetry]]:
+    """Every car's tick at ``t`` with the others' information sets ``infos`` of the previous step,
+    its serial bytes to its firmware, its trace recorded; the information sets and telemetry the
+    cars published (the lockstep engine's car processes, in one loop)."""
+    infos_now: list[z.InfoSet] = []
+    telemetry_now: list[z.CarTelemetry] = []
+    for c in cars:
+        link = c.link
+        target_ms = round(t * 1000) - telemetry_ms[c.car_id]
+        fresh = link.telemetry is not None and link.telemetry.fw_time_ms >= target_ms
+        status = FirmwareStatus(link.telemetry, link.connected and (fresh or target_ms <= 0),
+                                link.incompatible_message, link.fw_version)
+        if target_ms > 0 and not fresh and c.controller.state != "fault":
+            link.send(c.controller.fault(f"firmware time did not reach {target_ms} ms"))
+        out = c.controller.tick(CarInputs(t, status, c.inbox_poses, infos, queues, fleet, digests))
+        c.inbox_poses = []
+        if link.connected:
+            if out.command is not None:
+                link.send(out.command)
+            if t - c.last_ping_t >= c.cfg.service.ping_period_s:
+                c.last_ping_t = t
+                link.send_ping()
+        if out.info is not None:
+            infos_now.append(out.info)
+            c.published.append(out.info)
+        if out.telemetry_due:
+            telemetry_now.append(c.controller.telemetry(t))
+        _record(c, city, t)  # type: ignore[arg-type]
+    return infos_now, telemetry_now
+
+
 def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore, mocap: VirtualMocap, *,
           dt: float, substeps: int, duration: float, track_m: float, progress: bool) -> dict:
     zone = city.merging_zones[0]
@@ -231,30 +264,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
                 digests.append(msg)
         fleet = (z.FleetCommand("start", t, "scenario start", sc.name),) if step == start_step else ()
         # 3. the cars, each with the others' information sets of the previous step
-        infos_now: list[z.InfoSet] = []
-        telemetry_now: list[z.CarTelemetry] = []
-        for c in cars:
-            link = c.link
-            target_ms = round(t * 1000) - telemetry_ms[c.car_id]
-            fresh = link.telemetry is not None and link.telemetry.fw_time_ms >= target_ms
-            status = FirmwareStatus(link.telemetry, link.connected and (fresh or target_ms <= 0),
-                                    link.incompatible_message, link.fw_version)
-            if target_ms > 0 and not fresh and c.controller.state != "fault":
-                link.send(c.controller.fault(f"firmware time did not reach {target_ms} ms"))
-            out = c.controller.tick(CarInputs(t, status, c.inbox_poses, infos_prev, queues, fleet, digests))
-            c.inbox_poses = []
-            if link.connected:
-                if out.command is not None:
-                    link.send(out.command)
-                if t - c.last_ping_t >= c.cfg.service.ping_period_s:
-                    c.last_ping_t = t
-                    link.send_ping()
-            if out.info is not None:
-                infos_now.append(out.info)
-                c.published.append(out.info)
-            if out.telemetry_due:
-                telemetry_now.append(c.controller.telemetry(t))
-            _record(c, city, t)  # type: ignore[arg-type]
+        infos_now, telemetry_now = tick_cars(cars, city, t, infos_prev, queues, fleet, digests, telemetry_ms)
         infos_prev, telemetry_prev = infos_now, telemetry_now
         done = all(c.trace.station[-1] - entry[c.car_id] >= exit_p + 0.05 for c in cars)
         if done and all_done_step is None:
