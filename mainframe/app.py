@@ -107,6 +107,12 @@ class Mainframe:
         if self._session is None:
             self._session = open_router(self.config.router, self.config.security, cars=self.config.acl_cars())
         s = self._session
+        # the publishers of the fixed keys, before any callback runs: a publisher declared later on the
+        # loop thread while a subscriber's callback waits for the state lock raised "Already mutably
+        # borrowed" in zenoh-python (seen once in CI, for the digest's first publication)
+        for key in (KEY_INFO_DIGEST, KEY_FLEET_STATUS, KEY_SAFETY_EVENTS,
+                    *(key_queue(zone.id) for zone in self.city.merging_zones)):
+            self._pubs[key] = s.declare_publisher(key)
         # ordered(): every callback on the session's receive thread, in arrival order (zenoh_v1.ordered)
         self._subs.append(s.declare_subscriber(KEY_ALL_INFO, ordered(self._on_info)))
         self._subs.append(s.declare_subscriber(KEY_ALL_TELEMETRY, ordered(self._on_telemetry)))
