@@ -276,8 +276,12 @@ class Service:
         out = self.controller.tick(CarInputs(now_s, self.firmware_status(), poses, infos, queues, fleet, digests))
         interest = self.controller.info_interest
         if self.on_interest is not None and interest != self._interest_told:
-            self._interest_told = interest
-            self.on_interest(interest)
+            try:
+                self.on_interest(interest)
+                self._interest_told = interest
+            except Exception as exc:  # a failed (un)subscription must not stop the loop: tried again next tick
+                self.counters["interest_update_failed"] += 1
+                log.debug("subscribing to the information sets of %s failed: %s", interest, exc)
         if out.state != before:
             log.log(logging.INFO if out.state == "running" else logging.WARNING, "%s -> %s%s", before, out.state,
                     f": {self.controller.stop_reason}" if self.controller.stop_reason else "")

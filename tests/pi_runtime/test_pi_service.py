@@ -268,3 +268,20 @@ def test_that_an_information_set_on_another_cars_key_is_rejected_and_counted() -
     st = w.svc.stats["info"]
     assert st.ok == 0 and st.rejected["key_mismatch"] == 1 and st.rejected["key"] == 1
     assert "x1" not in w.svc.controller.infos
+
+
+def test_that_a_failed_subscription_change_is_counted_and_tried_again_next_tick() -> None:
+    w = World()
+    calls: list[frozenset[str] | None] = []
+
+    def flaky(cars: frozenset[str] | None) -> None:
+        calls.append(cars)
+        if len(calls) == 1:
+            raise RuntimeError("Already mutably borrowed")
+
+    w.svc.on_interest = flaky
+    w.step()
+    w.step()
+    assert calls == [None, None] and w.svc.counters["interest_update_failed"] == 1
+    w.step()
+    assert len(calls) == 2  # told once it worked: not again while the interest is unchanged
