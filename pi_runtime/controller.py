@@ -220,13 +220,16 @@ class CarController:
         for cid in [c for c, i in self.infos.items() if now_s - i.t_s > SILENT_FORGET_S]:
             del self.infos[cid]
             self._older_infos.pop(cid, None)
+        interest = self.info_interest
         out = {}
         for cid in sorted({*self.infos, *self.digest}):  # sorted: the same order in every process
             chosen: z.InfoSet | None = None
             info = self.infos.get(cid)
             if info is not None:
                 chosen = info if info.t_s < now_s - 1e-9 else self._older_infos.get(cid)
-            late_s = 0.0  # how much older than its own rate an information set may be: the digest's period
+            # how much older than its own rate an information set may be: the digest's period, for a car
+            # seen through the digest (and for one no longer of interest: its last full-rate Y waits for it)
+            late_s = 0.0 if interest is None or cid in interest else self._digest_period_s
             relayed = self.digest.get(cid)
             if relayed is not None and relayed.t_s < now_s - 1e-9 and (chosen is None or relayed.t_s > chosen.t_s):
                 chosen, late_s = relayed, self._digest_period_s

@@ -12,9 +12,13 @@ Pieces, from pure to stateful:
   a separation, and followers read the new t_m from our Y_i. No profile outside the bounds is
   ever returned: ``None`` means "no feasible arc", and the caller yields (stops before the zone).
 * :func:`idm_accel`, :func:`gap_accepted` — the baseline.
+* :func:`delta_follow_accel` — car following on the road at the seed's rear-end gap delta (an
+  opt-in of a controller, ``ZoneController.road_following``; IDM by default).
 * :class:`MergeController` — the car's per-tick longitudinal decision: its pass through the zone,
   Y_i, the rear-end and lateral monitors, and the controller plugin it runs in the zones
-  (:mod:`pi_runtime.controllers`: "optimal", "time_optimal", "baseline", or an installed one).
+  (:mod:`pi_runtime.controllers`: "optimal", "time_optimal", "baseline", or an installed one),
+  and, just before the control zone, the controller's admission (``ZoneController.admit``, which
+  admits every car unless the controller says otherwise).
 """
 
 from __future__ import annotations
@@ -332,6 +336,42 @@ def follow_accel(prm: MergeParams, v_mps: float, v_desired_mps: float, lead: tup
     return min(max(u, prm.bounds.u_min_mps2), prm.bounds.u_max_mps2)
 
 
+GAP_MARGIN_M = 0.02  # delta following keeps this much above the rear-end monitor's safe gap
+
+
+def delta_follow_accel(prm: MergeParams, v_mps: float, v_desired_mps: float,
+                       lead: tuple[InfoSet, float] | None) -> float:
+    """Car following at the seed's rear-end gap (eq. rearend): drive toward the highest speed whose
+    :func:`safe_gap_m` to the car ahead (delta at equal speeds, plus what a slower car ahead would
+    close while both brake at u_min and during the reaction time) still leaves GAP_MARGIN_M, capped
+    at ``v_desired``; within [u_min, u_max] (:func:`toward_accel`).
+
+    The safe speed solves v^2/(2|u_min|) + r v = gap - delta - margin + v_l^2/(2|u_min|) + r v_l
+    (Gipps-like): it equals the leader's speed at gap delta + margin, rises as soon as the leader
+    moves, and falls to 0 as the gap closes on a stopped car.
+
+    Why not IDM on the road: IDM's time headway (1 s) plus standstill gap makes a platoon at the
+    original UDSSC following gap of 0.3 m (REFERENCE §6) crawl at ~0.1 m/s, a third of what the
+    merging zone passes (v_srz/delta cars/s), and it starts one car at a time. Dense sweeps start
+    with the approaches packed at delta: the cars that had merged came round the loop onto a queue
+    that crawled, and the stop travelled back into the merging and control zones. (The baseline
+    keeps IDM: it is the seed's human model, §IV.)
+
+    Opt-in only: it is as safe as what it knows of the car ahead, and outside the zones cars
+    publish Y at 1 Hz, so a car following at delta behind one that brakes sees it up to a second
+    late (measured in the sweep: a car in the merging zone closing to 0.2 m on one stopping just
+    past it, and more bound violations at medium density than with IDM, whose 1 s headway covers
+    that second). Enable it with fresher information on the road."""
+    b = prm.bounds
+    if lead is None:
+        return toward_accel(v_mps, v_desired_mps, b)
+    brake, r = -b.u_min_mps2, prm.reaction_s
+    v_lead = max(lead[0].v_mps, 0.0)
+    room = lead[1] - prm.delta_m - GAP_MARGIN_M + v_lead * v_lead / (2.0 * brake) + r * v_lead
+    v_safe = brake * (-r + math.sqrt(r * r + 2.0 * room / brake)) if room > 0 else 0.0
+    return toward_accel(v_mps, min(v_desired_mps, v_safe), b)
+
+
 # --------------------------------------------------------------------------- per-car controller
 
 
@@ -357,6 +397,8 @@ class MergeParams:
     hold_gap_m: float = 0.02  # lateral monitor: where a held car stops, short of the merging zone
     lateral_margin_s: float = 0.05  # lateral monitor: the car in the zone must be out this long before we enter
     reject_jump_m: float = 0.01  # a (p, v) reference further ahead than v*dt + this is refused (the car brakes)
+    entry_gap_m: float = 0.05  # admission: where a car told to wait stops, short of the control-zone entry
+    entry_look_m: float = 0.1  # admission is asked from braking distance + this before the entry
 
 
 @dataclass
@@ -379,6 +421,7 @@ class MergeState:
     p0_m: float = 0.0  # p_i(t_i^0): 0, or more for a pass that began inside the zone (a start there)
     t_f_s: float = 0.0  # announced merging-zone exit when crossing slower than v_srz (0: t_m + S/v_srz)
     in_pass: bool = False
+    admitted: bool = False  # the controller admitted the coming pass (ZoneController.admit)
     counters: dict[str, int] = field(default_factory=lambda: {"plans": 0, "retimed": 0, "infeasible": 0,
                                                               "rear_end_brakes": 0})
     memo: Any = None
@@ -430,6 +473,7 @@ class MergeController:
         self.controller: ZoneController = controller
         self.state = MergeState(memo=self.controller.Memo())
         self._ref_t_s = 0.0
+        self._loop_m = self.road.length_m if self.road.closed else None
 
     def interrupt(self) -> None:
         """Something outside the controller moved the car (a monitor, a stop, a re-seat): it must re-plan."""
@@ -476,6 +520,8 @@ class MergeController:
                 st.in_pass, st.t0_s, st.v0_mps, st.p0_m = True, now_s, v0, pos.p_m
         elif pos.region in ("approach", "exit"):
             st.in_pass = False
+            if pos.region == "exit":
+                st.admitted = False  # the next lap's pass is admitted afresh
             if prev_region == "merge":
                 st.queue_i = st.queue_j = 0  # left the queue (the coordinator drops us too)
         st.region = pos.region
@@ -520,11 +566,23 @@ class MergeController:
         if pos.region in ("control", "merge"):
             ctx = ZoneContext(self.car_id, self.road_id, self.lane, now_s, self._ref_t_s, pos, v_ref_mps, p_est_m,
                               v_est_mps, Pass(st.t0_s, st.v0_mps, st.p0_m), queue, MappingProxyType(others), lead,
-                              st.share, st.mode, prm, st.counters)
+                              st.share, st.mode, prm, st.counters, self._loop_m)
             return self._apply(ctx, self.controller.decide(ctx, st.memo))
-        # approach / exit: car following at road speed
+        # approach / exit: car following at road speed, the way the controller asks for
         st.mode = "follow"
-        return Longitudinal(follow_accel(prm, v_ref_mps, prm.v_cruise_mps, lead))
+        if getattr(self.controller, "road_following", "idm") == "delta":
+            u = delta_follow_accel(prm, v_ref_mps, prm.v_cruise_mps, lead)
+        else:
+            u = follow_accel(prm, v_ref_mps, prm.v_cruise_mps, lead)
+        if pos.region == "approach" and not st.admitted:
+            wait = self._admission(now_s, pos, v_ref_mps, p_est_m, v_est_mps, queue, others, lead)
+            if wait is not None:
+                if st.mode != "wait_entry":
+                    st.counters["entry_waits"] = st.counters.get("entry_waits", 0) + 1
+                st.mode, st.reason = "wait_entry", wait
+                to_line = -pos.p_m - self._entry_gap_m()
+                u = min(u, stop_accel(max(v_ref_mps, 0.0), max(to_line, 0.0), prm.bounds.u_min_mps2))
+        return Longitudinal(u)
 
     # ------------------------------------------------------------------ helpers
 
@@ -559,6 +617,43 @@ class MergeController:
         if d.p_m is None:
             return Longitudinal(min(max(d.u_mps2, b.u_min_mps2), b.u_max_mps2))
         return Longitudinal(d.u_mps2, d.p_m, d.v_mps)
+
+    def _admission(self, now_s: float, pos: ZonePos, v_ref_mps: float, p_est_m: float, v_est_mps: float,
+                   queue: QueueSnapshot | None, others: dict[str, InfoSet], lead: tuple[InfoSet, float] | None
+                   ) -> str | None:
+        """Ask the controller whether the coming pass may begin (:meth:`ZoneController.admit`), from
+        braking distance + ``entry_look_m`` before the entry on; None: go (and do not ask again).
+
+        Why the car asks before the entry: the seed's problem inside the control zone has v >= v_min
+        as a hard bound, so a car that would have to stop there (its separation from the car ahead
+        in the queue is not reachable within v_min, or that car has not even announced t_m) is
+        better held on the road, where stopping is allowed, than let in to stop (issue 11: dense
+        sweeps). Predicted entry, for a car that goes now: up to v_cruise at u_max over what is left
+        (:func:`crossing_time`), v_i(t_i^0) at least v_min."""
+        prm, st = self.params, self.state
+        b = prm.bounds
+        v = max(v_ref_mps, 0.0)
+        to_entry = -pos.p_m
+        if to_entry > v * v / (2.0 * -b.u_min_mps2) + prm.entry_look_m + self._entry_gap_m():
+            return None  # too far to decide: follow the road, ask later (not admitted yet)
+        # entry predicted for a car that goes now: up to v_cruise at u_max over what is left
+        v_road = max(prm.v_cruise_mps, v)
+        v_e = max(min(math.sqrt(v * v + 2.0 * b.u_max_mps2 * to_entry), v_road), b.v_min_mps)
+        t_e = now_s + crossing_time(to_entry, v, b.u_max_mps2, v_road)
+        ctx = ZoneContext(self.car_id, self.road_id, self.lane, now_s, self._ref_t_s, pos, v_ref_mps, p_est_m,
+                          v_est_mps, Pass(t_e, v_e, 0.0), queue, MappingProxyType(others), lead, st.share,
+                          st.mode, prm, st.counters, self._loop_m)
+        wait = self.controller.admit(ctx)
+        if wait is None:
+            st.admitted = True
+        return wait
+
+    def _entry_gap_m(self) -> float:
+        """Where a car told to wait stops before the entry: far enough back (v_cruise^2 / (2 u_max))
+        that, once admitted, it enters at road speed as the seed's cars do — a car entering from
+        rest would, by the recursion's cruise term t_i^0 + L/v_i(t_i^0), crawl through the zone."""
+        prm = self.params
+        return max(prm.entry_gap_m, prm.v_cruise_mps ** 2 / (2.0 * prm.bounds.u_max_mps2))
 
     def _reset(self, zone_id: str) -> None:
         counters = self.state.counters

@@ -107,6 +107,7 @@ class ZoneContext:
     mode: str  # the car's mode now: the last decision's, or "brake" / "hold_lateral" after a monitor
     params: MergeParams  # the car's bounds, v_srz, delta, margins (config [limits], [idm], [merging])
     counters: dict[str, int]  # add to these: telemetry reports them as merge_<name>
+    road_length_m: float | None = None  # the length of this car's road when it is a loop (None: not a loop)
 
     @property
     def zone(self) -> MergingZone:
@@ -149,6 +150,10 @@ class ZoneController:
     #: the reference stays within [u_min, u_max] x [v_min, v_max] in the control zone; the sweep
     #: counts a bound violation of such a controller as a failure
     promises_bounds: ClassVar[bool] = False
+    #: how the car follows the road outside the zones (the car does it, not the plugin): "idm"
+    #: (the seed's human baseline model, §IV) or "delta" (the seed's rear-end gap delta at any
+    #: speed, :func:`pi_runtime.merging.delta_follow_accel`: the original UDSSC following gap)
+    road_following: ClassVar[str] = "idm"
 
     def __init__(self, params: Any = None) -> None:
         self.params = self.Params() if params is None else params
@@ -156,6 +161,14 @@ class ZoneController:
     def decide(self, ctx: ZoneContext, memo: Any) -> Decision:
         """One decision, in the control zone or the merging zone."""
         raise NotImplementedError
+
+    def admit(self, ctx: ZoneContext) -> str | None:
+        """Admission to the control zone, asked by the car while it can still stop before the entry
+        (``ctx.pos`` is in the approach, ``ctx.entry`` the predicted t_i^0 and v_i(t_i^0)): None to
+        enter, or why to wait (the car then stops just short of the entry, outside the control zone,
+        and asks again every tick). Once it has said None for a pass it is not asked again.
+        The default admits every car: the seed's cars enter at road speed."""
+        return None
 
     def interrupt(self, memo: Any) -> None:
         """The car overrode the plan (a monitor braked or held it, it was stopped and restarted, its

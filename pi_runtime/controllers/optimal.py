@@ -7,6 +7,14 @@ later if a bound would be active (:func:`pi_runtime.merging.plan_profile`). With
 the predecessor's t_m it yields (plans a stop before the merging zone); with no bounded arc left
 it holds until its separation time and then proceeds at up to u_max, announcing its real t_m and
 exit t_f. In the merging zone it keeps v_srz (Assumption 1).
+
+A pass that began inside the merging zone announces a t_m and its exit, so the cars queued
+behind it can plan (issue 11). Two opt-ins of ``[controllers.optimal]`` (off by default, see
+:meth:`OptimalController.admit`): ``admission`` — before the control zone the car admits itself
+only into a problem it can solve within the bounds (its queue predecessor has announced t_m, the
+separation is reachable within v_min, the road beyond the merging zone has room) and otherwise
+waits on the road; ``road_following = "delta"`` — on the road it follows at the rear-end gap delta
+instead of IDM's time headway (:func:`pi_runtime.merging.delta_follow_accel`).
 """
 
 from __future__ import annotations
@@ -26,6 +34,12 @@ from pi_runtime.merging import (
 )
 from protocol.zenoh_v1 import QueueEntry
 
+ADMIT_SLACK_S = 0.5  # admission keeps this much of the recursion's v_min slack for the entry prediction
+ROOM_MARGIN_M = 0.05  # admission: the car ahead must be stopped this far beyond L + S + delta
+ROOM_GAP_M = 0.03  # admission: what a stopped car takes beyond delta (following margin, tracking)
+ROOM_FRESH_ZONE_S = 0.25  # admission: Y of a car in a zone (50 Hz) older than this is not evidence of a stop
+ROOM_FRESH_ROAD_S = 1.5  # ... of a car on the road (1 Hz, relayed by the 2 Hz digest)
+
 
 @dataclass(frozen=True)
 class OptimalParams:
@@ -33,12 +47,23 @@ class OptimalParams:
 
     max_extra_s: float = 60.0  # re-timing moves t_m at most this much later
     grid: int = 240  # geometric grid cells of the re-timing scan (then bisection to 1 µs)
+    # opt-in (issue 11, measured in dense sweeps; off by default, see OptimalController.admit):
+    admission: bool = False  # wait on the road when the control zone would make the car stop
+    road_following: str = "idm"  # "idm" or "delta" (pi_runtime.merging.delta_follow_accel)
 
     def __post_init__(self) -> None:
         if not 0 < self.max_extra_s <= 600:
             raise ValueError(f"max_extra_s must be in (0, 600] s, got {self.max_extra_s}")
         if not 1 <= self.grid <= 10_000:
             raise ValueError(f"grid must be in [1, 10000], got {self.grid}")
+        _check_opt_in(self.admission, self.road_following)
+
+
+def _check_opt_in(admission: object, road_following: object) -> None:
+    if not isinstance(admission, bool):
+        raise ValueError(f"admission must be true or false, got {admission!r}")
+    if road_following not in ("idm", "delta"):
+        raise ValueError(f"road_following must be 'idm' or 'delta', got {road_following!r}")
 
 
 @dataclass
@@ -59,15 +84,128 @@ class OptimalController(ZoneController):
     Memo = OptimalMemo
     promises_bounds = True
 
+    def __init__(self, params: object = None) -> None:
+        super().__init__(params)
+        # how the car follows the road outside the zones: the opt-in of the parameters
+        self.road_following = getattr(self.params, "road_following", "idm")
+
     def decide(self, ctx: ZoneContext, memo: OptimalMemo) -> Decision:
         if ctx.pos.region == "merge":
+            if ctx.share.t_m_s <= 0:
+                return self._inside_without_plan(ctx)
             if ctx.share.t_f_s > 0:  # proceeding: keep to the exit time announced in Y_i
                 return Decision(self._accelerate_to_srz(ctx, ctx.v_mps), mode="merge")
             return Decision(toward_accel(ctx.v_mps, ctx.params.v_srz_mps, ctx.params.bounds), mode="merge")
         return self._control(ctx, memo)
 
+    def _inside_without_plan(self, ctx: ZoneContext) -> Decision:
+        """A pass that began inside the merging zone (a car started there): there is no t_i^m to
+        plan, but the car holds a place in the queue, and its follower waits for its Y_i to carry a
+        t_m (``wait_pred``) — without one it would wait until this car has left the queue, and behind
+        it every car of the queue (issue 11: the 35-car run's main-road cars stopped in the control
+        zone). So announce what is true: its merging-zone entry is now (it is inside), its exit is
+        when accelerating at up to u_max to v_srz gets it out (``crossing_time``), and its arc was
+        not a feasible plan of the recursion (feasible = False)."""
+        prm, b = ctx.params, ctx.params.bounds
+        entry = ctx.own_entry()
+        v = max(ctx.v_mps, 0.0)
+        rest_m = max(ctx.zone.control_length_m + ctx.zone.length_m - ctx.pos.p_m, 0.0)
+        t_f = ctx.now_s + crossing_time(rest_m, v, b.u_max_mps2, prm.v_srz_mps)
+        share = Share(entry.i if entry else 0, entry.j if entry else 0, ctx.now_s, max(t_f, ctx.now_s + 1e-3), False)
+        return Decision(self._accelerate_to_srz(ctx, v), share=share, mode="merge",
+                        reason="the pass began inside the merging zone: crossing at up to u_max, exit announced")
+
     def interrupt(self, memo: OptimalMemo) -> None:
         memo.plan = None
+
+    def admit(self, ctx: ZoneContext) -> str | None:
+        """Enter the control zone only into a feasible problem (seed §III.B): the car that will be
+        its predecessor — the last one in the coordinator's queue — has announced t_m, the
+        recursion from the predicted entry meets the separation within v_min (with ADMIT_SLACK_S
+        to spare for the prediction), and a bounded arc reaches (L, v_srz) at that t_m. Otherwise
+        wait before the entry, where stopping does not break the zone's v >= v_min; the wait ends
+        because the predecessor's t_m is fixed and time passes (t_i^0 + L/v_min grows).
+
+        Opt-in (``admission = true``), not the default: in the randomized sweep (issue 11) it
+        removed the stops in the zone where the loop had room, but on loops packed at delta it
+        traded them for runs that did not finish within their time cap, and with it one 35-car run
+        showed a lateral conflict (the lateral monitor's known blind spot: a car that brakes at the
+        very end of the merging zone for its own road's traffic). Cars outside the zones publish
+        Y at 1 Hz, so what it sees of the road beyond the merging zone is up to a second old."""
+        if not getattr(self.params, "admission", False):
+            return None
+        room = self._no_room(ctx)
+        if room:
+            return room
+        q = ctx.queue
+        if q is None or q.zone_id != ctx.zone.id:
+            return None  # no queue known: nothing to wait for (inside, the car waits for it)
+        ahead = [e for e in q.entries if e.car_id != ctx.car_id]
+        if not ahead:
+            return None
+        last = max(ahead, key=lambda e: e.i)
+        info = ctx.infos.get(last.car_id)
+        if info is None or info.t_m_s <= 0.0:
+            return f"waiting before the control zone for Y of {last.car_id}, the last car in the queue"
+        prm, b, pas = ctx.params, ctx.params.bounds, ctx.entry
+        big_l = ctx.zone.control_length_m
+        same = last.road == ctx.road_id
+        mt = merge_time(pas.t0_s, pas.v0_mps, big_l, prm.v_srz_mps, b.v_min_mps, b.v_max_mps,
+                        pred_t_m_s=info.t_m_s, same_road=same, delta_m=prm.delta_m, zone_length_m=ctx.zone.length_m,
+                        margin_s=prm.separation_margin_s, u_max_mps2=b.u_max_mps2, pred_t_f_s=info.t_f_s)
+        slowest = pas.t0_s + big_l / b.v_min_mps if b.v_min_mps > 0 else float("inf")
+        if mt.t_sep_s is not None and mt.t_sep_s > slowest - ADMIT_SLACK_S:
+            return (f"waiting before the control zone: the separation from {last.car_id} needs t_m >= "
+                    f"{mt.t_sep_s:.2f} s, v_min allows {slowest:.2f} s from an entry now")
+        if plan_profile(big_l, pas.v0_mps, prm.v_srz_mps, max(mt.t_m_s - pas.t0_s, 1e-3), b,
+                        max_extra_s=self.params.max_extra_s, grid=self.params.grid) is None:
+            return f"waiting before the control zone: no bounded arc to t_m = {mt.t_m_s:.2f} s from an entry now"
+        return None
+
+    @staticmethod
+    def _no_room(ctx: ZoneContext) -> str:
+        """Why not to enter now for lack of room (empty: there is room): "do not enter the box unless
+        you can leave it". A car of this road ahead is stopped (below v_min) so close that this car,
+        queued behind it and the k - 1 cars between at delta + ROOM_GAP_M each, would stop short of
+        L + S + ROOM_MARGIN_M, i.e. in the control or merging zone; or a car of the other road is
+        stopped in the merging zone. Dense loops: the cars that merged first come round onto the
+        tail of the queue and stop there; measured, the cars let in behind them stopped in the zone
+        (monitor brakes below v_min, the merging zone held against the other road).
+
+        Not asked on a loop too full to ever leave that room (its cars at delta + ROOM_GAP_M each,
+        plus L + S + delta, exceed the loop): waiting would be a circular wait behind its own tail."""
+        prm, zone = ctx.params, ctx.zone
+        need = zone.control_length_m + zone.length_m + ROOM_MARGIN_M
+        v_min = prm.bounds.v_min_mps
+        if ctx.lead is not None and ctx.lead[0].road != ctx.road_id and ctx.lead[0].v_mps < v_min:
+            return f"waiting before the control zone: {ctx.lead[0].car_id} is stopped in the merging zone"
+        mine = [o for o in ctx.infos.values() if o.road == ctx.road_id and o.lane == ctx.lane]
+        loop = ctx.road_length_m
+        step = prm.delta_m + ROOM_GAP_M
+        if loop is not None and (1 + len(mine)) * step + need > loop:
+            return ""
+        p = ctx.pos.p_m
+        lead_id = ctx.lead[0].car_id if ctx.lead is not None else ""
+        ahead = []
+        for o in mine:
+            if o.zone_id != zone.id:
+                continue
+            # only what is known: the car ahead comes at full rate; another car's Y older than its
+            # rate (a digest's, or one the car's silence rule has turned into a stopped obstacle)
+            # says nothing about whether it is stopped now
+            age = ctx.now_s - o.t_s
+            if o.car_id != lead_id and age > (ROOM_FRESH_ZONE_S if o.region in ("control", "merge")
+                                              else ROOM_FRESH_ROAD_S):
+                continue
+            d = (o.p_m - p) % loop if loop is not None else o.p_m - p
+            if d > 0:
+                ahead.append((d, o))
+        ahead.sort(key=lambda x: x[0])
+        for k, (d, o) in enumerate(ahead, 1):
+            if max(o.v_mps, 0.0) < v_min and p + d - k * step < need:
+                return (f"waiting before the control zone: {o.car_id} is stopped {d:.2f} m ahead, "
+                        f"no room to clear the merging zone")
+        return ""
 
     # ------------------------------------------------------------------ the steps a subclass may change
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pi_runtime.controllers.api import ZoneContext
-from pi_runtime.controllers.optimal import OptimalController, OptimalMemo
+from pi_runtime.controllers.optimal import OptimalController, OptimalMemo, _check_opt_in
 from pi_runtime.merging import Bounds, MergeTime, Plan, Profile, plan_profile, unconstrained_profile
 from protocol.zenoh_v1 import InfoSet
 
@@ -48,8 +48,11 @@ class TimeOptimalParams:
     rear_end_samples: int = 40  # points of the arc checked against the car ahead
     max_extra_s: float = 60.0  # the search for t_m ends this far after its lower bound
     grid: int = 240  # geometric grid cells of that search (then bisection to 1 µs)
+    admission: bool = False  # opt-in, as ``optimal``'s (OptimalController.admit)
+    road_following: str = "idm"  # "idm" or "delta", as ``optimal``'s
 
     def __post_init__(self) -> None:
+        _check_opt_in(self.admission, self.road_following)
         if not (math.isfinite(self.rear_end_margin_m) and 0 <= self.rear_end_margin_m < 0.5):
             raise ValueError(f"rear_end_margin_m must be in [0, 0.5) m, got {self.rear_end_margin_m}"
                              + (" (did you pass centimetres?)" if self.rear_end_margin_m >= 0.5 else ""))

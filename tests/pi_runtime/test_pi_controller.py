@@ -155,3 +155,16 @@ def test_that_a_digest_entry_is_not_taken_for_a_silent_car_before_its_period_has
     # x1 (in the control zone) is not of interest: seen through the digest, 0.98 s old Y + 0.5 s period
     assert car._fresh_infos(1.4)["x1"].v_mps == 0.2
     assert car._fresh_infos(1.9)["x1"].v_mps == 0.0  # older than 0.3 s + the digest's 0.5 s: silent
+
+
+def test_that_a_car_no_longer_of_interest_is_not_taken_for_silent_before_the_next_digest() -> None:
+    """Its last full-rate Y stands until the digest (every period_s) brings a newer one: read as
+    stopped 0.3 s after it, the car ahead would brake for a moving car."""
+    car = CarController(CFG)
+    car.tick(CarInputs(1.0, LINK, poses=[pose(1.0)], digests=[z.InfoDigest(0.99, 0.5, tuple(_fleet(0.98)))]))
+    assert "s9" in (car.info_interest or ())
+    back = _info("s9", 1.01, "secondary", "control", 0.3)  # it backed off: 0.7 m before the merging zone
+    car.tick(CarInputs(1.02, LINK, poses=[pose(1.02)], infos=[back]))
+    assert "s9" not in (car.info_interest or ())
+    assert car._fresh_infos(1.5)["s9"].v_mps == 0.2  # 0.49 s old: within 0.3 s + the digest's period
+    assert car._fresh_infos(1.9)["s9"].v_mps == 0.0  # and silent after that

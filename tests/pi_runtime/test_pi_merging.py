@@ -24,7 +24,7 @@ from pi_runtime.merging import (
     within_bounds,
     zone_pos,
 )
-from protocol.citymap import load_map
+from protocol.citymap import CityMap, ZonePos, load_map
 from protocol.zenoh_v1 import InfoSet, QueueEntry, QueueSnapshot
 
 L, S, V_SRZ, DELTA = 1.0, 0.4, 0.2, 0.3
@@ -341,3 +341,130 @@ def test_that_a_conflicting_follower_waits_for_the_announced_exit() -> None:
                          zone_length_m=S, pred_t_f_s=12.0 + S / V_SRZ)
     assert late_exit.t_m_s == pytest.approx(16.0)
     assert on_time.t_m_s == pytest.approx(max(12.0 + S / V_SRZ, 10.0 + L / 0.2))
+
+
+def test_that_a_car_started_inside_the_merging_zone_announces_t_m_so_its_follower_plans() -> None:
+    # issue 11, the 35-car run: m26 started in the merging zone, took queue place 1 and never
+    # announced a t_m; m1 behind it waited ("wait_pred") in the control zone until m26 left the queue
+    cmap = load_map("merge")
+    zone = cmap.merging_zones[0]
+    q = QueueSnapshot("merge1", 1.0, 1, (QueueEntry("a", 1, 1, "main", 1.0), QueueEntry("b", 2, 1, "main", 1.0)))
+    inside = MergeController("a", cmap, "main", 0, params())
+    pos_a = zone_pos(cmap, "main", zone.entry_for("main").merge_start_m + 0.1)
+    assert pos_a is not None and pos_a.region == "merge"
+    inside.step(1.0, pos_a, 0.0, pos_a.p_m, 0.0, q, {})
+    y_a = inside.info(1.0, pos_a, pos_a.p_m, 0.0)
+    assert y_a.queue_i == 1 and y_a.t_m_s > 0
+    assert y_a.t_f_s > 1.0 + (S - 0.1) / V_SRZ  # from rest it crosses slower than v_srz, and says so
+    assert y_a.feasible is False
+    follower = MergeController("b", cmap, "main", 0, params())
+    pos_b = zone_pos(cmap, "main", 0.5 + 0.2)
+    follower.step(1.02, pos_b, 0.2, pos_b.p_m, 0.2, q, {"a": y_a})
+    assert follower.state.mode == "profile"
+    assert follower.state.t_m_s >= y_a.t_m_s + DELTA / V_SRZ - 1e-9
+
+
+def opted_in() -> MergeParams:
+    """``optimal`` with issue 11's opt-ins: admission before the control zone, delta following."""
+    from pi_runtime.controllers.optimal import OptimalParams
+
+    return MergeParams(v_srz_mps=V_SRZ, v_cruise_mps=0.2, delta_m=DELTA, bounds=BOUNDS, idm=IdmParams(),
+                       controller="optimal", controller_params=OptimalParams(admission=True, road_following="delta"))
+
+
+def test_that_delta_following_keeps_a_platoon_at_delta_moving_where_idm_brakes() -> None:
+    # issue 11, dense sweeps: approaches packed at delta = 0.3 m; IDM (1 s headway) slowed such a
+    # platoon to a crawl, the cars that had merged came round onto its tail and the stop travelled
+    # back into the zones
+    from pi_runtime.merging import delta_follow_accel, follow_accel, safe_gap_m
+
+    prm = params()
+    lead = (info("a", "main", "approach", -0.5, 0.2), DELTA + 0.03)
+    assert follow_accel(prm, 0.2, 0.2, lead) < -0.1  # IDM: brake hard at road speed 0.33 m behind
+    assert delta_follow_accel(prm, 0.2, 0.2, lead) == pytest.approx(0.0, abs=1e-9)  # delta: keep going
+    # a stopped car ahead: slow down before the rear-end monitor's safe gap, come to rest before delta
+    stopped = (info("a", "main", "approach", -0.5, 0.0), 0.6)
+    assert delta_follow_accel(prm, 0.3, 0.2, stopped) < 0
+    at_rest = (info("a", "main", "approach", -0.5, 0.0), DELTA + 0.01)
+    assert delta_follow_accel(prm, 0.0, 0.2, at_rest) == 0.0
+    # ... and the speed it drives toward never needs more than the safe gap
+    for gap in (0.35, 0.5, 0.8):
+        for vl in (0.0, 0.1, 0.2):
+            u = delta_follow_accel(prm, 0.0, 0.4, (info("a", "main", "approach", 0.0, vl), gap))
+            v_target = 0.5 * u  # toward_accel's 0.5 s time constant, below u_max
+            if u < BOUNDS.u_max_mps2:
+                assert safe_gap_m(v_target, vl, DELTA, BOUNDS.u_min_mps2, prm.reaction_s) <= gap + 1e-9
+
+
+def test_that_an_optimal_car_opted_in_follows_at_delta_on_the_road_and_by_default_keeps_idm() -> None:
+    cmap = load_map("merge")
+    pos = zone_pos(cmap, "main", 0.0)  # approach, 0.5 m before the control zone
+    ahead = {"a": info("a", "main", "approach", pos.p_m + DELTA + 0.03, 0.2)}
+    opt = MergeController("b", cmap, "main", 0, opted_in())
+    assert opt.step(10.0, pos, 0.2, pos.p_m, 0.2, None, ahead).u_mps2 == pytest.approx(0.0, abs=1e-9)
+    for default in (params(), params("baseline")):
+        mc = MergeController("b", cmap, "main", 0, default)
+        assert mc.step(10.0, pos, 0.2, pos.p_m, 0.2, None, ahead).u_mps2 < -0.1
+    with pytest.raises(ValueError, match="road_following"):
+        from pi_runtime.controllers.optimal import OptimalParams
+
+        OptimalParams(road_following="tailgate")
+
+
+def _at_entry(cmap: CityMap, road: str, before_m: float) -> ZonePos:
+    zone = cmap.merging_zones[0]
+    return zone_pos(cmap, road, zone.entry_for(road).merge_start_m - L - before_m)
+
+
+def test_that_a_car_waits_before_the_control_zone_until_the_last_car_in_the_queue_has_announced_t_m() -> None:
+    # issue 11: cars waited inside the control zone ("wait_pred", then yields) for the Y of the car
+    # ahead in the queue, below v_min; now they wait on the road, where stopping is allowed
+    cmap = load_map("merge")
+    q = QueueSnapshot("merge1", 10.0, 1, (QueueEntry("a", 1, 1, "main", 9.0),))
+    mc = MergeController("b", cmap, "main", 0, opted_in())
+    pos = _at_entry(cmap, "main", 0.12)
+    out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.4, 0.2, t_m=0.0)})
+    assert mc.state.mode == "wait_entry" and "a" in mc.state.reason
+    assert out.u_mps2 < 0 and pos.p_m + 0.2**2 / (2 * -out.u_mps2) <= 0.0  # it stops short of the entry
+    # the car ahead announces a t_m the recursion can meet: admitted, and not asked again
+    out = mc.step(10.02, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.4, 0.2, t_m=13.0)})
+    assert mc.state.mode == "follow" and mc.state.admitted and out.u_mps2 >= 0
+    mc.step(10.04, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.4, 0.2, t_m=0.0)})
+    assert mc.state.mode == "follow"
+
+
+def test_that_a_car_waits_before_the_control_zone_while_its_separation_is_beyond_v_min() -> None:
+    cmap = load_map("merge")
+    q = QueueSnapshot("merge1", 10.0, 1, (QueueEntry("s1", 1, 1, "secondary", 9.0),))
+    late = {"s1": info("s1", "secondary", "control", 0.1, 0.05, t_m=40.0)}  # 40 + S/v_srz > 10 + L/v_min
+    mc = MergeController("m1", cmap, "main", 0, opted_in())
+    pos = _at_entry(cmap, "main", 0.1)
+    mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, late)
+    assert mc.state.mode == "wait_entry" and "separation" in mc.state.reason
+    # the wait ends: later, an entry meets the separation within v_min
+    mc.step(32.0, pos, 0.0, pos.p_m, 0.0, q, late)
+    assert mc.state.mode == "follow" and mc.state.admitted
+
+
+def test_that_a_car_does_not_enter_when_a_stopped_car_ahead_leaves_it_no_room_to_clear_the_merging_zone() -> None:
+    cmap = load_map("merge")
+    q = QueueSnapshot("merge1", 10.0, 1, (QueueEntry("a", 1, 1, "main", 9.0),))
+    pos = _at_entry(cmap, "main", 0.12)
+    mc = MergeController("b", cmap, "main", 0, opted_in())
+    stuck = {"a": info("a", "main", "merge", L + 0.2, 0.0, t_m=9.5)}  # stopped inside the merging zone
+    mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, stuck)
+    assert mc.state.mode == "wait_entry" and "no room" in mc.state.reason
+    # the same car beyond the merging zone with room behind it for us: enter
+    gone = {"a": info("a", "main", "exit", L + S + DELTA + 0.2, 0.0, t_m=9.5)}
+    mc.step(10.02, pos, 0.2, pos.p_m, 0.2, q, gone)
+    assert mc.state.mode == "follow" and mc.state.admitted
+
+
+def test_that_without_the_opt_in_no_car_is_held_before_the_control_zone() -> None:
+    cmap = load_map("merge")
+    q = QueueSnapshot("merge1", 10.0, 1, (QueueEntry("a", 1, 1, "main", 9.0),))
+    for prm in (params("baseline"), params("optimal"), params("time_optimal")):
+        mc = MergeController("b", cmap, "main", 0, prm)
+        pos = _at_entry(cmap, "main", 0.12)
+        mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.4, 0.2, t_m=0.0)})
+        assert mc.state.mode == "follow", prm.controller

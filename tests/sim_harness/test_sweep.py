@@ -313,3 +313,18 @@ def test_the_dask_backend_gives_the_same_rows_on_a_local_two_worker_cluster(tiny
     assert _comparable(rows) == _comparable(local)  # run 1 regenerated alone, and a seed fixes the run
     failures = sorted((out / "failures").glob("*.toml")) if (out / "failures").is_dir() else []
     assert rc == (3 if failures else 0)
+
+
+@pytest.mark.slow
+def test_that_a_dense_small_scenario_passes_the_sweeps_criteria_with_the_optimal_controllers_opt_ins() -> None:
+    """Issue 11's dense class, small: 6 + 4 cars packed at delta = 0.3 m, fast engine. By default
+    an optimal car enters its control zone behind a crawling IDM platoon and its reference falls
+    below v_min there (one bound violation); with ``[controllers.optimal]`` admission and delta
+    following it waits on the road instead, and the run passes."""
+    sc = (load_scenario("merge").with_cars(6, 4).with_spacing(0.3)
+          .with_car("controllers", optimal={"admission": True, "road_following": "delta"}))
+    res = sweep.run_task(Task(0, "optimal", ENGINE, sc))
+    row = {"run": 0, "controller": "optimal", "error": res["error"], "promises_bounds": True, **res["metrics"]}
+    assert failure_reasons(row) == [], row
+    assert row["collisions"] == 0 and row["lateral_conflicts"] == 0
+    assert row["bound_violations"] == 0 and row["stalls"] == 0 and row["all_merged"] is True
