@@ -70,9 +70,15 @@ def runtime_quota() -> list[Result]:
         capped = run_car_in_loop(sc, car_id="m1", controller="optimal", out_dir=Path(tmp) / "quota",
                                  duration_s=30.0, cpu_quota=0.1)["car_in_loop"]
     lag = f"engine lag p99 {free['engine_lag_p99_ms']} / {capped['engine_lag_p99_ms']} ms"
-    out.append(Result("runtime.car_cpu_35_cars", free["car_cpu_per_wall_s"], "core", 0.02,
-                      QUOTA_CMD.replace(" --cpu-quota 0.1", ""),
+    free_cmd = QUOTA_CMD.replace(" --cpu-quota 0.1", "")
+    out.append(Result("runtime.car_cpu_35_cars", free["car_cpu_per_wall_s"], "core", 0.02, free_cmd,
                       f"one car process, 35 cars, {free['measured_wall_s']} s wall; {lag}"))
+    # where it goes: the loop's thread (the tick, the Zenoh samples it takes, publishing, serial writes),
+    # Zenoh's own threads (receive, transmit, application pools), the rest (the serial reader thread)
+    for kind, what in (("main", "the car's loop thread"), ("zenoh", "Zenoh's runtime threads"),
+                       ("other", "the serial reader and other threads")):
+        out.append(Result(f"runtime.car_cpu_35_cars_{kind}", free["car_cpu_per_wall_s_by_thread"][kind], "core",
+                          0.02, free_cmd, f"{what} (limit: the whole car's budget)"))
     out.append(Result("runtime.quota_missed_ticks", capped["missed_ticks"], "ticks", 0.0, QUOTA_CMD,
                       f"of {capped['expected_ticks']} ticks, quota 10 % of a core: throttled in "
                       f"{capped['throttled_periods']} of {capped['periods']} periods; {lag}"))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -20,7 +21,7 @@ from pi_runtime.calibrate import CalibratedService
 from pi_runtime.config import CarConfig, ConfigError, load_config
 from pi_runtime.link import FirmwareLink, LinkParams, PySerialTransport, wheels_message
 from pi_runtime.sdnotify import notify
-from pi_runtime.service import ZenohIO, build_id_of
+from pi_runtime.service import CAR_ZENOH_RUNTIME, ZenohIO, build_id_of
 from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
 
@@ -182,6 +183,8 @@ def run(cfg: CarConfig, stop: threading.Event | None = None, *, flasher: Flasher
     """Run one car until ``stop`` is set (or SIGTERM); returns the exit code (``flasher``: what
     firmware.auto_flash calls, :func:`pi_runtime.flash.flash` by default)."""
     stop = stop or threading.Event()
+    # one worker per Zenoh pool (service.CAR_ZENOH_RUNTIME: why), before the first session opens
+    os.environ.setdefault("ZENOH_RUNTIME", CAR_ZENOH_RUNTIME)
     try:
         check_startup(cfg)
     except StartupError as exc:

@@ -29,7 +29,6 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import update as kf_update
 
 from pi_runtime.config import EstimatorConfig
 
@@ -141,6 +140,10 @@ def _update_odom(x: State, p: Cov, zv: float, zw: float, r: tuple[float, float])
     s00 = p33 + r[0]
     d11 = p44 + r[1] - (p34 * p34 / s00 if s00 > 0.0 else 0.0)
     if not (s00 > 0.0 and d11 > 0.0):
+        # imported here: filterpy imports scipy.stats, seconds of a Pi 3's start-up and tens of MB, for
+        # a fallback a sound filter never takes
+        from filterpy.kalman import update as kf_update
+
         xa, pa = kf_update(np.array(x).reshape(5, 1), cov_to_array(p), np.array([[zv], [zw]]), np.diag(r), _H_ODOM)
         return tuple(xa[:, 0].tolist()), cov_from_array(pa)
     i00 = 1.0 / math.sqrt(s00)

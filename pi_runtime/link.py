@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import select
 import threading
 import time
 from collections import Counter
@@ -105,17 +107,40 @@ class PySerialTransport:
 
         self._serial_exc = serial.SerialException
         self._ser = serial.Serial(port, baud, timeout=timeout_s, write_timeout=0.2, exclusive=True)
+        self._timeout_s = timeout_s
 
     def read(self, max_bytes: int) -> bytes:
+        """What has arrived, up to max_bytes, in one select and one read of the descriptor (pyserial's
+        read of one byte, then of ``in_waiting``, took two of each and its own Python per frame: a
+        fifth of the car's CPU at 100 frames a second). Readable but empty is a device gone, as in
+        pyserial."""
         try:
-            data = self._ser.read(max(1, min(max_bytes, self._ser.in_waiting or 1)))
+            fd = self._ser.fileno()
+            if not select.select([fd], [], [], self._timeout_s)[0]:
+                return b""
+            data = os.read(fd, max(1, max_bytes))
+        except (InterruptedError, BlockingIOError):  # a signal, or a byte another reader took: nothing yet
+            return b""
         except self._serial_exc as exc:
             raise OSError(str(exc)) from exc
-        return bytes(data)
+        if not data:
+            raise OSError("the device reports data to read but returned none (unplugged?)")
+        return data
 
     def write(self, data: bytes) -> int:
+        """One write of the descriptor (non-blocking: pyserial opens it so), which takes a frame whole;
+        what it could not take goes through pyserial's write and its write timeout (pyserial's own
+        Python around every write was a tenth of the car's tick)."""
         try:
-            return int(self._ser.write(data) or 0)
+            done = os.write(self._ser.fileno(), data)
+        except (BlockingIOError, InterruptedError):
+            done = 0
+        except self._serial_exc as exc:
+            raise OSError(str(exc)) from exc
+        if done >= len(data):
+            return done
+        try:
+            return done + int(self._ser.write(data[done:]) or 0)
         except self._serial_exc as exc:
             raise OSError(str(exc)) from exc
 
@@ -187,6 +212,7 @@ class FirmwareLink:
         self.decoder = StreamDecoder()
         self.state = "closed"  # closed | connecting | connected | incompatible
         self.hello: Hello | None = None
+        self._fw_version: tuple[Hello | None, str] = (None, "")  # (the hello, its version string)
         self.incompatible_message = ""
         self.telemetry: Telemetry | None = None
         self.telemetry_rx_s = -1.0
@@ -586,8 +612,14 @@ class FirmwareLink:
 
     @property
     def fw_version(self) -> str:
+        """The firmware's version from its hello ("" before one); formatted once per hello (asked every tick)."""
         h = self.hello
-        return f"{h.fw_major}.{h.fw_minor}.{h.fw_patch}+{h.build_id:08x}" if h else ""
+        if h is None:
+            return ""
+        cached = self._fw_version
+        if cached[0] is not h:
+            cached = self._fw_version = (h, f"{h.fw_major}.{h.fw_minor}.{h.fw_patch}+{h.build_id:08x}")
+        return cached[1]
 
     def _dispatch(self, msg: Any) -> None:
         now = self._clock()

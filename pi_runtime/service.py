@@ -2,9 +2,11 @@
 
 The decision (estimator -> safety -> merging -> virtual robot -> tracking) is the controller's;
 this module only feeds it and acts on its outputs, so the in-process simulation engine runs the
-very same decision. :meth:`Service.tick` is one step at an injected time. Inputs arrive on
-Zenoh callbacks (decoded with :class:`DecodeStats`, never blocking) into small buffers; outputs
-go through a ``publish(key, bytes)`` function. Two clock modes:
+very same decision. :meth:`Service.tick` is one step at an injected time. Inputs go through the
+``on_*`` handlers (decoded with :class:`DecodeStats`, never blocking) into small buffers: on the
+wall clock :class:`ZenohIO` hands them the samples at the start of each tick (ring channels,
+polled on the tick's thread), in lockstep Zenoh's callbacks do; outputs go through a
+``publish(key, bytes)`` function. Two clock modes:
 
 * ``wall``: :meth:`Service.run_wall` ticks at ``rate_hz`` on ``time.time()`` (the motion-capture
   timestamps share that time base: chrony/NTP-synced Unix time).
@@ -138,6 +140,9 @@ class Service:
         # the car subscribes to); None: nobody follows it
         self.on_interest: Callable[[frozenset[str] | None], None] | None = None
         self._interest_told: frozenset[str] | bool | None = False
+        # called at the start of every tick, on the tick's thread, before the buffers are taken (ZenohIO,
+        # wall clock: hands over the samples received since the last tick; None: inputs come by callbacks)
+        self.poll: Callable[[], None] | None = None
         self.sim_clocks: queue.Queue[z.SimClock] = queue.Queue()
         self._last_ping_t = -math.inf
         self._sim_link_fresh = True
@@ -264,6 +269,12 @@ class Service:
 
     def tick(self, now_s: float) -> TickResult:
         """One control step at time ``now_s`` (wall or simulated): inputs -> controller -> outputs."""
+        if self.poll is not None:
+            try:
+                self.poll()
+            except Exception as exc:  # a receive failure must not stop the loop (the inputs go stale instead)
+                self.counters["poll_failed"] += 1
+                log.debug("taking the received samples failed: %s", exc)
         with self._lock:
             poses, self._poses = list(self._poses), deque(maxlen=64)
             fleet, self._fleet = list(self._fleet), deque(maxlen=16)
@@ -474,17 +485,48 @@ class Service:
         return acked
 
 
+# Zenoh's runtimes in a car process (the ZENOH_RUNTIME environment variable, read when the first session
+# opens: for `udssc car` to set, unless it is set, before it opens one): one worker thread in each pool. A
+# car's session carries a few hundred small samples a second; with the default pools every sample
+# woke threads of two pools on two cores, which cost more than receiving it (a subscriber of 286
+# samples a second: 0.032 of a core with the default pools, 0.020 with these, on this machine)
+CAR_ZENOH_RUNTIME = "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1))"
+
+# what a polled subscription (wall clock) keeps between two ticks: what the Service's buffers keep
+# (poses 64, fleet commands 16, the newest two information sets of one car); every car's information
+# sets (before the first digest: 35 cars at 50 Hz) and queue snapshots are cut at several ticks' worth
+RING_POSES = 64
+RING_QUEUES = 64
+RING_DIGESTS = 8
+RING_FLEET = 16
+RING_INFO_ONE_CAR = 2
+RING_INFO_ALL_CARS = 512
+
+
 class ZenohIO:
-    """The car's Zenoh edge: one client session, subscribers feeding a Service, publishers, liveliness."""
+    """The car's Zenoh edge: one client session, subscribers feeding a Service, publishers, liveliness.
+
+    On the wall clock every subscriber is a ring channel that :meth:`poll` empties at the start of
+    each tick, on the tick's thread: no Python runs on Zenoh's receive threads, and the car takes
+    the GIL once per tick instead of once per sample (with callbacks, 100 poses and ~150 information
+    sets a second kept Zenoh's receive threads at 0.04 of a core among 35 cars: twice the polled
+    cost, measured with sim_harness.car_in_loop). In lockstep (``sim``) the
+    subscribers are :func:`protocol.zenoh_v1.ordered` callbacks: the SimClock must not overtake
+    the samples published before it."""
 
     def __init__(self, cfg: CarConfig, session: Any) -> None:
         self.cfg = cfg
         self.session = session
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
+        self._polled: list[tuple[Any, Callable[[Any], None]]] = []  # (ring-channel subscriber, handler)
         self._info_subs: dict[str, Any] = {}  # key expression -> subscriber (information sets)
         self._svc: Service | None = None
         self.token: Any = None
+
+    @property
+    def polled(self) -> bool:
+        return self.cfg.service.clock == "wall"
 
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)
@@ -492,31 +534,57 @@ class ZenohIO:
             pub = self._pubs[key] = self.session.declare_publisher(key)
         pub.put(payload)
 
+    def _declare(self, key: str, fn: Callable[[Any], None], ring: int) -> Any:
+        """A subscriber handing each sample to ``fn``: polled from a ring of ``ring`` samples on the
+        wall clock, else an ordered() callback (in arrival order across subscribers)."""
+        if self.polled:
+            import zenoh
+
+            return self.session.declare_subscriber(key, zenoh.handlers.RingChannel(ring))
+        return self.session.declare_subscriber(key, z.ordered(fn))
+
     def attach(self, svc: Service) -> None:
         cfg = self.cfg
 
-        def sub(key: str, fn: Callable[[Any], None]) -> None:
-            # ordered(): in arrival order across subscribers, so a SimClock never overtakes the pose,
-            # queue and information sets published before it (protocol/zenoh_v1.py, lockstep)
-            self._subs.append(self.session.declare_subscriber(key, z.ordered(lambda s: fn(s.payload.to_bytes()))))
+        def sub(key: str, fn: Callable[[Any], None], ring: int) -> None:
+            s = self._declare(key, lambda sample: fn(sample.payload.to_bytes()), ring)
+            self._subs.append(s)
+            if self.polled:
+                self._polled.append((s, fn))
 
         self._svc = svc
-        sub(z.key_pose(cfg.id), svc.on_pose)
+        sub(z.key_pose(cfg.id), svc.on_pose, RING_POSES)
         for zone in svc.cmap.merging_zones:
             if zone.entry_for(cfg.map.road) is not None:
-                sub(z.key_queue(zone.id), svc.on_queue)
-        sub(z.KEY_INFO_DIGEST, svc.on_digest)
+                sub(z.key_queue(zone.id), svc.on_queue, RING_QUEUES)
+        sub(z.KEY_INFO_DIGEST, svc.on_digest, RING_DIGESTS)
         self.set_info_interest(None)
         if cfg.service.clock == "wall":
             # on the wall clock the car subscribes to the information sets it wants; in lockstep it
             # takes every car's (the choice of what to decode is made at the tick, the same in every
             # engine: a subscription declared during a step would race the samples of that step)
             svc.on_interest = self.set_info_interest
-        sub(z.key_fleet_cmd(cfg.id), svc.on_fleet)
-        sub(z.key_fleet_cmd(None), svc.on_fleet)
+            svc.poll = self.poll
+        sub(z.key_fleet_cmd(cfg.id), svc.on_fleet, RING_FLEET)
+        sub(z.key_fleet_cmd(None), svc.on_fleet, RING_FLEET)
         if cfg.service.clock == "sim":
-            sub(z.KEY_SIM_CLOCK_CARS, svc.on_sim_clock)
+            sub(z.KEY_SIM_CLOCK_CARS, svc.on_sim_clock, 1)
         self.token = self.session.liveliness().declare_token(z.key_liveliness(cfg.id))
+
+    def poll(self) -> None:
+        """Wall clock: hand the samples received since the last tick to the service, in order per
+        subscriber (the tick takes all of them at once: the order across subscribers does not matter)."""
+        for s, fn in self._polled:
+            while (sample := s.try_recv()) is not None:
+                fn(sample.payload.to_bytes())
+        for s in self._info_subs.values():
+            self._drain_infos(s)
+
+    def _drain_infos(self, s: Any) -> None:
+        svc = self._svc
+        assert svc is not None
+        while (sample := s.try_recv()) is not None:
+            svc.on_info(sample.payload.to_bytes(), str(sample.key_expr))
 
     def set_info_interest(self, cars: frozenset[str] | None) -> None:
         """Subscribe to the information sets of ``cars`` (None: of every car), and to no other."""
@@ -524,11 +592,15 @@ class ZenohIO:
         assert svc is not None, "attach() first"
         keys = {z.KEY_ALL_INFO} if cars is None else {z.key_info(c) for c in cars}
         for key in [k for k in self._info_subs if k not in keys]:
+            s = self._info_subs.pop(key)
             with contextlib.suppress(Exception):
-                self._info_subs.pop(key).undeclare()
+                if self.polled:  # what it received before is kept, as a callback would have kept it
+                    self._drain_infos(s)
+                s.undeclare()
         for key in sorted(keys - set(self._info_subs)):
-            self._info_subs[key] = self.session.declare_subscriber(
-                key, z.ordered(lambda s: svc.on_info(s.payload.to_bytes(), str(s.key_expr))))
+            ring = RING_INFO_ALL_CARS if cars is None else RING_INFO_ONE_CAR
+            self._info_subs[key] = self._declare(
+                key, lambda s: svc.on_info(s.payload.to_bytes(), str(s.key_expr)), ring)
 
     def publish_ready(self, ready: z.SimReady) -> None:
         self.publish(z.key_sim_ready(self.cfg.id), z.encode(ready))

@@ -542,6 +542,86 @@ def _from_dict(cls: type[T], data: Any) -> T:
     return obj
 
 
+_FAST: dict[type, Callable[[dict], Any]] = {}
+
+
+def _fast_check(tp: Any, meta: Mapping[str, Any], v: str, env: dict[str, Any]) -> str | None:
+    """A Python condition, true when the value named ``v`` passes the field's converter unchanged
+    (a stricter test is allowed: exact types only, so a float field holding a JSON integer fails it
+    and the strict path converts it); None: no inline test for this type."""
+    origin = get_origin(tp)
+    if origin is Literal:
+        name = f"_lit{len(env)}"
+        env[name] = get_args(tp)
+        return f"type({v}) is not bool and {v} in {name}"
+    if origin in (types.UnionType, typing.Union):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        inner = _fast_check(args[0], meta, v, env) if len(args) == 1 else None
+        if inner is None:
+            return None
+        return f"({v} is None or ({inner}))" if len(args) < len(get_args(tp)) else inner
+    lo, hi = meta.get("min"), meta.get("max")
+    bounds = "".join(f" and {v} {op} {b!r}" for op, b in ((">=", lo), ("<=", hi)) if b is not None)
+    if tp is bool:
+        return f"type({v}) is bool"
+    if tp is int:
+        return f"type({v}) is int" + bounds
+    if tp is float:
+        return f"type({v}) is float and _isfinite({v})" + bounds
+    if tp is str:
+        return f"type({v}) is str and len({v}) <= 256"
+    return None
+
+
+def _fast(cls: type) -> Callable[[dict], Any]:
+    """A decoder of ``cls`` generated once, for payloads that pass every check: the tests of the
+    converters of :func:`_compile`, inlined into one function (the converters' calls were most of a
+    decode; a car decodes hundreds of payloads a second, and a digest holds 34 information sets).
+    It returns None at the first doubt, and the strict path (:func:`_from_dict`) then decodes or
+    names the error: what is accepted, and every error, stays the strict path's."""
+    fn = _FAST.get(cls)
+    if fn is not None:
+        return fn
+    plan = _plan(cls)
+    hints = typing.get_type_hints(cls)
+    env: dict[str, Any] = {"_known": plan.known, "_isfinite": math.isfinite, "_new": object.__new__, "_cls": cls,
+                           "_Invalid": _Invalid}
+    lines = ["def fast(d):", "    if type(d) is not dict or not _known.issuperset(d):", "        return None"]
+    names = []
+    for k, f in enumerate(fields(cls)):
+        v, key = f"v{k}", repr(f.name)
+        names.append(f"{key}: {v}")
+        if f.default is not MISSING:
+            env[f"_def{k}"] = f.default
+            lines.append(f"    {v} = d.get({key}, _def{k})")
+            guard = f"if {key} in d and "
+        elif f.default_factory is not MISSING:
+            env[f"_fac{k}"] = f.default_factory
+            lines.append(f"    {v} = d[{key}] if {key} in d else _fac{k}()")
+            guard = f"if {key} in d and "
+        else:
+            lines += [f"    if {key} not in d:", "        return None", f"    {v} = d[{key}]"]
+            guard = "if "
+        tp = hints[f.name]
+        cond = _fast_check(tp, dict(f.metadata), v, env)
+        if cond is not None:
+            lines += [f"    {guard}not ({cond}):", "        return None"]
+            continue
+        item = get_args(tp)[0] if get_origin(tp) is tuple else None
+        if item is not None and is_dataclass(item):  # a tuple of payloads: each through its own fast decoder
+            env[f"_item{k}"] = _fast(item)  # type: ignore[arg-type]
+            lines += [f"    {guard}True:", f"        if type({v}) is not list:", "            return None",
+                      f"        {v} = tuple(map(_item{k}, {v}))", f"        if None in {v}:", "            return None"]
+            continue
+        env[f"_conv{k}"] = next(c for n, c, _ in plan.fields if n == f.name)  # the strict converter itself
+        lines += [f"    {guard}True:", "        try:", f"            {v} = _conv{k}({v})",
+                  "        except _Invalid:", "            return None"]
+    lines += ["    o = _new(_cls)", "    o.__dict__.update({" + ", ".join(names) + "})", "    return o"]
+    exec("\n".join(lines), env)  # generated from the type hints, as dataclasses does
+    fn = _FAST[cls] = env["fast"]
+    return fn
+
+
 def _loads(payload: bytes | bytearray | memoryview | str) -> Any:
     """JSON text -> Python values: orjson (a car decodes a few hundred payloads a second, and the
     json module's parse was a fifth of its tick), and for what orjson refuses the json module,
@@ -568,6 +648,9 @@ def decode(cls: type[T], payload: bytes | bytearray | memoryview | str) -> T:
     schema = data.get("schema")
     if schema != cls.SCHEMA:
         raise PayloadError("schema", f"schema {schema!r} is not {cls.SCHEMA!r}")
+    obj = _fast(cls)(data)
+    if obj is not None:
+        return obj
     try:
         return _from_dict(cls, data)
     except _Invalid as exc:

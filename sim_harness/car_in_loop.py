@@ -31,6 +31,7 @@ import copy
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -136,6 +137,27 @@ def process_cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process (all its threads) so far."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+_ZENOH_THREAD = re.compile(r"(rx|tx|app|net|acc)-\d+")
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds so far of a process's threads by kind: ``main`` (the car's loop), ``zenoh`` (the
+    Rust runtime's pools: receive, transmit, application, network, acceptor) and ``other`` (the
+    serial reader thread, the handshake, Zenoh's watchdog): where a car's CPU goes."""
+    out = {"main": 0.0, "zenoh": 0.0, "other": 0.0}
+    tick = os.sysconf("SC_CLK_TCK")
+    with contextlib.suppress(OSError):
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            try:
+                fields = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+                comm = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+            except OSError:  # the thread ended meanwhile
+                continue
+            kind = "main" if int(tid) == pid else "zenoh" if _ZENOH_THREAD.fullmatch(comm) else "other"
+            out[kind] += (int(fields[11]) + int(fields[12])) / tick
+    return out
 
 
 # ---------------------------------------------------------------------- the bridge to the real car
@@ -312,6 +334,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
     start_step: int | None = None
     lags: list[float] = []
     cpu0 = tel0 = None
+    threads0: dict[str, float] = {}
     cpu_t0 = 0.0
     quota0: dict[str, int] = {}
     step = 0
@@ -362,6 +385,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
             fleet = (z.FleetCommand("start", t, "scenario start", sc.name),)
             put(z.key_fleet_cmd(None), shift_times(fleet[0], offset))
             cpu0, cpu_t0, quota0 = process_cpu_s(proc.pid), time.time(), quota.stat() if quota else {}
+            threads0 = thread_cpu_s(proc.pid)
             tel0 = tel
         if start_step is None and t > start_timeout_s:
             raise CarInLoopError(f"car {ext.car_id} not ready after {start_timeout_s:.0f} s (telemetry: "
@@ -388,6 +412,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
             time.sleep(-lag)
     wall_s = time.time() - cpu_t0
     cpu_s = process_cpu_s(proc.pid) - (cpu0 or 0.0)
+    threads1 = thread_cpu_s(proc.pid)
     tel = inbox.last_telemetry
     counters = dict(tel.counters) if tel is not None else {}
     base = dict(tel0.counters) if tel0 is not None else {}
@@ -397,6 +422,9 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
         "car": ext.car_id, "cars": len(order), "cpu_quota": quota.fraction if quota else None,
         "measured_wall_s": round(wall_s, 3), "car_cpu_s": round(cpu_s, 3),
         "car_cpu_per_wall_s": round(cpu_s / max(wall_s, 1e-9), 4),
+        # by thread (threads that ended during the run are missing: a few clock ticks at most)
+        "car_cpu_per_wall_s_by_thread": {k: round((threads1[k] - threads0.get(k, 0.0)) / max(wall_s, 1e-9), 4)
+                                         for k in threads1},
         "ticks": ticks, "expected_ticks": round(wall_s * sc.control_hz),
         "missed_ticks": counters.get("overruns", 0) - base.get("overruns", 0),
         "tick_compute_us_p50": counters.get("tick_compute_us_p50"),

@@ -1,0 +1,85 @@
+"""PySerialTransport on a pseudo-terminal: what arrives while it waits comes back in one read
+(issue 13.8: pyserial's read of one byte, then of the rest, woke the reader thread twice per
+frame), nothing within the timeout is b"", a write completes whole, and a vanished other end is an
+OSError (unplugged)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from pi_runtime.link import PySerialTransport
+
+
+@pytest.fixture
+def pty_pair() -> Iterator[tuple[int, PySerialTransport]]:
+    master, slave = os.openpty()
+    transport = PySerialTransport(os.ttyname(slave), timeout_s=0.5)
+    os.close(slave)
+    try:
+        yield master, transport
+    finally:
+        transport.close()
+        with contextlib.suppress(OSError):
+            os.close(master)
+
+
+def test_that_a_frame_arriving_during_the_read_comes_back_whole(pty_pair: tuple[int, PySerialTransport]) -> None:
+    master, transport = pty_pair
+    frame = bytes(range(1, 61))
+    writer = threading.Timer(0.05, lambda: os.write(master, frame))
+    writer.start()
+    try:
+        got = transport.read(256)
+    finally:
+        writer.join()
+    assert got == frame
+
+
+def test_that_the_read_returns_at_most_what_was_asked(pty_pair: tuple[int, PySerialTransport]) -> None:
+    master, transport = pty_pair
+    os.write(master, b"abcdef")
+    time.sleep(0.05)
+    assert transport.read(4) == b"abcd"
+    assert transport.read(256) == b"ef"
+
+
+def test_that_nothing_within_the_timeout_is_an_empty_read(pty_pair: tuple[int, PySerialTransport]) -> None:
+    _, transport = pty_pair
+    assert transport.read(256) == b""
+
+
+def test_that_a_vanished_other_end_is_an_os_error(pty_pair: tuple[int, PySerialTransport]) -> None:
+    master, transport = pty_pair
+    os.close(master)
+    with pytest.raises(OSError):
+        transport.read(256)
+
+
+def test_that_a_write_larger_than_the_port_takes_at_once_completes(pty_pair: tuple[int, PySerialTransport]) -> None:
+    """The descriptor takes what fits (a pty: a few KiB); the rest goes through pyserial's write."""
+    master, transport = pty_pair
+    data = bytes(range(256)) * 80  # 20 KiB
+    got = bytearray()
+
+    def drain() -> None:
+        while len(got) < len(data):
+            got.extend(os.read(master, 65536))
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    assert transport.write(data) == len(data)
+    reader.join(10.0)
+    assert bytes(got) == data
+
+
+def test_that_a_write_to_a_vanished_other_end_is_an_os_error(pty_pair: tuple[int, PySerialTransport]) -> None:
+    master, transport = pty_pair
+    os.close(master)
+    with pytest.raises(OSError):
+        transport.write(b"\x01\x02\x00")

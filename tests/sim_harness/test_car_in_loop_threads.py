@@ -1,0 +1,40 @@
+"""thread_cpu_s: a car's CPU split by thread kind (main loop, Zenoh's pools, the rest)."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import zenoh
+
+from protocol import zenoh_v1 as z
+from sim_harness.car_in_loop import process_cpu_s, thread_cpu_s
+
+
+def _spin(seconds: float, done: threading.Event | None = None, release: threading.Event | None = None) -> None:
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        pass
+    if done is not None and release is not None:
+        done.set()
+        release.wait(10.0)  # alive until counted: an ended thread's CPU leaves /proc/<pid>/task
+
+
+def test_that_a_threads_cpu_is_counted_under_its_kind() -> None:
+    pid = os.getpid()
+    with zenoh.open(z.make_config("peer")):  # Zenoh's pools: their threads are "zenoh", not "other"
+        before, process_before = thread_cpu_s(pid), process_cpu_s(pid)
+        done, release = threading.Event(), threading.Event()
+        worker = threading.Thread(target=_spin, args=(0.3, done, release))
+        worker.start()
+        _spin(0.3)  # this thread is the process's main thread
+        assert done.wait(10.0)
+        counted, process_after = thread_cpu_s(pid), process_cpu_s(pid)
+        release.set()
+        worker.join()
+    assert counted["main"] - before["main"] >= 0.25
+    assert counted["other"] - before["other"] >= 0.25
+    assert counted["zenoh"] - before["zenoh"] < 0.2
+    # every thread alive through the interval is counted under one kind (an ended one leaves /proc)
+    assert abs(sum(counted.values()) - sum(before.values()) - (process_after - process_before)) < 0.05
