@@ -17,6 +17,7 @@ from bench.runtime import run_sim
 CMD = "python -m bench.run simulation"
 FAST_FLOOR = 20.0  # issue 11: the fast engine's real-time factor for the 10-car demo, floor 20x (aim 50x)
 FAST_AIM = 50.0
+FAST_CMD = "python -m bench.run fast_engine"
 ONE_CORE_CMD = ("python -m bench.run fast_engine  (or: taskset -c 0 udssc sim merge --engine fast --controller optimal "
                 "--no-progress --out DIR; realtime_factor in DIR/report.json)")
 
@@ -42,8 +43,45 @@ def simulation() -> list[Result]:
 
 @bench("fast_engine")
 def fast_engine() -> list[Result]:
-    """Its own group (``python -m bench.run fast_engine``, a few seconds): the figure the issue's floor is on."""
-    return [fast_engine_on_one_core()]
+    """Its own group (``python -m bench.run fast_engine``, a few seconds): the figure the issue's floor is on,
+    and the same run in CPU time, split into the car controllers' ticks and everything else."""
+    return [fast_engine_on_one_core(), *fast_engine_cpu()]
+
+
+def fast_engine_cpu(runs: int = 5) -> list[Result]:
+    """The 10-car demo in the in-process engine by this thread's CPU time (``time.thread_time``: what a
+    neighbour on the core takes does not count, unlike the wall clock of the real-time factor): simulated
+    seconds per CPU second of the loop, and the loop's CPU per simulated second inside the car controllers'
+    ticks (``CarController.tick``) and outside them (firmware, world, serial lines, mainframe core, traces).
+    Medians of ``runs``; the limit of the two costs is the floor's whole budget, 1/20 s per simulated s."""
+    from sim_harness.fast import run_fast
+    from sim_harness.scenario import load_scenario
+
+    sc = load_scenario("merge")
+    splits = []
+    with one_core() as cpu_id:
+        for _ in range(runs):
+            cpu: dict[str, float] = {}
+            with tempfile.TemporaryDirectory() as tmp:
+                rep = run_fast(sc, controller="optimal", out_dir=Path(tmp), cpu=cpu)
+            sim_s = rep["sim_time_s"]
+            splits.append((sim_s / cpu["loop_s"], cpu["controller_s"] / sim_s,
+                           (cpu["loop_s"] - cpu["controller_s"]) / sim_s))
+
+    def median(k: int) -> float:
+        return sorted(x[k] for x in splits)[len(splits) // 2]
+
+    where = f"CPU {cpu_id}, median of {runs}"
+    budget = 1.0 / FAST_FLOOR
+    return [
+        Result("sim.cpu_rtf_10cars_fast_engine", median(0), "simulated s per CPU s", FAST_FLOOR, FAST_CMD,
+               f"the loop's thread CPU time; {where}; limit = the issue's floor {FAST_FLOOR:.0f}x"),
+        Result("sim.fast_engine_cpu_controller", median(1), "CPU s per simulated s", budget, FAST_CMD,
+               f"inside the 10 cars' CarController.tick; {where}; limit = the floor's budget 1/{FAST_FLOOR:.0f}"),
+        Result("sim.fast_engine_cpu_outside_controller", median(2), "CPU s per simulated s", budget, FAST_CMD,
+               f"the rest of the loop: firmware + world (one C call a step), serial lines, mainframe core, "
+               f"traces; {where}; limit = the floor's budget 1/{FAST_FLOOR:.0f}"),
+    ]
 
 
 def fast_engine_on_one_core(runs: int = 5) -> Result:

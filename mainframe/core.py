@@ -11,7 +11,7 @@ identities; it never decides anything for a car.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 from mainframe.config import MainframeConfig
 from mainframe.coordinator import Coordinator
@@ -59,6 +59,19 @@ class MainframeCore:
         self.counters["poses_in"] += 1
         self._pending_poses.append(self.gates.gate(car_id).observe(t_capture_s, x_m, y_m, yaw_rad))
 
+    def on_mocap_captures(self, car_ids: Sequence[str],
+                          captures: Iterable[tuple[float, Sequence[Sequence[float]]]]) -> None:
+        """:meth:`on_mocap` of every body of each capture (capture time, [x, y, yaw] of the bodies of
+        ``car_ids`` in order), in order: the in-process engine's motion capture of a step in one call."""
+        gate = self.gates.gate
+        pending = self._pending_poses
+        n = len(pending)
+        for t, rows in captures:
+            for car_id, (x, y, yaw) in zip(car_ids, rows, strict=True):
+                pending.append(gate(car_id).observe(t, x, y, yaw))
+        if len(pending) > n:
+            self.counters["poses_in"] += len(pending) - n
+
     def on_poses(self, poses: Iterable[Pose]) -> None:
         """A batch of the simulated motion capture (one step's bodies), in order."""
         for pose in poses:
@@ -98,30 +111,39 @@ class MainframeCore:
 
     def step(self, now_s: float) -> list[Output]:
         """Process what arrived, run coordinator and safety at ``now_s``; the messages to publish."""
-        out: list[Output] = []
-        out.extend(self._process_poses(now_s))
+        out: list[Output] = self._process_poses(now_s)  # type: ignore[assignment]
         self._changed.update(self.coordinator.step(now_s))
         self.step_count += 1
-        fresh = {c: (p.x_m, p.y_m) for c, p in self._latest.items() if not self.gates.gate(c).stale(now_s)}
+        gate = self.gates.gate
+        fresh = {c: (p.x_m, p.y_m) for c, p in self._latest.items() if not gate(c).stale(now_s)}
         out.extend(self.safety.step(now_s, fresh))
+        snapshots = 0
         if self._changed:
-            out.extend(self.coordinator.snapshots(now_s, sorted(self._changed)))
+            changed = self.coordinator.snapshots(now_s, sorted(self._changed))
+            snapshots = len(changed)
+            out.extend(changed)
             self._changed.clear()
-        out.extend(self._periodic(now_s))
-        self.counters["queue_snapshots"] += sum(isinstance(m, QueueSnapshot) for m in out)
+        periodic = self._periodic(now_s)
+        out.extend(periodic)
+        self.counters["queue_snapshots"] += snapshots + sum(isinstance(m, QueueSnapshot) for m in periodic)
         return out
 
-    def _process_poses(self, now_s: float) -> Iterable[Pose]:
+    def _process_poses(self, now_s: float) -> list[Pose]:
         poses, self._pending_poses = self._pending_poses, []
         t_publish = max(now_s, 0.0)
+        latest, update = self._latest, self.coordinator.update_pose
+        flagged = 0
         for pose in poses:
-            yield _stamped(pose, t_publish)
-            self.counters["poses_out"] += 1
             if pose.valid:
-                self._latest[pose.car_id] = pose
-                self.coordinator.update_pose(pose.car_id, pose.x_m, pose.y_m, pose.yaw_rad)
+                latest[pose.car_id] = pose
+                update(pose.car_id, pose.x_m, pose.y_m, pose.yaw_rad)
             else:
-                self.counters["poses_flagged"] += 1
+                flagged += 1
+        if poses:
+            self.counters["poses_out"] += len(poses)
+        if flagged:
+            self.counters["poses_flagged"] += flagged
+        return [_stamped(pose, t_publish) for pose in poses]
 
     def _periodic(self, now_s: float) -> list[Output]:
         out: list[Output] = []
@@ -150,8 +172,8 @@ def _stamped(pose: Pose, t_publish_s: float) -> Pose:
     """``pose`` with its publish time: ``dataclasses.replace`` without the frozen ``__init__`` (it sets
     each field through ``object.__setattr__``: a fleet's poses every step), as the protocol's decoder
     fills the payloads it has checked (the gate made ``pose``, so every field is valid)."""
-    values = dict(pose.__dict__)
-    values["t_publish_s"] = t_publish_s
     obj = object.__new__(Pose)
-    obj.__dict__.update(values)
+    d = obj.__dict__
+    d.update(pose.__dict__)
+    d["t_publish_s"] = t_publish_s
     return obj

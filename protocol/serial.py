@@ -11,10 +11,12 @@ Every way a frame can be bad has its own exception, so a counter can say what we
 from __future__ import annotations
 
 import binascii
+import operator
 import struct
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 from cobs import cobs
 
@@ -48,6 +50,7 @@ __all__ = [
     "decode_frame",
     "encode_frame",
     "message_from_dict",
+    "message_from_wire_values",
     "message_to_dict",
     "sm",
 ]
@@ -138,8 +141,50 @@ def _check_range(msg: Any, seq: int) -> None:
             raise ValueOutOfRange(msg.NAME, spec.name, value, spec.min, spec.max, index, seq)
 
 
+class _Codec(NamedTuple):
+    """A message class's layout, worked out once: every host tick encodes and decodes frames, and
+    reading ``FIELDS`` and parsing ``STRUCT`` per frame cost more than the bytes' work."""
+
+    struct: struct.Struct
+    names: tuple[str, ...]
+    lo: tuple[int, ...]
+    hi: tuple[int, ...]
+    # the fields whose spec range is narrower than their wire type's: all a decoded value can break
+    narrow: tuple[int, ...]
+    plain: bool  # built without __init__ (a generated frozen dataclass: no __post_init__, no slots)
+    frame: struct.Struct  # version, type, seq and the payload
+    values: Callable[[Any], tuple[int, ...]]  # a message's field values in wire order
+
+
+def _wire_range(code: str) -> tuple[int, int]:
+    bits = 8 * struct.calcsize("<" + code)
+    return (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if code.islower() else (0, (1 << bits) - 1)
+
+
+_CODECS: dict[type, _Codec] = {}
+
+
+def _codec(cls: type) -> _Codec:
+    codec = _CODECS.get(cls)
+    if codec is None:
+        specs = cls.FIELDS  # type: ignore[attr-defined]
+        narrow = tuple(i for i, f in enumerate(specs) if (f.min, f.max) != _wire_range(f.struct_code))
+        plain = (not hasattr(cls, "__post_init__") and "__slots__" not in vars(cls)
+                 and [f.name for f in fields(cls)] == [f.name for f in specs])
+        names = tuple(f.name for f in specs)
+        get = operator.attrgetter(*names) if names else None
+        values: Callable[[Any], tuple[int, ...]] = (
+            (lambda m: ()) if get is None else (lambda m: (get(m),)) if len(names) == 1 else get)  # type: ignore[assignment,return-value]
+        fmt = cls.STRUCT  # type: ignore[attr-defined]
+        codec = _CODECS[cls] = _Codec(struct.Struct(fmt), names, tuple(f.min for f in specs),
+                                      tuple(f.max for f in specs), narrow, plain, struct.Struct("<BBB" + fmt[1:]),
+                                      values)
+    return codec
+
+
 def encode_payload(msg: Any) -> bytes:
-    return struct.pack(msg.STRUCT, *(getattr(msg, f.name) for f in msg.FIELDS))
+    c = _codec(type(msg))
+    return c.struct.pack(*c.values(msg))
 
 
 def encode_frame(msg: Any, seq: int, *, version: int = PROTOCOL_VERSION, check: bool = True) -> bytes:
@@ -149,11 +194,19 @@ def encode_frame(msg: Any, seq: int, *, version: int = PROTOCOL_VERSION, check: 
     """
     if not 0 <= seq <= 255:
         raise ValueError(f"seq must be 0..255, got {seq}")
+    if not 0 <= version <= 255:
+        raise ValueError(f"version must be 0..255, got {version}")
+    c = _codec(type(msg))
+    values = c.values(msg)
     if check:
-        _check_range(msg, seq)
-    body = bytes((version, msg.ID, seq)) + encode_payload(msg)
-    body += struct.pack("<H", crc16_ccitt_false(body))
-    return cobs.encode(body) + b"\x00"
+        for v, lo, hi in zip(values, c.lo, c.hi, strict=True):
+            if type(v) is not int or not lo <= v <= hi:
+                _check_range(msg, seq)  # raises, naming the field; or accepts an int subclass in range
+    body = c.frame.pack(version, msg.ID, seq, *values)
+    return cobs.encode(body + _CRC.pack(binascii.crc_hqx(body, 0xFFFF))) + b"\x00"
+
+
+_CRC = struct.Struct("<H")
 
 
 def encode_raw(version: int, type_id: int, seq: int, payload: bytes, *, crc: int | None = None) -> bytes:
@@ -177,8 +230,8 @@ def decode_frame(frame: bytes) -> Decoded:
         raise BadFraming(f"frame of {len(body)} bytes is shorter than header + CRC")
     if len(body) > MAX_FRAME_BYTES:
         raise FrameTooLong(f"decoded frame is {len(body)} bytes, max {MAX_FRAME_BYTES}")
-    (crc,) = struct.unpack_from("<H", body, len(body) - 2)
-    if crc != crc16_ccitt_false(body[:-2]):
+    (crc,) = _CRC.unpack_from(body, len(body) - 2)
+    if crc != binascii.crc_hqx(body[:-2], 0xFFFF):
         raise BadCrc(f"CRC 0x{crc:04x} != 0x{crc16_ccitt_false(body[:-2]):04x}")
     version, type_id, seq = body[0], body[1], body[2]
     if version != PROTOCOL_VERSION:
@@ -186,13 +239,40 @@ def decode_frame(frame: bytes) -> Decoded:
     cls = MESSAGES_BY_ID.get(type_id)
     if cls is None:
         raise UnknownType(type_id, seq)
-    payload = body[HEADER_BYTES:-2]
-    want = struct.calcsize(cls.STRUCT)
-    if len(payload) != want:
-        raise BadLength(cls.NAME, len(payload), want, seq)
-    msg = cls(*struct.unpack(cls.STRUCT, payload))
-    _check_range(msg, seq)
-    return Decoded(msg, seq, version)
+    c = _codec(cls)
+    want = c.struct.size
+    if len(body) - HEADER_BYTES - 2 != want:
+        raise BadLength(cls.NAME, len(body) - HEADER_BYTES - 2, want, seq)
+    values = c.struct.unpack_from(body, HEADER_BYTES)
+    for i in c.narrow:  # (a value that fits its wire type can only break a narrower spec range)
+        if not c.lo[i] <= values[i] <= c.hi[i]:
+            raise ValueOutOfRange(cls.NAME, c.names[i], values[i], c.lo[i], c.hi[i], i, seq)
+    out = object.__new__(Decoded)
+    out.__dict__.update(msg=_build(cls, c, values), seq=seq, version=version)
+    return out
+
+
+def _build(cls: type, c: _Codec, values: tuple[int, ...] | list[int]) -> Any:
+    if c.plain:
+        # the frozen dataclass filled without its __init__ (a setattr per field: twenty for a
+        # telemetry frame, the frame's largest cost), every field checked by the caller
+        msg = object.__new__(cls)
+        msg.__dict__.update(zip(c.names, values, strict=True))
+        return msg
+    return cls(*values)
+
+
+def message_from_wire_values(cls: type, values: tuple[int, ...] | list[int], seq: int = 0) -> Any:
+    """The message of ``cls`` whose payload unpacks to ``values`` (ints of the fields' wire types, in
+    wire order: what a decoder of the generated C header gives), range-checked as :func:`decode_frame`
+    checks a payload; raises :class:`ValueOutOfRange` (or :class:`BadLength` for a wrong count)."""
+    c = _codec(cls)
+    if len(values) != len(c.names):
+        raise BadLength(cls.NAME, len(values), len(c.names), seq)  # type: ignore[attr-defined]
+    for i in c.narrow:
+        if not c.lo[i] <= values[i] <= c.hi[i]:
+            raise ValueOutOfRange(cls.NAME, c.names[i], values[i], c.lo[i], c.hi[i], i, seq)  # type: ignore[attr-defined]
+    return _build(cls, c, values)
 
 
 class StreamDecoder:
@@ -212,6 +292,17 @@ class StreamDecoder:
 
     def feed(self, data: bytes) -> list[Decoded]:
         out: list[Decoded] = []
+        if not self._buf and not self._overflowing and data.endswith(b"\x00"):
+            # whole frames, nothing pending (a host reading its line every tick): split them at once
+            for frame in data[:-1].split(b"\x00"):
+                if not frame:
+                    continue  # back-to-back delimiters are idle line, not an error
+                if len(frame) > MAX_ENCODED_FRAME_BYTES - 1:  # as _append would have counted it
+                    self.errors[FrameTooLong.kind] += 1
+                    self.last_error = FrameTooLong("no delimiter within the maximum frame length")
+                    continue
+                self._decode_into(frame, out)
+            return out
         start = 0
         while True:
             end = data.find(b"\x00", start)
@@ -227,12 +318,16 @@ class StreamDecoder:
                 continue  # already counted when it overflowed
             if not frame:
                 continue  # back-to-back delimiters are idle line, not an error
-            try:
-                out.append(decode_frame(frame))
-                self.frames_ok += 1
-            except ProtocolError as exc:
-                self.errors[exc.kind] += 1
-                self.last_error = exc
+            self._decode_into(frame, out)
+
+    def _decode_into(self, frame: bytes, out: list[Any]) -> None:
+        """Decode one delimited frame into ``out``; a bad one is counted by kind, never raised."""
+        try:
+            out.append(decode_frame(frame))
+            self.frames_ok += 1
+        except ProtocolError as exc:
+            self.errors[exc.kind] += 1
+            self.last_error = exc
 
     def _append(self, data: bytes) -> None:
         if self._overflowing:

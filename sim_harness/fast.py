@@ -17,9 +17,12 @@ so a seed fixes the run, and the full stack stays the reference it is compared w
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +33,7 @@ from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
 from pi_runtime.link import handshake_messages
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
-from protocol.serial import PROTOCOL_VERSION, StreamDecoder, encode_frame
+from protocol.serial import PROTOCOL_VERSION, StreamDecoder, encode_frame, message_from_wire_values
 from protocol.serial_messages import Ack, Configure, ConfigureWheels, Hello, Nack, Ping, RequestHello, Telemetry
 from sim_harness.firmware import EmulatedFirmware
 from sim_harness.merge import SUBSTEP_S, _attach_reference, _mainframe_config, _Progress, _record, run_over
@@ -47,14 +50,44 @@ from sim_harness.world import (
 )
 
 
+def _filler(cls: type, n: int) -> Callable[..., Any]:
+    """``cls(*args)`` of all ``n`` fields, filled without the frozen ``__init__`` (a setattr per field:
+    two of these a car every tick), as the protocol's decoders fill the messages they checked; ``cls``
+    itself unless it is a plain frozen dataclass (no ``__post_init__``, no slots) of exactly ``n`` fields."""
+    specs = dataclasses.fields(cls)
+    if (len(specs) != n or not all(f.init for f in specs) or hasattr(cls, "__post_init__")
+            or "__slots__" in vars(cls)):
+        return cls
+    names = tuple(f.name for f in specs)
+    new = object.__new__
+
+    def fill(*args: Any) -> Any:
+        obj = new(cls)
+        obj.__dict__.update(zip(names, args, strict=True))
+        return obj
+
+    return fill
+
+
+_firmware_status = _filler(FirmwareStatus, 4)
+_car_inputs = _filler(CarInputs, 7)
+
+
 class MemoryLink:
     """The car's side of the serial link, in memory: the handshake of :class:`pi_runtime.link.FirmwareLink`
     (request_hello -> hello -> :func:`pi_runtime.link.handshake_messages` (configure, configure_wheels)
-    answered -> connected), sequence numbers, telemetry."""
+    answered -> connected), sequence numbers, telemetry.
 
-    def __init__(self, cfg: CarConfig, firmware: EmulatedFirmware) -> None:
+    ``deferred``: the frames written wait in the link until :meth:`take_written` (the engine hands a
+    step's bytes of the whole fleet to its firmwares in one call, :class:`FleetStepper`); else each
+    frame goes into the firmware's receive queue at once. The firmware reads its queue only while it
+    is stepped, so both give it the same bytes at the same ticks."""
+
+    def __init__(self, cfg: CarConfig, firmware: EmulatedFirmware, *, deferred: bool = False) -> None:
         self.cfg = cfg
         self.fw = firmware
+        self.deferred = deferred
+        self._written: list[bytes] = []
         self.decoder = StreamDecoder()
         self.state = "handshake"
         self.telemetry: Telemetry | None = None
@@ -83,19 +116,42 @@ class MemoryLink:
     def send(self, msg: object) -> int:
         self._seq = (self._seq + 1) & 0xFF
         frame = encode_frame(msg, self._seq)
-        self.fw.feed(frame)
+        if self.deferred:
+            self._written.append(frame)
+        else:
+            self.fw.feed(frame)
         self.bytes_written += len(frame)
         return self._seq
+
+    def take_written(self) -> bytes:
+        """The bytes written since the last call (``deferred``), for the firmware's receive queue."""
+        if not self._written:
+            return b""
+        out = b"".join(self._written)
+        self._written.clear()
+        return out
 
     def send_ping(self) -> int:
         self._ping_token = (self._ping_token + 1) & 0xFFFFFFFF
         return self.send(Ping(self._ping_token))
 
+    def receive_split(self, data: bytes, telemetry: list[int] | None, taken: int) -> None:
+        """What the firmware sent, as :meth:`EmulatedFleet.take_for_host` split it: the bytes for the
+        decoder, then the newest telemetry decoded in C (its wire values; the frames taken there
+        came after any frame the decoder completes now)."""
+        if data:
+            self.receive(data)
+        if telemetry is not None:
+            self.telemetry = message_from_wire_values(Telemetry, telemetry)
+        self.decoder.frames_ok += taken
+
     def receive(self, data: bytes) -> None:
         """Decode what the firmware sent; answer the hello with Configure (as the link does)."""
+        if not data:
+            return
         for dec in self.decoder.feed(data):
             msg = dec.msg
-            if isinstance(msg, Telemetry):
+            if type(msg) is Telemetry:
                 self.telemetry = msg
             elif isinstance(msg, Hello):
                 self.hello = msg
@@ -136,9 +192,12 @@ class FastCar:
 
 def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float | None = None,
              progress: bool = False, record: bool = False, record_name: str | None = None,
-             firmware: str = "emulator") -> dict:
+             firmware: str = "emulator", cpu: dict[str, float] | None = None) -> dict:
     """Run one controller on the scenario in this process; returns the report (same schema as
-    :func:`sim_harness.merge.run_merge`). Nothing is recorded (no MCAP): the traces are the output."""
+    :func:`sim_harness.merge.run_merge`). Nothing is recorded (no MCAP): the traces are the output.
+    ``cpu``: filled with the CPU seconds of this thread in the loop (``loop_s``) and in the cars'
+    controller ticks (``controller_s``), for the benchmark's split (kept out of the report, which
+    must not depend on the machine)."""
     if firmware != "emulator":
         raise ValueError("the fast engine runs the firmware's C core only (use --engine full for simavr)")
     del record, record_name
@@ -160,7 +219,7 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
         fw = EmulatedFirmware(pty=False, model=model)
         fw.start()
         cars.append(FastCar(cid, road_id, s0, cfg, Body(pt.x_m, pt.y_m, pt.heading_rad), Battery(battery_params),
-                            fw, MemoryLink(cfg, fw), CarController(cfg, city), CarTrace(cid, road_id),
+                            fw, MemoryLink(cfg, fw, deferred=True), CarController(cfg, city), CarTrace(cid, road_id),
                             last_station=s0))
     core = MainframeCore(mainframe_config_from_dict(_mainframe_config(sc, "tcp/127.0.0.1:0",
                                                                      {c.car_id: c.road for c in cars})), city)
@@ -169,7 +228,7 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
             core.on_liveliness(c.car_id, True, 0.0)
             c.link.send(RequestHello())
         result = _loop(sc, city, cars, core, mocap, dt=dt, substeps=substeps, duration=duration,
-                       track_m=model.track_m, progress=progress)
+                       track_m=model.track_m, progress=progress, cpu=cpu)
     finally:
         for c in cars:
             c.firmware.stop()
@@ -186,23 +245,34 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
 
 def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSet], queues: list[z.QueueSnapshot],
               fleet: tuple[z.FleetCommand, ...], digests: list[z.InfoDigest],
-              telemetry_ms: dict[str, int]) -> tuple[list[z.InfoSet], list[z.CarTelemetry]]:
+              telemetry_ms: dict[str, int], cpu: dict[str, float] | None = None,
+              ) -> tuple[list[z.InfoSet], list[z.CarTelemetry]]:
     """Every car's tick at ``t`` with the others' information sets ``infos`` of the previous step,
     its serial bytes to its firmware, its trace recorded; the information sets and telemetry the
-    cars published (the lockstep engine's car processes, in one loop)."""
+    cars published (the lockstep engine's car processes, in one loop). ``cpu["controller_s"]``, if
+    given, accumulates the CPU time of the controllers' ticks."""
     infos_now: list[z.InfoSet] = []
     telemetry_now: list[z.CarTelemetry] = []
+    t_ms = round(t * 1000)
     for c in cars:
         link = c.link
-        target_ms = round(t * 1000) - telemetry_ms[c.car_id]
-        fresh = link.telemetry is not None and link.telemetry.fw_time_ms >= target_ms
-        status = FirmwareStatus(link.telemetry, link.connected and (fresh or target_ms <= 0),
-                                link.incompatible_message, link.fw_version)
+        tel = link.telemetry
+        connected = link.state == "connected"  # (link.connected; only receive() changes it)
+        target_ms = t_ms - telemetry_ms[c.car_id]
+        fresh = tel is not None and tel.fw_time_ms >= target_ms
+        status = _firmware_status(tel, connected and (fresh or target_ms <= 0), link.incompatible_message,
+                                  link.fw_version)
         if target_ms > 0 and not fresh and c.controller.state != "fault":
             link.send(c.controller.fault(f"firmware time did not reach {target_ms} ms"))
-        out = c.controller.tick(CarInputs(t, status, c.inbox_poses, infos, queues, fleet, digests))
+        inputs = _car_inputs(t, status, c.inbox_poses, infos, queues, fleet, digests)
+        if cpu is None:
+            out = c.controller.tick(inputs)
+        else:
+            c0 = time.thread_time()
+            out = c.controller.tick(inputs)
+            cpu["controller_s"] = cpu.get("controller_s", 0.0) + time.thread_time() - c0
         c.inbox_poses = []
-        if link.connected:
+        if connected:
             if out.command is not None:
                 link.send(out.command)
             if t - c.last_ping_t >= c.cfg.service.ping_period_s:
@@ -218,11 +288,13 @@ def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSe
 
 
 def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore, mocap: VirtualMocap, *,
-          dt: float, substeps: int, duration: float, track_m: float, progress: bool) -> dict:
+          dt: float, substeps: int, duration: float, track_m: float, progress: bool,
+          cpu: dict[str, float] | None = None) -> dict:
     zone = city.merging_zones[0]
     exit_p = zone.control_length_m + zone.length_m
     bodies = [c.body for c in cars]
     by_id = {c.car_id: c for c in cars}
+    car_ids = [c.car_id for c in cars]
     start_step = max(1, round(sc.settle_s / dt))
     max_steps = round(max(sc.max_duration_s, duration) / dt)  # a longer --duration is what the user asked for
     entry = {c.car_id: city.first_entry_station(c.road, c.start_station_m) for c in cars}
@@ -234,19 +306,19 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
     t = 0.0
     step = 0
     wall0 = time.perf_counter()
+    cpu0 = time.thread_time()
     bar = _Progress(max_steps if duration <= 0 else round(duration / dt), enabled=progress)
     while step < max_steps:
         step += 1
         # 1. firmware + bodies, 1 kHz substeps: the world of the full-stack engine (FleetStepper),
         #    its bytes handed to each car's link in memory instead of a pty
-        outputs = world.step((step - 1) * dt, substeps, mocap)
+        outputs = world.step_for_hosts((step - 1) * dt, substeps, mocap, [c.link.take_written() for c in cars],
+                                       [c.link.state == "connected" for c in cars])  # (acks: handshake only)
         t = round(step * dt, 9)
-        for c, data in zip(cars, outputs, strict=True):
-            c.link.receive(data)
+        for c, (data, telemetry, taken) in zip(cars, outputs, strict=True):
+            c.link.receive_split(data, telemetry, taken)
         # 2. the mainframe: mocap poses, then what the cars published in the previous step
-        for frame in mocap.deliver(t):
-            c = cars[frame.car_index]
-            core.on_mocap(c.car_id, frame.t_capture_s, frame.x_m, frame.y_m, frame.yaw_rad)
+        core.on_mocap_captures(car_ids, mocap.deliver_captures(t))
         for info in infos_prev:
             core.on_info(info)
         for tel in telemetry_prev:
@@ -264,7 +336,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
                 digests.append(msg)
         fleet = (z.FleetCommand("start", t, "scenario start", sc.name),) if step == start_step else ()
         # 3. the cars, each with the others' information sets of the previous step
-        infos_now, telemetry_now = tick_cars(cars, city, t, infos_prev, queues, fleet, digests, telemetry_ms)
+        infos_now, telemetry_now = tick_cars(cars, city, t, infos_prev, queues, fleet, digests, telemetry_ms, cpu)
         infos_prev, telemetry_prev = infos_now, telemetry_now
         done = all(c.trace.station[-1] - entry[c.car_id] >= exit_p + 0.05 for c in cars)
         if done and all_done_step is None:
@@ -273,4 +345,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         if run_over(step, t, dt, duration, all_done_step):
             break
     bar.close()
+    if cpu is not None:
+        cpu["loop_s"] = time.thread_time() - cpu0
+        cpu.setdefault("controller_s", 0.0)
     return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0}

@@ -15,16 +15,17 @@ import select
 import threading
 import time
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import TracebackType
 
 import numpy as np
 
+from protocol.serial_messages import MAX_ENCODED_FRAME_BYTES
 from sim_harness.target import ZUMO_CORE_SO, ZUMO_EMU_SO, GroundTruth, TargetError
 from sim_harness.vehicle_model import MotorModel, VehicleModel, load_vehicle_model
 
-__all__ = ["EmulatedFirmware"]
+__all__ = ["EmulatedFirmware", "EmulatedFleet", "HostLines", "WorldParams"]
 
 TICK_HZ = 2000
 _CORE_FUNCS = (
@@ -37,6 +38,15 @@ class _MotorParams(ctypes.Structure):
     _fields_ = [(n, ctypes.c_double) for n in (
         "free_speed_mps", "time_constant_s", "stiction_mps", "nominal_battery_mv", "gain",
         "wheel_radius_m", "counts_per_rev")]
+
+
+class WorldParams(ctypes.Structure):
+    """avr/world.h ``world_params_t``: the kinematics' track and substep, and the battery model
+    (:class:`sim_harness.world.BatteryParams`, from vehicle_model.toml)."""
+
+    _fields_ = [(n, ctypes.c_double) for n in (
+        "track_m", "substep_s", "capacity_mah", "full_mv", "empty_mv", "electronics_current_a",
+        "motor_free_current_a", "motor_stall_current_a", "internal_resistance_ohm", "free_speed_mps")]
 
 
 class _CoreApi(ctypes.Structure):
@@ -319,13 +329,26 @@ class EmulatedFleet:
                                                 ctypes.c_void_p]
         self._emus = (ctypes.c_void_p * n)(*[f._emu for f in firmwares])
         self._tx = (ctypes.c_uint8 * (n * self.TX_STRIDE))()
-        self._tx_len = np.zeros(n, np.uint32)
+        # each car's output bytes since take_*: a ctypes array (read and cleared every step, where a
+        # numpy call costs more than the C work), seen by numpy too
+        self._tx_len_c = (ctypes.c_uint32 * n)()
+        self._tx_len = np.ctypeslib.as_array(self._tx_len_c)
         self.wheels = np.zeros((n, 4), np.float64)
         self._n = n
         # addresses taken once (``.ctypes.data`` makes a helper object per call) and a view of the
         # output buffer to copy each car's bytes from (the arrays are never reallocated)
-        self._tx_len_ptr = self._tx_len.ctypes.data
+        self._tx_len_ptr = ctypes.addressof(self._tx_len_c)
         self._tx_view = memoryview(self._tx).cast("B")
+        self._host: HostLines | None = None  # the host side of each line (take_for_host)
+        self._rx_len = (ctypes.c_uint32 * n)()
+        lib.emu_feed_fleet.restype = ctypes.c_uint32
+        lib.emu_feed_fleet.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_uint32, ctypes.c_char_p,
+                                       ctypes.c_void_p]
+        lib.emu_step_world.restype = ctypes.c_uint32
+        lib.emu_step_world.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_uint32, ctypes.c_uint32,
+                                       ctypes.c_uint32, ctypes.c_void_p, ctypes.c_uint32, ctypes.c_void_p,
+                                       ctypes.POINTER(WorldParams), ctypes.c_void_p, ctypes.c_void_p,
+                                       ctypes.c_void_p, ctypes.c_void_p]
 
     def step(self, dt_s: float) -> None:
         """Advance every emulator by dt_s (a whole number of 0.5 ms ticks); updates ``wheels``."""
@@ -352,10 +375,71 @@ class EmulatedFleet:
         self.wheels[:] = out[-1]
         return out
 
+    def feed(self, chunks: list[bytes]) -> None:
+        """Each emulator's host bytes (``chunks[i]`` for firmware i, in car order) into its receive queue
+        in one C call: :meth:`EmulatedFirmware.feed` for the fleet (no pty), one call a step instead of
+        one per frame."""
+        lens = [len(c) for c in chunks]
+        if len(lens) != self._n:
+            raise TargetError(f"{len(lens)} byte chunks for {self._n} emulators")
+        if not any(lens):
+            return
+        self._rx_len[:] = lens
+        bad = self._lib.emu_feed_fleet(self._emus, self._n, b"".join(chunks), self._rx_len)
+        for fw, n in zip(self.firmwares, lens, strict=True):
+            fw._rx_total += n
+        if bad:
+            raise TargetError(f"emulator {bad - 1}: receive queue overflowed (64 KiB)")
+
+    def world_stepper(self, dt_s: float, substeps: int, params: WorldParams, state: np.ndarray, wheels: np.ndarray,
+                      poses: np.ndarray, wrapped: np.ndarray) -> Callable[[], int]:
+        """A control step of firmware, bodies and batteries in one C call (``emu_step_world``, avr/world.c),
+        its arrays checked and its arguments bound once (the fleet steps fifty times a simulated second):
+        :meth:`step_substeps`, then each substep's unicycle step and battery drain for every car (the
+        arithmetic of :mod:`sim_harness.world`, bit for bit), then each core's battery ADC set to its
+        battery's voltage. ``state`` (cars, 8) is each car's [x, y, yaw, v, omega, odometer, drawn_mah,
+        current_a], read and written; ``wheels`` (substeps, cars, 4) and ``poses`` (substeps, cars, 3: x,
+        y, yaw) are filled (``self.wheels`` is not). A body whose heading leaves [-pi, pi] is left as it was
+        with ``wrapped[i]`` 1 (numpy's arctan2, which wraps it, rounds unlike libm's): the returned function
+        returns how many, for the caller."""
+        ticks = round(dt_s * TICK_HZ)
+        if abs(ticks - dt_s * TICK_HZ) > 1e-9:
+            raise TargetError(f"fleet substep {dt_s} s is not a whole number of firmware ticks")
+        n = self._n
+        for a, shape, dtype in ((state, (n, 8), np.float64), (wheels, (substeps, n, 4), np.float64),
+                                (poses, (substeps, n, 3), np.float64), (wrapped, (n,), np.uint8)):
+            if a.shape != shape or a.dtype != dtype or not a.flags.c_contiguous:
+                raise ValueError(f"world_stepper: an array of shape {a.shape} and {a.dtype}, want {shape} {dtype}")
+        arrays = (params, state, wheels, poses, wrapped)  # kept alive with the function
+        args = (self._emus, n, ticks, substeps, self._tx, self.TX_STRIDE, self._tx_len_ptr, ctypes.byref(params),
+                state.ctypes.data, wheels.ctypes.data, poses.ctypes.data, wrapped.ctypes.data)
+        room = self.TX_STRIDE - 64 * ticks * substeps
+        step_world, tx_len = self._lib.emu_step_world, self._tx_len_c
+
+        def step() -> int:
+            if max(tx_len) > room:
+                raise TargetError("fleet output buffer full: call take_outputs() every step")
+            return step_world(*args) if arrays else 0
+
+        return step
+
     def set_battery_fn(self) -> Callable[[int | None, float], None]:
         """``emu_set_battery(core, mv)`` itself, for a stepper that sets the whole fleet's battery every
         step (the cores are the fleet's ``_emu`` handles; no per-car lock: the fleet is lockstep)."""
         return self._lib.emu_set_battery
+
+    def take_for_host(self, take_ack: Sequence[bool]) -> list[tuple[bytes, list[int] | None, int]]:
+        """:meth:`take_outputs` for hosts in this process, through :class:`HostLines` (telemetry, and acks
+        where ``take_ack[i]``, decoded in C). Use one of the two methods for a fleet, not both: the
+        lines track where each host's decoder stands."""
+        if self._host is None:
+            self._host = HostLines(self._n, self._lib)
+        out = self._host.split(ctypes.addressof(self._tx), self.TX_STRIDE, self._tx_len_ptr, take_ack)
+        for fw, n in zip(self.firmwares, self._tx_len_c, strict=True):
+            if not fw.use_pty:
+                fw._tx_written += n
+        ctypes.memset(self._tx_len_c, 0, ctypes.sizeof(self._tx_len_c))
+        return out
 
     def take_outputs(self) -> list[bytes]:
         """Each car's bytes sent since the last call (in car order)."""
@@ -367,3 +451,60 @@ class EmulatedFleet:
                 fw._tx_written += n
         self._tx_len[:] = 0
         return out
+
+
+class HostLines:
+    """The host's end of ``n`` serial lines in this process (the in-process engine's links), in C
+    (``emu_host_rx_fleet``, avr/host_rx.c): each line's bytes split at the delimiters, and every frame
+    the Python decoder would turn into a Telemetry (and, where asked, an Ack) taken there, with the
+    generated header's layout and ranges. The rest -- other messages, bad frames, oversize bytes -- is
+    handed on in order for the line's :class:`protocol.serial.StreamDecoder`; a frame still incomplete
+    at the end of a chunk is held until it is whole (at most one frame's bytes)."""
+
+    def __init__(self, n: int, lib: ctypes.CDLL | None = None, stride: int = EmulatedFleet.TX_STRIDE) -> None:
+        if lib is None:
+            _, lib, _ = _load(Path(ZUMO_CORE_SO), Path(ZUMO_EMU_SO))
+        self._lib, self._n, self._stride = lib, n, stride
+        carry = MAX_ENCODED_FRAME_BYTES - 1  # a frame's bytes before its 0x00, at most
+        self._rest_stride = stride + carry
+        self._rest = (ctypes.c_uint8 * (n * self._rest_stride))()
+        self._rest_view = memoryview(self._rest).cast("B")
+        # ctypes arrays: read and written every step, where a numpy call costs more than the C work
+        self._rest_len = (ctypes.c_uint32 * n)()
+        self._carry = (ctypes.c_uint8 * (n * carry))()
+        self._carry_len = (ctypes.c_uint32 * n)()
+        self._pending = (ctypes.c_uint8 * n)()
+        self._take_ack = (ctypes.c_uint8 * n)()
+        self._telemetry = (ctypes.c_int64 * (n * 20))()
+        self._taken = (ctypes.c_uint32 * (2 * n))()
+        lib.emu_host_rx_fleet.restype = None
+        lib.emu_host_rx_fleet.argtypes = [ctypes.c_void_p, ctypes.c_uint32, ctypes.c_void_p, ctypes.c_uint32,
+                                          ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                          ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_uint32,
+                                          ctypes.c_void_p]
+        self._args = (n, self._carry, self._carry_len, self._pending, self._take_ack, self._telemetry,
+                      self._taken, self._rest, self._rest_stride, self._rest_len)
+
+    def split(self, data: int, stride: int, lens: int,
+              take_ack: Sequence[bool]) -> list[tuple[bytes, list[int] | None, int]]:
+        """Line i's new bytes at address ``data + i * stride`` (their count: the uint32 at ``lens + 4 i``,
+        at most the lines' stride); per line: (the bytes for its decoder, in order -- feed them first;
+        the wire values of the newest telemetry taken, or None; how many frames were taken)."""
+        if stride > self._stride:
+            raise ValueError(f"a stride of {stride} bytes, the lines take {self._stride}")
+        self._take_ack[:] = take_ack
+        self._lib.emu_host_rx_fleet(data, stride, lens, *self._args)
+        view, rs = self._rest_view, self._rest_stride
+        tel, taken = self._telemetry, self._taken
+        return [(view[i * rs:i * rs + r].tobytes() if r else b"", tel[20 * i:20 * i + 20] if taken[2 * i] else None,
+                 taken[2 * i] + taken[2 * i + 1]) for i, r in enumerate(self._rest_len)]
+
+    def split_bytes(self, chunks: Sequence[bytes],
+                    take_ack: Sequence[bool]) -> list[tuple[bytes, list[int] | None, int]]:
+        """:meth:`split` of one chunk of bytes per line (each at most the stride)."""
+        if len(chunks) != self._n or any(len(c) > self._stride for c in chunks):
+            raise ValueError(f"one chunk of at most {self._stride} bytes per line ({self._n} lines)")
+        buf = ctypes.create_string_buffer(b"".join(c.ljust(self._stride, b"\x00") for c in chunks),
+                                          self._n * self._stride)
+        lens = (ctypes.c_uint32 * self._n)(*(len(c) for c in chunks))
+        return self.split(ctypes.addressof(buf), self._stride, ctypes.addressof(lens), take_ack)

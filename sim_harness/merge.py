@@ -818,27 +818,31 @@ def run_over(step: int, t: float, dt: float, duration: float, all_done_step: int
 
 
 def _record(c: SimCar, city: CityMap, t: float) -> None:
+    """One lockstep sample of the car's ground truth into its trace (both engines, every step)."""
     road = city.road(c.road)
     tr = c.trace
-    # near the last station: the full-road search costs more than the rest of the record
-    proj = road.project(c.body.x_m, c.body.y_m, c.body.yaw_rad, near_s=c.last_station if tr.station else None,
-                        window_m=0.5 if tr.station else None)
-    if tr.station:
+    body, battery = c.body, c.battery
+    x, y, yaw = body.x_m, body.y_m, body.yaw_rad
+    station = tr.station
+    if station:
+        # near the last station: the full-road search costs more than the rest of the record
+        proj = road.project(x, y, yaw, near_s=c.last_station, window_m=0.5)
         advance = road.advance(c.last_station, proj.station_m)
         if advance > road.length_m / 2:  # a small backwards move across the wrap
             advance -= road.length_m
-        s = tr.station[-1] + advance
+        s = station[-1] + advance
     else:
+        proj = road.project(x, y, yaw)
         s = c.start_station_m
     c.last_station = proj.station_m
     tr.t.append(t)
-    tr.x.append(c.body.x_m)
-    tr.y.append(c.body.y_m)
-    tr.yaw.append(c.body.yaw_rad)
-    tr.v.append(c.body.v_mps)
-    tr.station.append(s)
-    tr.soc.append(c.battery.soc)
-    tr.drawn_mah.append(c.battery.drawn_mah)
+    tr.x.append(x)
+    tr.y.append(y)
+    tr.yaw.append(yaw)
+    tr.v.append(body.v_mps)
+    station.append(s)
+    tr.soc.append(battery.soc)
+    tr.drawn_mah.append(battery.drawn_mah)
 
 
 class _Progress:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -243,7 +244,8 @@ class VirtualMocap:
     params: MocapParams
     rng: np.random.Generator
     _next_capture_s: float = 0.0
-    _pending: list[MocapFrame] = field(default_factory=list)
+    # the captures not delivered yet, in capture order: (capture time, [[x, y, yaw] of every body])
+    _pending: list[tuple[float, list[list[float]]]] = field(default_factory=list)
 
     def due(self, t_s: float) -> bool:
         """A frame is to be captured at or before t_s (call :meth:`capture` then)."""
@@ -262,29 +264,41 @@ class VirtualMocap:
     def capture_poses(self, t_s: float, x_m: list[float], y_m: list[float], yaw_rad: list[float]) -> None:
         """:meth:`capture` of bodies given by their poses (index-aligned lists): the fleet stepper
         captures from its arrays, without first writing every substep's state into the bodies."""
+        self.capture_array(t_s, list(zip(x_m, y_m, yaw_rad, strict=True)))
+
+    def capture_array(self, t_s: float, poses: np.ndarray | Sequence[Sequence[float]]) -> None:
+        """:meth:`capture_poses` of an (n, 3) array (or list) of [x, y, yaw] rows (the fleet stepper's substep)."""
+        n = len(poses)
         pos, yaw_sigma = self.params.noise_pos_m, self.params.noise_yaw_rad
-        n = len(x_m)
-        pending = self._pending
+        bodies = poses.tolist() if isinstance(poses, np.ndarray) else poses
+        pi = math.pi
         while self._next_capture_s <= t_s + 1e-12:
             tc = self._next_capture_s
-            # one draw for all bodies: the same stream as three normals per body, in body order
-            noise = self.rng.normal(0.0, 1.0, (n, 3)).tolist()
-            for i, x, y, yaw, (nx, ny, nyaw) in zip(range(n), x_m, y_m, yaw_rad, noise, strict=True):
+            # one draw for all bodies: the same stream as three normals per body, in body order (on
+            # floats: numpy's calls on a fleet's few numbers cost more than their arithmetic)
+            rows = []
+            for (x, y, yaw), (nx, ny, nyaw) in zip(bodies, self.rng.normal(0.0, 1.0, (n, 3)).tolist(), strict=True):
                 h = yaw + nyaw * yaw_sigma
-                pending.append(MocapFrame(i, tc, x + nx * pos, y + ny * pos,
-                                          h if -math.pi <= h <= math.pi else wrap_angle(h)))  # wrap_heading(h)
+                rows.append([x + nx * pos, y + ny * pos, h if -pi <= h <= pi else wrap_angle(h)])  # wrap_heading(h)
+            self._pending.append((tc, rows))
             self._next_capture_s = round((tc + 1.0 / self.params.rate_hz) * 1e9) / 1e9
 
-    def deliver(self, t_s: float) -> list[MocapFrame]:
-        """Frames that have reached the mainframe by time t_s (capture + latency <= t_s)."""
-        # pending frames are in capture order and share one latency: the ready ones are a prefix
+    def deliver_captures(self, t_s: float) -> list[tuple[float, list[list[float]]]]:
+        """:meth:`deliver` as whole captures: (capture time, [x, y, yaw] of body 0, 1, ...), for a
+        caller that takes a fleet's poses at once (the in-process engine's mainframe core)."""
+        # the captures are in capture order and share one latency: the ready ones are a prefix
         pending = self._pending
         latency, t_due = self.params.latency_s, t_s + 1e-12
         k = 0
-        for f in pending:
-            if f.t_capture_s + latency > t_due:
+        for tc, _ in pending:
+            if tc + latency > t_due:
                 break
             k += 1
         ready = pending[:k]
         del pending[:k]
         return ready
+
+    def deliver(self, t_s: float) -> list[MocapFrame]:
+        """Frames that have reached the mainframe by time t_s (capture + latency <= t_s)."""
+        return [MocapFrame(i, tc, x, y, yaw) for tc, rows in self.deliver_captures(t_s)
+                for i, (x, y, yaw) in enumerate(rows)]

@@ -21,8 +21,9 @@ ZUMO_SIM_SRC := zumo_sim.c motor_model.c usb_host.c tty_baud.c
 $(BUILD)/zumo_sim: $(ZUMO_SIM_SRC) motor_model.h usb_host.h tty_baud.h | $(BUILD)
 	$(CC) $(CFLAGS) -I/usr/include/simavr -o $@ $(ZUMO_SIM_SRC) $(SIMAVR_LIBS)
 
-$(BUILD)/libzumo_emu.so: emu.c motor_model.c motor_model.h | $(BUILD)
-	$(CC) $(CFLAGS) -fPIC -shared -o $@ emu.c motor_model.c -lm
+# -ffp-contract=off: world.c must round as numpy does (no fused multiply-add)
+$(BUILD)/libzumo_emu.so: emu.c motor_model.c motor_model.h world.c world.h host_rx.c ../../firmware_zumo/core/udssc_proto.h | $(BUILD)
+	$(CC) $(CFLAGS) -ffp-contract=off -fPIC -shared -o $@ emu.c motor_model.c world.c host_rx.c -lm
 
 $(BUILD)/testfw.elf: testfw/testfw.c | $(BUILD)
 	$(AVR_CC) $(AVR_CFLAGS) -o $@ $<

@@ -9,11 +9,13 @@
  * enter_bootloader is modelled like the AVR app: once the ack has left, the key counts as written
  * and EMU_WDT_TICKS later the core restarts with reset cause WDRF.
  */
+#include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include "motor_model.h"
+#include "world.h"
 
 #define EMU_TICK_S 0.0005
 #define EMU_BYTES_PER_TICK_X2 25u /* 250 000 baud / 10 bits / 2000 Hz = 12.5 bytes */
@@ -195,4 +197,56 @@ void emu_step_fleet_substeps(emu_t **es, uint32_t count, uint32_t n, uint32_t su
     for (uint32_t k = 0; k < substeps; k++) {
         emu_step_fleet(es, count, n, tx, tx_stride, tx_len, wheels + (size_t)4 * count * k);
     }
+}
+
+/* Queue each emulator's host bytes in one call (the in-process engine's links write in memory):
+ * emulator i gets rx_len[i] bytes, taken from rx one car after the other.  Returns 0, or i + 1
+ * for the first emulator whose receive queue overflowed (the rest are then not fed). */
+uint32_t emu_feed_fleet(emu_t **es, uint32_t count, const uint8_t *rx, const uint32_t *rx_len) {
+    size_t at = 0;
+    for (uint32_t i = 0; i < count; i++) {
+        if (rx_len[i] && emu_feed(es[i], rx + at, rx_len[i]) != rx_len[i]) return i + 1;
+        at += rx_len[i];
+    }
+    return 0;
+}
+
+/* A control step of the whole world in one call: `substeps` fleet substeps of n ticks (exactly
+ * emu_step_fleet_substeps, the wheels after substep k in wheels[4 (count k + i) ..]), each body
+ * integrated and each battery drained after every substep (world.c), the pose after substep k in
+ * poses[3 (count k + i) ..] (x, y, yaw: what the motion capture samples), and at the end each
+ * firmware's battery ADC set to its battery's terminal voltage.  state[WB_N i ..] is car i's body
+ * and battery (world.h), read and written.  A body whose heading leaves [-pi, pi] during the step
+ * keeps its pose, v, omega and odometer of the start, and wrapped[i] is set: the caller integrates
+ * its step with world.py's wrap (its battery is drained here all the same).  Returns how many
+ * bodies were left to the caller. */
+uint32_t emu_step_world(emu_t **es, uint32_t count, uint32_t n, uint32_t substeps, uint8_t *tx, uint32_t tx_stride,
+                        uint32_t *tx_len, const world_params_t *p, double *state, double *wheels, double *poses,
+                        uint8_t *wrapped) {
+    emu_step_fleet_substeps(es, count, n, substeps, tx, tx_stride, tx_len, wheels);
+    uint32_t left = 0;
+    for (uint32_t i = 0; i < count; i++) {
+        double *b = state + (size_t)WB_N * i;
+        double start[WB_N];
+        memcpy(start, b, sizeof start);
+        double s0 = sin(b[WB_YAW]), c0 = cos(b[WB_YAW]);
+        wrapped[i] = 0;
+        for (uint32_t k = 0; k < substeps; k++) {
+            const double *wh = wheels + (size_t)4 * (count * k + i);
+            double current = world_battery_current_a(p, wh[2], wh[3], wh[0], wh[1]);
+            b[WB_DRAWN_MAH] += current * p->substep_s / 3.6;
+            b[WB_CURRENT_A] = current;
+            if (!wrapped[i] && world_body_substep(p, b, wh[0], wh[1], &s0, &c0)) {
+                wrapped[i] = 1;
+                memcpy(b, start, (size_t)WB_DRAWN_MAH * sizeof(double)); /* the pose part only */
+                left++;
+            }
+            double *pose = poses + (size_t)3 * (count * k + i);
+            pose[0] = b[WB_X];
+            pose[1] = b[WB_Y];
+            pose[2] = b[WB_YAW];
+        }
+        emu_set_battery(es[i], world_battery_voltage_mv(p, b[WB_DRAWN_MAH], b[WB_CURRENT_A]));
+    }
+    return left;
 }

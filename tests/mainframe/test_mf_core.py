@@ -43,3 +43,25 @@ def test_that_a_stamped_pose_is_the_pose_with_its_publish_time() -> None:
     got = _stamped(p, 1.5)
     assert got == dataclasses.replace(p, t_publish_s=1.5)
     assert type(got) is Pose and p.t_publish_s == 0.0
+
+
+def test_that_a_steps_captures_handed_over_at_once_publish_what_each_body_publishes() -> None:
+    # the in-process engine hands a step's motion capture over in one call (on_mocap_captures)
+    a, b = _core(), _core()
+    rng = random.Random(5)
+    cars = ["m1", "s1"]
+    for step in range(1, 60):
+        t = round(step * 0.02, 9)
+        captures = []
+        for tc in (t - 0.015, t - 0.005):
+            rows = [[0.2 + 0.2 * tc + (1.0 if step % 13 == 0 and k == 1 else 0.0), 0.1 - 0.4 * k,
+                     rng.uniform(-math.pi, math.pi) + (2 * math.pi if step % 7 == 0 else 0.0)] for k in range(2)]
+            if step == 30:
+                rows[0][0] = math.nan  # a missing body
+            captures.append((tc, rows))
+            for car, (x, y, yaw) in zip(cars, rows, strict=True):
+                a.on_mocap(car, tc, x, y, yaw)
+        b.on_mocap_captures(cars, captures)
+        assert a.step(t) == b.step(t)
+    assert a.counters == b.counters
+    assert a.counters["poses_flagged"] > 0 and a.counters["poses_in"] == 2 * 2 * 59
