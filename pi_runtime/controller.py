@@ -42,6 +42,9 @@ RESUME_AFTER_TICKS = 10  # fresh pose and link for this many ticks in a row (0.2
 SILENT_IN_ZONE_S = 0.3
 SILENT_OUTSIDE_S = 2.5
 SILENT_FORGET_S = 30.0
+_IN_ZONE = frozenset({"control", "merge"})  # the regions where Y comes at 50 Hz
+# what add_pose returns -> its counter (a string built per pose cost as much as the counting)
+_POSE_COUNTERS = {r: f"pose_{r}" for r in ("accepted", "gated", "too_old", "init", "rejected")}
 
 # Information sets at full rate come only from the cars in the controller's interest set (see
 # CarController.info_interest); the rest of the fleet is seen through the mainframe's InfoDigest:
@@ -121,6 +124,7 @@ class CarController:
         self.infos: dict[str, z.InfoSet] = {}
         self._older_infos: dict[str, z.InfoSet | None] = {}
         self._waiting_infos: dict[str, deque[z.InfoSet]] = {}  # of cars not of interest (see _take_inputs)
+        self._silent_infos: dict[str, tuple[z.InfoSet, z.InfoSet]] = {}  # (Y, its stopped copy) of silent cars
         self.digest: dict[str, z.InfoSet] = {}  # every other car's newest Y, as the mainframe relayed it
         self._digest_t_s = -math.inf
         self._digest_period_s = 0.0
@@ -206,7 +210,8 @@ class CarController:
             if p.t_capture_s > latest_ok_s:
                 self.counters["pose_from_future"] += 1
                 continue
-            self.counters[f"pose_{self.estimator.add_pose(p.t_capture_s, p.x_m, p.y_m, p.yaw_rad, inp.t_s)}"] += 1
+            result = self.estimator.add_pose(p.t_capture_s, p.x_m, p.y_m, p.yaw_rad, inp.t_s)
+            self.counters[_POSE_COUNTERS.get(result) or f"pose_{result}"] += 1
 
     def _fresh_infos(self, now_s: float) -> dict[str, z.InfoSet]:
         """The other cars' newest information sets published strictly before ``now_s``.
@@ -217,32 +222,45 @@ class CarController:
 
         A car of :attr:`info_interest` is seen at full rate, every other car through the mainframe's
         digest (or by the last Y taken while it was of interest, if that is newer)."""
-        for cid in [c for c, i in self.infos.items() if now_s - i.t_s > SILENT_FORGET_S]:
-            del self.infos[cid]
-            self._older_infos.pop(cid, None)
+        infos, older, digest = self.infos, self._older_infos, self.digest
+        for cid in [c for c, i in infos.items() if now_s - i.t_s > SILENT_FORGET_S]:
+            del infos[cid]
+            older.pop(cid, None)
         interest = self.info_interest
+        period_s = self._digest_period_s
+        before_s = now_s - 1e-9
+        silent = self._silent_infos
         out = {}
-        for cid in sorted({*self.infos, *self.digest}):  # sorted: the same order in every process
+        for cid in sorted({*infos, *digest}):  # sorted: the same order in every process
             chosen: z.InfoSet | None = None
-            info = self.infos.get(cid)
+            info = infos.get(cid)
             if info is not None:
-                chosen = info if info.t_s < now_s - 1e-9 else self._older_infos.get(cid)
+                chosen = info if info.t_s < before_s else older.get(cid)
             # how much older than its own rate an information set may be: the digest's period, for a car
             # seen through the digest (and for one no longer of interest: its last full-rate Y waits for it)
-            late_s = 0.0 if interest is None or cid in interest else self._digest_period_s
-            relayed = self.digest.get(cid)
-            if relayed is not None and relayed.t_s < now_s - 1e-9 and (chosen is None or relayed.t_s > chosen.t_s):
-                chosen, late_s = relayed, self._digest_period_s
-            if chosen is None or now_s - chosen.t_s > SILENT_FORGET_S:
+            late_s = 0.0 if interest is None or cid in interest else period_s
+            relayed = digest.get(cid)
+            if relayed is not None and relayed.t_s < before_s and (chosen is None or relayed.t_s > chosen.t_s):
+                chosen, late_s = relayed, period_s
+            if chosen is None:
                 continue
-            in_zone = chosen.region in ("control", "merge")
-            if now_s - chosen.t_s > (SILENT_IN_ZONE_S if in_zone else SILENT_OUTSIDE_S) + late_s:
+            age_s = now_s - chosen.t_s
+            if age_s > SILENT_FORGET_S:
+                continue
+            if age_s > (SILENT_IN_ZONE_S if chosen.region in _IN_ZONE else SILENT_OUTSIDE_S) + late_s:
                 # its car went silent (process killed, link cut): its firmware has stopped it, so it is
                 # an obstacle standing where it last was (a car never reverses: for the cars behind, the
-                # last position is the conservative one) until it speaks again
-                chosen = replace(chosen, v_mps=0.0, v_ref_mps=0.0, u_ref_mps2=0.0)
+                # last position is the conservative one) until it speaks again. The stopped copy is made
+                # once per information set (a silent car stays silent for many ticks)
+                kept = silent.get(cid)
+                if kept is None or kept[0] is not chosen:
+                    kept = silent[cid] = (chosen, replace(chosen, v_mps=0.0, v_ref_mps=0.0, u_ref_mps2=0.0))
+                chosen = kept[1]
                 self.counters["info_silent_ticks"] += 1
             out[cid] = chosen
+        if len(silent) > len(out):
+            for cid in [c for c in silent if c not in out]:
+                del silent[cid]
         return out
 
     def _update_interest(self, others: Mapping[str, z.InfoSet], pos: ZonePos | None) -> None:
@@ -430,13 +448,41 @@ class CarController:
         self.state, self.stop_reason = "stopped", "shutdown"
 
     def _info_due(self, now_s: float, est: Estimate, pos_est: ZonePos | None) -> z.InfoSet | None:
-        """Y_i at 50 Hz in the zone, 1 Hz outside, and at once on every region change (``pos_est``:
-        the estimate's place, as the tick computed it)."""
+        """Y_i at the control rate in the zone, in the exit region after it, on the last
+        ``full_rate_before_m`` of the approach, and wherever a car of this lane follows within
+        delta plus what it can drive in one slow period; info_outside_hz elsewhere, and at once on
+        every region change (``pos_est``: the estimate's place, as the tick computed it).
+
+        Why (issue 11): the car behind reads this Y for its rear-end monitor and its car following,
+        as a position (it does not extrapolate). At 1 Hz that position was up to a second old
+        (0.2-0.3 m at road speed): a car in the merging zone braked behind one that had just left
+        it, a car entered the control zone below v_min behind a queue, and a platoon started from
+        rest at delta moved one car a second (each follower braked for a gap it had not seen open).
+        Far from the zone with nobody close behind, 1 Hz is enough (the coordinator needs it)."""
         cfg = self.cfg
-        in_zone = pos_est is not None and pos_est.region in ("control", "merge")
+        full_rate_before_m = 2.0  # how far before the control zone the approach is at the control rate
+        in_zone = pos_est is not None and (pos_est.region in ("control", "merge", "exit")
+                                           or (pos_est.region == "approach" and pos_est.p_m >= -full_rate_before_m))
         period = 0.0 if in_zone else 1.0 / cfg.service.info_outside_hz
         region = pos_est.region if pos_est else ""
-        if not (now_s - self._last_info_t >= period - 1e-9 or region != self._last_info_region):
+        due = now_s - self._last_info_t >= period - 1e-9 or region != self._last_info_region
+        if not due and pos_est is not None:
+            # a follower this close reads our position to keep its gap: a slow Y is a stale gap to it
+            reach_m = cfg.limits.delta_m + cfg.limits.v_max_mps * period
+            loop_m = self.road.length_m if self.road.closed else None
+            road, lane, p_own = cfg.map.road, cfg.map.lane, pos_est.p_m
+            for others in (self.infos, self.digest):
+                for o in others.values():
+                    if o.road == road and o.lane == lane:
+                        behind = p_own - o.p_m
+                        if loop_m is not None:
+                            behind %= loop_m
+                        if 0.0 < behind < reach_m:
+                            due = True
+                            break
+                if due:
+                    break
+        if not due:
             return None
         self._last_info_t, self._last_info_region = now_s, region
         pos_ref = self.cmap.zone_pos(cfg.map.road, self.vr.s_m)

@@ -11,6 +11,8 @@ Pieces, from pure to stateful:
   bound is active (Malikopoulos, Beaver & Chremos, Automatica 2021). Arriving later never breaks
   a separation, and followers read the new t_m from our Y_i. No profile outside the bounds is
   ever returned: ``None`` means "no feasible arc", and the caller yields (stops before the zone).
+  :func:`plan_profile_earlier` searches the other way (from a slow start, where every later arc
+  dips below v_min), never before a given earliest time.
 * :func:`idm_accel`, :func:`gap_accepted` — the baseline.
 * :func:`delta_follow_accel` — car following on the road at the seed's rear-end gap delta (an
   opt-in of a controller, ``ZoneController.road_following``; IDM by default).
@@ -210,6 +212,40 @@ def plan_profile(distance_m: float, v0_mps: float, vf_mps: float, duration_s: fl
                     lo = mid
             return Plan(best, hi, True)
         lo = t
+    return None
+
+
+def plan_profile_earlier(distance_m: float, v0_mps: float, vf_mps: float, duration_s: float,
+                         min_duration_s: float, bounds: Bounds, *, grid: int = 240) -> Plan | None:
+    """The latest energy-optimal arc to (D, vf) that is within the bounds and lasts at most
+    ``duration_s`` but at least ``min_duration_s``; None if there is none.
+
+    Why: :func:`plan_profile` only re-times later, which is right when a bound is active because
+    the arc is too fast. From a slow start (v0 near v_min) the recursion's own-speed term
+    t0 + L/v0 asks for a long T whose closed form to vf > v0 must dip below v_min, and every later
+    T dips further. Arriving earlier is then the only bounded choice, and it is safe as long as it
+    is not before ``min_duration_s`` (the separation from the predecessor, D/v_max). The energy
+    cost of eq. (decentral) falls with T over the feasible set, so the latest feasible T is kept:
+    a geometric grid down from T, then bisection to 1e-6 s toward the infeasible end."""
+    lo = max(min_duration_s, 1e-3)
+    if distance_m <= 0 or not duration_s > lo:
+        return None
+    ratio = (duration_s / lo) ** (1.0 / grid)
+    hi = duration_s  # infeasible (plan_profile found nothing at or after it)
+    for k in range(1, grid + 1):
+        t = lo if k == grid else duration_s / ratio**k
+        cand = unconstrained_profile(distance_m, v0_mps, vf_mps, t)
+        if within_bounds(cand, bounds):
+            best, good = cand, t
+            while hi - good > 1e-6:
+                mid = 0.5 * (good + hi)
+                m = unconstrained_profile(distance_m, v0_mps, vf_mps, mid)
+                if within_bounds(m, bounds):
+                    good, best = mid, m
+                else:
+                    hi = mid
+            return Plan(best, good, True)
+        hi = t
     return None
 
 
@@ -536,7 +572,8 @@ class MergeController:
         # profile; when it brakes for traffic ahead of it, a follower at road speed would otherwise
         # close in by v^2/(2|u_min|) more (measured: 0.12 m centre gaps, overlapping footprints).
         if lead is not None:
-            safe_m = safe_gap_m(v_ref_mps, lead[0].v_mps, prm.delta_m, prm.bounds.u_min_mps2, prm.reaction_s)
+            safe_m = safe_gap_m(v_ref_mps, lead[0].v_mps, self._rear_gap_m(lead[0], pos), prm.bounds.u_min_mps2,
+                                prm.reaction_s)
             if lead[1] < safe_m:
                 if st.mode != "brake":
                     st.counters["rear_end_brakes"] += 1
@@ -582,7 +619,49 @@ class MergeController:
                 st.mode, st.reason = "wait_entry", wait
                 to_line = -pos.p_m - self._entry_gap_m()
                 u = min(u, stop_accel(max(v_ref_mps, 0.0), max(to_line, 0.0), prm.bounds.u_min_mps2))
+        if pos.region == "approach" and self.controller.promises_bounds and st.mode != "wait_entry":
+            u = self._entry_speed(pos, v_ref_mps, u, lead)
         return Longitudinal(u)
+
+    def _entry_speed(self, pos: ZonePos, v_ref_mps: float, u_mps2: float, lead: tuple[InfoSet, float] | None
+                     ) -> float:
+        """Enter the control zone at v >= v_min with room ahead, or not yet (a controller that
+        promises the bounds).
+
+        The seed's problem starts at the entry with v_i(t_i^0) >= v_min (eq. speed_accel) and the
+        rear-end gap delta. A car following a queue that creeps through the zone crossed the entry
+        just below v_min (IDM settles a little under its leader's speed), or exactly delta behind a
+        car as slow as itself, where the rear-end monitor then braked it below v_min at the first
+        difference in speed (issue 11: bound violations from the first samples in the zone). So,
+        while the car can still stop before the entry: if the car ahead is closer than its safe gap
+        at the entry speed plus GAP_MARGIN_M (or slower than v_min within two deltas), or the entry
+        speed would be below v_min and reaching v_min by the entry would need more than u_max, stop before
+        the entry (at MergeParams.entry_gap_m, where stopping is allowed); if only the speed is
+        short, speed up to reach the entry at v_min."""
+        prm = self.params
+        b = prm.bounds
+        to_entry = -pos.p_m
+        v = max(v_ref_mps, 0.0)
+        brake_m = v * v / (2.0 * -b.u_min_mps2)
+        if to_entry > brake_m + prm.entry_gap_m + prm.entry_look_m or to_entry < brake_m:
+            return u_mps2  # too far to decide yet, or too close to stop before the entry: go on
+        v_e2 = v * v + 2.0 * u_mps2 * to_entry
+        if v_e2 <= 0.0:
+            return u_mps2  # it stops before the entry anyway (waiting, or following a stopped car)
+        v_e = math.sqrt(v_e2)
+        crowded = False
+        if lead is not None and lead[0].road == self.road_id:  # (another road's car: the lateral monitor's)
+            v_lead = lead[0].v_mps
+            need_gap = safe_gap_m(max(v_e, b.v_min_mps), v_lead, prm.delta_m, b.u_min_mps2, prm.reaction_s)
+            # ... and a car ahead slower than v_min within two deltas would brake us below it in the zone
+            crowded = lead[1] < need_gap + GAP_MARGIN_M or (v_lead < b.v_min_mps and lead[1] < 2.0 * prm.delta_m)
+        if not crowded:
+            if v_e >= b.v_min_mps:
+                return u_mps2
+            need = (b.v_min_mps ** 2 - v * v) / (2.0 * max(to_entry, 1e-3))
+            if need <= b.u_max_mps2:
+                return max(u_mps2, need)
+        return min(u_mps2, stop_accel(v, max(to_entry - prm.entry_gap_m, 0.0), b.u_min_mps2))
 
     # ------------------------------------------------------------------ helpers
 
@@ -654,6 +733,18 @@ class MergeController:
         rest would, by the recursion's cruise term t_i^0 + L/v_i(t_i^0), crawl through the zone."""
         prm = self.params
         return max(prm.entry_gap_m, prm.v_cruise_mps ** 2 / (2.0 * prm.bounds.u_max_mps2))
+
+    def _rear_gap_m(self, lead: InfoSet, pos: ZonePos) -> float:
+        """The rear-end monitor's gap to the car ahead: delta (seed eq. rearend) behind a car of this
+        road, and behind any car once this one is in the merging zone. A car of another road inside
+        the merging zone while this one is still before it is not on this lane: the seed separates the
+        two in time (eq. lateral, Delta = S/v_srz at the zone entry; the lateral monitor holds this car
+        before the zone if it would not be out in time), so only their footprints must stay apart:
+        one car length plus the lateral monitor's hold gap. Braking to delta behind it took planned
+        cars below v_min in the control zone and set off the cars behind (issue 11)."""
+        if lead.road == self.road_id or pos.region == "merge":
+            return self.params.delta_m
+        return min(self.params.delta_m, self.params.car_length_m + self.params.hold_gap_m)
 
     def _reset(self, zone_id: str) -> None:
         counters = self.state.counters

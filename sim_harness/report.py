@@ -18,12 +18,18 @@ Safety and sweep fields of the report (top level, SI units):
   (seed eq. lateral; same-road cars delta apart may share it), first pass.
 - ``min_rear_gap_m``: smallest centre-to-centre distance along the lane to a car ahead (same road,
   or anywhere in the shared merging zone) while the follower is in a zone, first pass (seed eq. rearend).
-- ``stalls``: cars that stood still (|v| < 0.01 m/s) in the control zone for more than 5 s in a row:
-  a deadlock or a car waiting for a gap that never comes.
+- ``stalls``: cars that stood still (|v| < 0.01 m/s) in the control zone for more than 5 s in a row
+  after the start command (params ``settle_s``): a deadlock or a car waiting for a gap that never comes.
 - ``bound_violations``: per car, episodes of consecutive reference samples in which the commanded
   ref_v leaves [v_min - 1e-3, v_max + 1e-3] or ref_u leaves [u_min - 1e-3, u_max + 1e-3] while the car
-  is in the control zone (params v_min, v_max, u_min, u_max), summed over cars. The seed's problem has
-  these as hard constraints; a violation means the controller left its own model.
+  is in the control zone (params v_min, v_max, u_min, u_max), summed over cars, from the start
+  command on (before it no car is driven: a car a scenario placed inside the zone stands there at
+  v = 0). The seed's problem has these as hard constraints, so *every* cause counts, including the
+  car's own safety actions: the rear-end monitor brakes at u_min (inside the u bounds) but the speed it
+  leaves can be below v_min, and the lateral monitor's hold stops the car in the zone. Such a brake is
+  the right thing to do, and it still means the run left the seed's model: it is counted, not excused.
+  ``bound_violation_events`` lists the first MAX_EVENTS episodes: the car, when it began and ended,
+  which bound (``v_min``, ``v_max``, ``u_min``, ``u_max``) and the furthest value past it.
 - ``zone_throughput_cps``: cars that left the merging zone (first pass) divided by (last exit time -
   first merging-zone entry time); None with fewer than 2 such cars. ``zone_throughput_bound_cps`` =
   v_srz / S is its bound for alternating roads (consecutive entries at least Delta = S / v_srz apart),
@@ -32,8 +38,15 @@ Safety and sweep fields of the report (top level, SI units):
 Per vehicle, ``optimum_max_err_p_m`` / ``optimum_max_err_v_mps``: the largest deviation of the
 reference (ref_p, ref_v) over [t0, planned_tm] from the unconstrained energy-optimal profile of eq.
 (decentral) (REFERENCE §6, ``pi_runtime.merging.unconstrained_profile``) from (t0, v0 = ref_v(t0), p = 0)
-to (planned_tm, v_srz, p = L); None without a planned_tm. Near zero: the car drove the closed form;
-large: it was re-planned, constrained or yielded.
+to (planned_tm, v_srz, p = L); None without a planned_tm. ``optimum_closed_form``: both within
+OPTIMUM_TOL_P_M (3 mm) and OPTIMUM_TOL_V_MPS (6 mm/s), i.e. the car drove the closed form from its entry
+(issue 11 item 7); None without a planned_tm. When it did not, ``optimum_left_at_s`` is the first
+reference sample off the closed form and ``optimum_note`` says what the reference did there: the
+commanded u at u_min (a monitor braked), v at v_min (the v_min constraint was active), or a new plan
+(re-timed: a bound, a brake or the predecessor moved t_m). A plan that a bound re-timed *at the entry*
+(``pi_runtime.merging.plan_profile``) is still the closed form to its planned_tm: such a car is within
+the tolerance, and its re-timing shows as a planned_tm later (or, from a slow entry, earlier) than the
+recursion's t0 + L/v0.
 """
 
 from __future__ import annotations
@@ -54,6 +67,8 @@ NEAR_MISS_M = 0.02  # footprints closer than this (without overlapping) are a ne
 STALL_SPEED_MPS = 0.01
 STALL_S = 5.0
 BOUND_TOL = 1e-3
+OPTIMUM_TOL_P_M = 0.003  # issue 11 item 7: the reference equals the closed form within 3 mm ...
+OPTIMUM_TOL_V_MPS = 0.006  # ... and 6 mm/s
 _PAIR_CHUNK = 256  # pairs per block in the pairwise arrays (bounds the memory to a few MB)
 
 
@@ -257,14 +272,15 @@ def _lap_p(vr: VehicleResult, city: CityMap) -> np.ndarray:
 
 
 def stalls(results: list[VehicleResult], city: CityMap, speed_mps: float = STALL_SPEED_MPS,
-           min_s: float = STALL_S) -> int:
-    """Cars that stood still in the control zone for more than ``min_s`` without a break."""
+           min_s: float = STALL_S, t_start_s: float = 0.0) -> int:
+    """Cars that stood still in the control zone for more than ``min_s`` without a break, after ``t_start_s``."""
     big_l = city.merging_zones[0].control_length_m
     count = 0
     for r in results:
         t = np.asarray(r.trace.t, dtype=float)
         p = _lap_p(r, city)
-        still = (np.abs(np.asarray(r.trace.v, dtype=float)) < speed_mps) & (p >= 0.0) & (p < big_l)
+        still = ((np.abs(np.asarray(r.trace.v, dtype=float)) < speed_mps) & (p >= 0.0) & (p < big_l)
+                 & (t >= t_start_s - 1e-9))
         if any(t[b] - t[a] > min_s for a, b in _runs(still)):
             count += 1
     return count
@@ -272,10 +288,17 @@ def stalls(results: list[VehicleResult], city: CityMap, speed_mps: float = STALL
 
 def bound_violations(results: list[VehicleResult], city: CityMap, params: dict, tol: float = BOUND_TOL) -> int:
     """Episodes of commanded ref_v / ref_u outside the bounds while in the control zone, over all cars."""
+    return len(bound_violation_events(results, city, params, tol))
+
+
+def bound_violation_events(results: list[VehicleResult], city: CityMap, params: dict,
+                           tol: float = BOUND_TOL) -> list[dict]:
+    """Every bound violation episode (module docstring): car, began/ended, the bound, the furthest value."""
     big_l = city.merging_zones[0].control_length_m
-    v_lo, v_hi = params["v_min"] - tol, params["v_max"] + tol
-    u_lo, u_hi = params["u_min"] - tol, params["u_max"] + tol
-    total = 0
+    lo = {"v": params["v_min"], "u": params["u_min"]}
+    hi = {"v": params["v_max"], "u": params["u_max"]}
+    t_start = float(params.get("settle_s", 0.0))
+    events = []
     for r in results:
         tr = r.trace
         if not tr.ref_t:
@@ -285,10 +308,30 @@ def bound_violations(results: list[VehicleResult], city: CityMap, params: dict, 
         # (no interpolation: p jumps back by a loop length at each lap)
         idx = np.clip(np.searchsorted(np.asarray(tr.t, dtype=float), rt + 1e-9, side="right") - 1, 0, len(tr.t) - 1)
         p_at = _lap_p(r, city)[idx]
-        rv, ru = np.asarray(tr.ref_v, dtype=float), np.asarray(tr.ref_u, dtype=float)
-        bad = ((rv < v_lo) | (rv > v_hi) | (ru < u_lo) | (ru > u_hi)) & (p_at >= 0.0) & (p_at < big_l)
-        total += _episodes(bad)
-    return total
+        series = {"v": np.asarray(tr.ref_v, dtype=float), "u": np.asarray(tr.ref_u, dtype=float)}
+        below = {k: x < lo[k] - tol for k, x in series.items()}
+        above = {k: x > hi[k] + tol for k, x in series.items()}
+        where = (p_at >= 0.0) & (p_at < big_l) & (rt >= t_start - 1e-9)
+        bad = (below["v"] | above["v"] | below["u"] | above["u"]) & where
+        for a, b in _runs(bad):
+            # the bound broken furthest in the episode (relative to its range)
+            worst = None
+            for k in ("v", "u"):
+                sides = ((f"{k}_min", below[k], lo[k] - series[k]), (f"{k}_max", above[k], series[k] - hi[k]))
+                for name, mask, past in sides:
+                    m = mask[a:b + 1] & where[a:b + 1]
+                    if m.any():
+                        depth = float(np.max(past[a:b + 1][m]))
+                        scale = hi[k] - lo[k]
+                        if worst is None or depth / scale > worst[2]:
+                            extreme = series[k][a:b + 1][m]
+                            value = float(extreme.min() if name.endswith("min") else extreme.max())
+                            worst = (name, value, depth / scale)
+            assert worst is not None
+            events.append({"car": tr.car_id, "t_s": round(float(rt[a]), 3), "until_s": round(float(rt[b]), 3),
+                           "bound": worst[0], "value": round(worst[1], 4)})
+    events.sort(key=lambda e: (e["t_s"], e["car"]))
+    return events
 
 
 def zone_throughput(results: list[VehicleResult]) -> float | None:
@@ -303,19 +346,40 @@ def zone_throughput(results: list[VehicleResult]) -> float | None:
 def optimum_errors(vr: VehicleResult, city: CityMap, v_srz_mps: float) -> tuple[float | None, float | None]:
     """Largest |ref_p - P(t)| and |ref_v - V(t)| over [t0, planned_tm] against eq. (decentral)'s
     closed form from (t0, ref_v(t0)) to (planned_tm, v_srz) over D = L; (None, None) without a plan."""
+    check = optimum_check(vr, city, v_srz_mps, None)
+    return (None, None) if check is None else (check["err_p"], check["err_v"])
+
+
+def optimum_check(vr: VehicleResult, city: CityMap, v_srz_mps: float, params: dict | None) -> dict | None:
+    """The closed-form comparison of :func:`optimum_errors`, and where and why the reference left it
+    (``params``: the bounds, for the note; None: no note). None without a planned_tm."""
     tr = vr.trace
     if vr.t0 is None or not tr.planned_tm or tr.planned_tm <= vr.t0 or len(tr.ref_t) < 2:
-        return None, None
+        return None
     rt = np.asarray(tr.ref_t, dtype=float)
     rv = np.asarray(tr.ref_v, dtype=float)
     m = _window(rt, vr.t0, tr.planned_tm)
     if not m.any():
-        return None, None
+        return None
     big_l = city.merging_zones[0].control_length_m
     prof = unconstrained_profile(big_l, float(np.interp(vr.t0, rt, rv)), v_srz_mps, tr.planned_tm - vr.t0)
     tau = rt[m] - vr.t0
-    return (float(np.max(np.abs(np.asarray(tr.ref_p, dtype=float)[m] - prof.p(tau)))),
-            float(np.max(np.abs(rv[m] - prof.v(tau)))))
+    dp = np.abs(np.asarray(tr.ref_p, dtype=float)[m] - prof.p(tau))
+    dv = np.abs(rv[m] - prof.v(tau))
+    out: dict = {"err_p": float(np.max(dp)), "err_v": float(np.max(dv)), "left_at": None, "note": None}
+    off = np.flatnonzero((dp > OPTIMUM_TOL_P_M) | (dv > OPTIMUM_TOL_V_MPS))
+    if len(off) and params is not None:
+        k = int(np.flatnonzero(m)[off[0]])
+        u, v = float(tr.ref_u[k]), float(tr.ref_v[k])
+        if u <= params["u_min"] + BOUND_TOL:
+            why = "the commanded u was u_min (a monitor braked)"
+        elif v <= params["v_min"] + BOUND_TOL:
+            why = "the speed was at v_min (the v_min constraint was active)"
+        else:
+            why = "a new plan (re-timed: a bound, a brake or the predecessor moved t_m)"
+        out["left_at"] = float(rt[k])
+        out["note"] = f"left the closed form at t = {rt[k]:.2f} s: {why}"
+    return out
 
 
 def sum_u2(results: list[VehicleResult]) -> float:
@@ -379,6 +443,7 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
     if len(lengths) > 1:
         raise ValueError(f"traces of different lengths {sorted(lengths)}: the report needs lockstep samples")
     results = [analyse_vehicle(tr, city) for tr in traces]
+    violations = bound_violation_events(results, city, params)
     zone = city.merging_zones[0]
     t0s = [r.t0 for r in results if r.t0 is not None]
     tfs = [r.tf for r in results if r.tf is not None]
@@ -387,13 +452,18 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
     vehicles = []
     for r in results:
         reference, measured = series(r, city)
-        err_p, err_v = optimum_errors(r, city, params["v_srz"])
+        check = optimum_check(r, city, params["v_srz"], params)
+        err_p, err_v = (None, None) if check is None else (check["err_p"], check["err_v"])
         vehicles.append({
             "id": r.trace.car_id, "road": r.trace.road, "queue_index": r.trace.queue_index,
             "t0": _round(r.t0), "v0": _round(r.v0), "tm": _round(r.tm), "tf": _round(r.tf),
             "planned_tm": _round(r.trace.planned_tm), "feasible": r.trace.feasible,
             "tracking_rms_m": _round(tracking_rms(r, city), 7),
             "optimum_max_err_p_m": _round(err_p, 7), "optimum_max_err_v_mps": _round(err_v, 7),
+            "optimum_closed_form": (None if check is None
+                                    else check["err_p"] <= OPTIMUM_TOL_P_M and check["err_v"] <= OPTIMUM_TOL_V_MPS),
+            "optimum_left_at_s": None if check is None else _round(check["left_at"]),
+            "optimum_note": None if check is None else check["note"],
             "battery_mAh": _round(r.trace.drawn_mah[-1] if r.trace.drawn_mah else 0.0),
             "final_soc": _round(r.trace.soc[-1] if r.trace.soc else 1.0),
             "reference": reference, "measured": measured,
@@ -408,8 +478,9 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
         "merge_completion_s": _round(completion),
         "all_merged": all_merged,
         **pairwise_metrics(results, city, body_length_m, body_width_m, near_miss_m),
-        "stalls": stalls(results, city),
-        "bound_violations": bound_violations(results, city, params),
+        "stalls": stalls(results, city, t_start_s=float(params.get("settle_s", 0.0))),
+        "bound_violations": len(violations),
+        "bound_violation_events": violations[:MAX_EVENTS],
         "zone_throughput_cps": _round(zone_throughput(results)),
         "zone_throughput_bound_cps": _round(params["v_srz"] / zone.length_m),
         "energy": {"sum_u2": _round(sum_u2(results), 9),

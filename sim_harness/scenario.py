@@ -29,6 +29,7 @@ from protocol.citymap import CityMap, load_map
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SCHEMA = "udssc.scenario/1"
 MAX_CARS = 35  # the UDSSC fleet
+LOOP_FOLLOW_MARGIN_M = 0.03  # Scenario.loop_capacity: slack a queued car keeps beyond delta
 CAR_SECTIONS = ("serial", "vehicle", "limits", "tracking", "estimator", "idm", "merging", "service", "controllers")
 # per-car keys the simulator sets itself (one car's identity, port, endpoint, place, clock)
 _SIM_OWNED = {"service": {"clock", "controller"}}
@@ -116,12 +117,34 @@ class Scenario:
         return replace(self, car=deep_merge(copy.deepcopy(self.car), {section: values}))
 
     def report_params(self) -> dict:
-        """The report's ``params``: L, S, delta, v_srz, v_min, v_max, u_min, u_max (SI units)."""
+        """The report's ``params``: L, S, delta, v_srz, v_min, v_max, u_min, u_max, v_cruise (SI units) and
+        settle_s (when the start command comes: the report counts bound violations and stalls from then)."""
         zone = self.city().merging_zones[0]
         p = self.limits
         return {"L": zone.control_length_m, "S": zone.length_m, "delta": p.delta_m, "v_srz": p.v_srz_mps,
                 "v_min": p.v_min_mps, "v_max": p.v_max_mps, "u_min": p.u_min_mps2, "u_max": p.u_max_mps2,
-                "v_cruise": p.v_cruise_mps}
+                "v_cruise": p.v_cruise_mps, "settle_s": self.settle_s}
+
+    def loop_capacity(self, road_id: str, v_srz_mps: float | None = None) -> int | None:
+        """How many cars a loop through the merging zone carries without a stop inside the zones
+        (None: the road is not such a loop); ``v_srz_mps`` defaults to the scenario's.
+
+        The cars of a loop that wait for the other road queue on their approach, at least delta
+        (+ LOOP_FOLLOW_MARGIN_M of following slack) apart. Once that queue is longer than the road
+        outside the zones, less what a car leaving the merging zone at v_srz needs to brake
+        behind its tail (v_srz^2 / (2|u_min|)), it reaches back into the merging zone, and the
+        cars behind it must stop in the control zone: v >= v_min (seed eq. speed_accel) cannot
+        hold, whatever the controller. So n (delta + margin) <= loop - L - S - v_srz^2/(2|u_min|).
+        On the merge map (delta = 0.3 m, v_srz <= 0.35 m/s): main 22 cars, secondary 8."""
+        city = self.city()
+        road = city.road(road_id)
+        zone = city.merging_zones[0]
+        if not road.closed or zone.entry_for(road_id) is None:
+            return None
+        lim = self.limits
+        v = lim.v_srz_mps if v_srz_mps is None else v_srz_mps
+        room = road.length_m - zone.control_length_m - zone.length_m - v * v / (2.0 * -lim.u_min_mps2)
+        return max(0, math.floor(room / (lim.delta_m + LOOP_FOLLOW_MARGIN_M) + 1e-9))
 
     def validate(self) -> None:
         """Everything checkable before a car moves: counts, parameters, map fit."""

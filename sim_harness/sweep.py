@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from pi_runtime.controllers import UnknownController, controller_names, load_controller
+from protocol.citymap import EXIT_LENGTH_M
 from sim_harness.scenario import MAX_CARS, RoadGroup, Scenario, ScenarioError, load_scenario, read_named_toml
 
 SWEEP_SCHEMA = "udssc.sweep/1"
@@ -218,7 +219,8 @@ class Draw:
 
 @dataclass(frozen=True)
 class _Approach:
-    """Where a road's cars may start: behind its control-zone entry, clear of the merging zone."""
+    """Where a road's cars may start: behind its control-zone entry, clear of the merging zone and
+    of the exit region after it (``protocol.citymap.EXIT_LENGTH_M``)."""
 
     entry_m: float  # control-zone entry station
     exit_m: float  # merging-zone exit station
@@ -231,14 +233,16 @@ def _approaches(base: Scenario) -> dict[str, _Approach]:
 
     city = base.city()
     zone = city.merging_zones[0]
-    tail = load_vehicle_model().body_length_m / 2 + 0.01  # the last car's footprint clear of the zone
+    tail = load_vehicle_model().body_length_m / 2 + 0.01  # the last car's footprint clear of the region
     out = {}
     for group in (base.main, base.secondary):
         road = city.road(group.road)
         entry = zone.entry_for(group.road)
         if entry is None or not road.closed:
             raise SweepError(f"base scenario: road {group.road!r} must be a loop through the merging zone")
-        arc = road.length_m - zone.control_length_m - zone.length_m
+        # the approach proper: not the exit region either, where the first car out of the merging
+        # zone would run into a queue still starting from rest (measured: it braked in the zone)
+        arc = road.length_m - zone.control_length_m - zone.length_m - EXIT_LENGTH_M
         out[group.road] = _Approach(road.normalize(entry.merge_start_m - zone.control_length_m),
                                     road.normalize(entry.merge_start_m + zone.length_m), arc - tail, road.length_m)
     return out
@@ -250,10 +254,24 @@ def road_capacity(approach_m: float, lead_gap_m: float, delta_m: float) -> int:
     return 0 if room < 0 else 1 + math.floor(room / delta_m + 1e-9)
 
 
+def capacities(r: Ranges, base: Scenario, ap: dict[str, _Approach]) -> dict[str, int]:
+    """Cars per road a draw may hold: what its approach fits at delta behind the nearest lead, and
+    no more than the loop carries without a stop in the zones (:meth:`Scenario.loop_capacity`, at
+    the fastest v_srz of the ranges). A denser loop is a scenario no controller can run within
+    the bounds: its queue before the control zone reaches back into the merging zone."""
+    delta = base.limits.delta_m
+    out = {}
+    for road in (base.main.road, base.secondary.road):
+        fit = road_capacity(ap[road].arc_m, r.lead_gap_m[0], delta)
+        loop = base.loop_capacity(road, r.v_srz_mps[1])
+        out[road] = fit if loop is None else min(fit, loop)
+    return out
+
+
 def _draw_once(r: Ranges, base: Scenario, ap: dict[str, _Approach], rng: _Rng, k: int, attempt: int) -> Draw | None:
     delta = base.limits.delta_m
     main, sec = base.main.road, base.secondary.road
-    cap = {road: road_capacity(ap[road].arc_m, r.lead_gap_m[0], delta) for road in (main, sec)}
+    cap = capacities(r, base, ap)
     total = rng.integer(*r.cars_total)
     n_sec_lo = max(r.secondary_min, total - cap[main])
     n_sec_hi = min(cap[sec], total - r.main_min)

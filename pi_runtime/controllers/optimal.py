@@ -3,9 +3,12 @@
 In the control zone: take the place in the coordinator's queue, compute t_i^m by the corrected
 recursion (REFERENCE §6, seed eqs. condition1a/1b) from the entry conditions (t_i^0, v_i(t_i^0)),
 then follow the closed-form energy-optimal arc of eq. (decentral) to (L, v_srz) at t_i^m, re-timed
-later if a bound would be active (:func:`pi_runtime.merging.plan_profile`). Without the queue or
-the predecessor's t_m it yields (plans a stop before the merging zone); with no bounded arc left
-it holds until its separation time and then proceeds at up to u_max, announcing its real t_m and
+later if a bound would be active (:func:`pi_runtime.merging.plan_profile`); from a slow entry, for
+which the recursion's t0 + L/v0 leaves no bounded arc, it plans for road speed instead (re-timed
+later or earlier, never before its separation: :meth:`OptimalController.plan`). Without the queue
+or the predecessor's t_m it yields (plans a stop before the merging zone); with no bounded arc yet
+it runs along the v_min constraint (``creep``) while that still leaves room to reach v_srz, else
+holds until its separation time and then proceeds at up to u_max, announcing its real t_m and
 exit t_f. In the merging zone it keeps v_srz (Assumption 1).
 
 A pass that began inside the merging zone announces a t_m and its exit, so the cars queued
@@ -29,6 +32,7 @@ from pi_runtime.merging import (
     crossing_time,
     merge_time,
     plan_profile,
+    plan_profile_earlier,
     stop_accel,
     toward_accel,
 )
@@ -220,9 +224,37 @@ class OptimalController(ZoneController):
                           pred_t_f_s=pred_t_f_s)
 
     def plan(self, ctx: ZoneContext, dist_m: float, mt: MergeTime, bounds: Bounds) -> Plan | None:
-        """The arc from the virtual robot's (dist, v) at ref_t to (L, v_srz) at t_m, re-timed later if it must."""
-        return plan_profile(dist_m, max(ctx.v_mps, 0.0), ctx.params.v_srz_mps, max(mt.t_m_s - ctx.ref_t_s, 1e-3),
-                            bounds, max_extra_s=self.params.max_extra_s, grid=self.params.grid)
+        """The arc from the virtual robot's (dist, v) at ref_t to (L, v_srz) at t_m, re-timed later if it
+        must (:func:`plan_profile`).
+
+        A slow entry (slowed by the queue before the zone) leaves no such arc: the recursion's
+        own-speed term t0 + L/v0 is then late, and every arc to v_srz that late or later dips below
+        v_min. The seed's cars enter at road speed, where the term means "keep your speed"; for a
+        slowed car the car plans for road speed instead: t_m = the time to cover the rest at
+        v_cruise, re-timed later if a bound is active there, or earlier (the latest bounded arc,
+        :func:`plan_profile_earlier`) — never before the separation from the predecessor nor
+        D/v_max. Planning for the slow entry speed itself (the latest bounded arc) kept a queue
+        that had started at rest crawling through the zone one car every 5 s (issue 11)."""
+        prm = ctx.params
+        v0, vf = max(ctx.v_mps, 0.0), prm.v_srz_mps
+        duration = max(mt.t_m_s - ctx.ref_t_s, 1e-3)
+        kw = {"max_extra_s": self.params.max_extra_s, "grid": self.params.grid}
+        plan = plan_profile(dist_m, v0, vf, duration, bounds, **kw)
+        if plan is not None or v0 >= vf:
+            return plan
+        earliest = dist_m / bounds.v_max_mps
+        if mt.t_sep_s is not None:
+            earliest = max(earliest, mt.t_sep_s - ctx.ref_t_s)
+        road = max(earliest, dist_m / max(prm.v_cruise_mps, v0, 1e-3))
+        if road < duration:
+            plan = plan_profile(dist_m, v0, vf, road, bounds, **kw)
+            if plan is not None and plan.duration_s >= duration:
+                plan = None  # re-timed past the seed's time: nothing bounded lies there (checked above)
+        if plan is None:
+            plan = plan_profile_earlier(dist_m, v0, vf, min(duration, road), earliest, bounds, grid=self.params.grid)
+        if plan is not None:
+            ctx.counters["retimed_road"] = ctx.counters.get("retimed_road", 0) + 1
+        return plan
 
     # ------------------------------------------------------------------ the control zone
 
@@ -293,6 +325,19 @@ class OptimalController(ZoneController):
         v = max(ctx.v_mps, 0.0)
         t_arrive = now_s + crossing_time(dist_m, v, b.u_max_mps2, prm.v_srz_mps)
         if mt.t_sep_s is not None and t_arrive < mt.t_sep_s:
+            v_floor = min(b.v_min_mps, v)
+            d_acc = max(prm.v_srz_mps ** 2 - v_floor ** 2, 0.0) / (2.0 * b.u_max_mps2)
+            if v_floor > 0.0 and dist_m - v_floor * (mt.t_sep_s - now_s) >= d_acc:
+                # the v_min constraint is active (seed eq. speed_accel): the constrained optimum runs
+                # along it (u = 0 at v_min) until an unconstrained arc to (L, v_srz) at t_m exists,
+                # which the next ticks look for; creeping until the separation time still leaves the
+                # room to reach v_srz, so the car never has to stop in the zone
+                if ctx.mode != "creep":
+                    ctx.counters["creeps"] = ctx.counters.get("creeps", 0) + 1
+                memo.plan = None
+                return Decision(toward_accel(v, v_floor, b), share=replace(share, t_m_s=mt.t_sep_s), mode="creep",
+                                reason=f"no arc reaches (L, v_srz) at t_m within the bounds yet: at v >= "
+                                       f"{v_floor:.3f} m/s until one does (separation {mt.t_sep_s:.2f} s)")
             return self._yield(ctx, memo, replace(share, t_m_s=mt.t_sep_s), "yield",
                                f"no profile reaches the zone: holding until the separation time {mt.t_sep_s:.2f} s")
         if ctx.mode != "proceed":

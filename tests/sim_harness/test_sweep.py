@@ -58,13 +58,17 @@ def test_that_a_master_seed_fixes_every_scenario_and_run_k_regenerates_alone(ran
 
 def test_that_every_generated_scenario_validates_and_stays_within_the_ranges(ranges, draws) -> None:
     city = load_map("merge")
-    delta = load_scenario("merge").limits.delta_m
+    base = load_scenario("merge")
+    delta = base.limits.delta_m
+    cap = sweep.capacities(ranges, base, sweep._approaches(base))
+    assert cap == {"main": 22, "secondary": 7}  # the merge map at delta = 0.3 m, v_srz <= 0.35 m/s
     for d in draws:
         sc = d.scenario
         sc.validate()
         assert ranges.cars_total[0] <= d.cars <= ranges.cars_total[1]
         assert sc.main.cars >= ranges.main_min and sc.secondary.cars >= ranges.secondary_min
-        assert sc.secondary.cars <= 10  # what the secondary approach holds at delta
+        # no more than the loop carries without a stop in the zones (Scenario.loop_capacity)
+        assert sc.main.cars <= cap["main"] and sc.secondary.cars <= cap["secondary"], d.run
         assert ranges.v_cruise_mps[0] <= sc.limits.v_cruise_mps <= ranges.v_cruise_mps[1]
         assert ranges.v_srz_mps[0] <= sc.limits.v_srz_mps <= ranges.v_srz_mps[1]
         assert ranges.seed[0] <= sc.seed <= ranges.seed[1]
@@ -77,19 +81,23 @@ def test_that_every_generated_scenario_validates_and_stays_within_the_ranges(ran
             gaps = [a - b for a, b in itertools.pairwise(st)]  # lead first, followers behind
             assert all(g >= delta - 1e-9 for g in gaps), (d.run, gaps)
             assert all(abs(g - d.spacing_m) <= d.jitter_m + 1e-4 for g in gaps), (d.run, gaps)
-            for s in st:  # every car starts outside the control and merging zones
-                assert city.zone_pos(group.road, s).region in ("approach", "exit"), (d.run, group.road, s)
+            for s in st:  # every car starts on the approach: not in a zone, not in the exit region
+                assert city.zone_pos(group.road, s).region == "approach", (d.run, group.road, s)
     totals = [d.cars for d in draws]
-    assert min(totals) <= 5 and max(totals) >= 30  # the whole range is drawn, not a corner of it
+    assert min(totals) <= 5 and max(totals) >= 27  # the whole range is drawn (up to 22 + 7), not a corner of it
     assert len({d.scenario.main.cars for d in draws}) > 12
 
 
-def test_that_dense_ranges_reach_the_fleet_size_and_impossible_ones_are_refused(ranges) -> None:
-    dense = generate_all(replace(ranges, cars_total=(30, 35)), range(30))
-    assert all(30 <= d.cars <= 35 for d in dense) and max(d.cars for d in dense) >= 33
-    assert all(d.spacing_m < 0.32 for d in dense if d.cars >= 33)  # packed at about delta
-    with pytest.raises(SweepError, match="cannot be satisfied"):  # leads 1 m back: 35 cars no longer fit
-        generate(replace(ranges, cars_total=(35, 35), lead_gap_m=(1.0, 1.5)), 0)
+def test_that_dense_ranges_reach_the_loops_capacity_and_impossible_ones_are_refused(ranges) -> None:
+    dense = generate_all(replace(ranges, cars_total=(25, 35)), range(30))
+    assert all(25 <= d.cars <= 29 for d in dense) and max(d.cars for d in dense) == 29  # 22 + 7
+    assert all(d.spacing_m < 0.32 for d in dense if d.cars >= 28)  # the approaches packed at about delta
+    # 35 cars on the merge map: the queues before the control zones would reach back into the
+    # merging zone (Scenario.loop_capacity), a scenario no controller runs within the bounds
+    with pytest.raises(SweepError, match="cannot be satisfied"):
+        generate(replace(ranges, cars_total=(35, 35)), 0)
+    with pytest.raises(SweepError, match="cannot be satisfied"):  # leads 1 m back: 29 cars no longer fit
+        generate(replace(ranges, cars_total=(29, 29), lead_gap_m=(1.0, 1.5)), 0)
 
 
 def test_that_refused_draws_are_redrawn_deterministically(ranges, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -317,10 +325,9 @@ def test_the_dask_backend_gives_the_same_rows_on_a_local_two_worker_cluster(tiny
 
 @pytest.mark.slow
 def test_that_a_dense_small_scenario_passes_the_sweeps_criteria_with_the_optimal_controllers_opt_ins() -> None:
-    """Issue 11's dense class, small: 6 + 4 cars packed at delta = 0.3 m, fast engine. By default
-    an optimal car enters its control zone behind a crawling IDM platoon and its reference falls
-    below v_min there (one bound violation); with ``[controllers.optimal]`` admission and delta
-    following it waits on the road instead, and the run passes."""
+    """Issue 11's dense class, small: 6 + 4 cars packed at delta = 0.3 m, fast engine, with
+    ``[controllers.optimal]`` admission and delta following: it waits on the road and the run passes
+    (it passes by default too now: tests/sim_harness/test_sweep_dense.py)."""
     sc = (load_scenario("merge").with_cars(6, 4).with_spacing(0.3)
           .with_car("controllers", optimal={"admission": True, "road_following": "delta"}))
     res = sweep.run_task(Task(0, "optimal", ENGINE, sc))
@@ -328,3 +335,14 @@ def test_that_a_dense_small_scenario_passes_the_sweeps_criteria_with_the_optimal
     assert failure_reasons(row) == [], row
     assert row["collisions"] == 0 and row["lateral_conflicts"] == 0
     assert row["bound_violations"] == 0 and row["stalls"] == 0 and row["all_merged"] is True
+
+
+def test_that_a_loop_carries_only_as_many_cars_as_can_queue_outside_the_zones() -> None:
+    sc = load_scenario("merge")
+    # (loop - L - S - v_srz^2 / (2 |u_min|)) / (delta + 3 cm), v_srz = 0.3 m/s: main 8.91 m, secondary 4.34 m
+    assert sc.loop_capacity("main") == 22 and sc.loop_capacity("secondary") == 8
+    assert sc.loop_capacity("main", v_srz_mps=0.35) == 22 and sc.loop_capacity("secondary", v_srz_mps=0.35) == 8
+    tight = sc.with_car("limits", delta_m=0.4)
+    assert tight.loop_capacity("main") == 17 and tight.loop_capacity("secondary") == 6
+    # the 35-car stress case is over the main loop's capacity: stops in the zones cannot be avoided
+    assert load_scenario("merge").with_cars(27, 8).main.cars > sc.loop_capacity("main")
