@@ -38,9 +38,9 @@ def _check_realtime(t: FirmwareTarget) -> None:
             last = _wait_frame(ser, sm.Telemetry)
         wall = time.monotonic() - t0
         sim = t.ground_truth().t_s - g0.t_s
-    assert sim > 0.25 and 0.5 * wall < sim < 1.5 * wall + 0.05, (sim, wall)
-
-
+    # paced: never ahead of the wall clock (an unpaced target runs ahead whenever the CPU is free). Keeping
+    # up is a speed, which depends on the machine's load: bench/simulation.py measures it, not a test
+    assert 0.25 < sim < 1.5 * wall + 0.05, (sim, wall)
 
 
 def test_that_simavr_runs_in_real_time() -> None:
