@@ -36,5 +36,6 @@ def test_that_a_threads_cpu_is_counted_under_its_kind() -> None:
     assert counted["main"] - before["main"] >= 0.25
     assert counted["other"] - before["other"] >= 0.25
     assert counted["zenoh"] - before["zenoh"] < 0.2
-    # every thread alive through the interval is counted under one kind (an ended one leaves /proc)
-    assert abs(sum(counted.values()) - sum(before.values()) - (process_after - process_before)) < 0.05
+    # no CPU is counted twice: the kinds never add up to more than the process used (less is possible: a
+    # thread of an earlier test that ended in between leaves /proc, and its CPU leaves the sum)
+    assert sum(counted.values()) - sum(before.values()) <= process_after - process_before + 0.05
