@@ -202,15 +202,8 @@ def plan_profile(distance_m: float, v0_mps: float, vf_mps: float, duration_s: fl
         t = duration_s * ratio**k
         cand = unconstrained_profile(distance_m, v0_mps, vf_mps, t)
         if ok(cand):
-            hi, best = t, cand
-            while hi - lo > 1e-6:
-                mid = 0.5 * (lo + hi)
-                m = unconstrained_profile(distance_m, v0_mps, vf_mps, mid)
-                if ok(m):
-                    hi, best = mid, m
-                else:
-                    lo = mid
-            return Plan(best, hi, True)
+            t_ok, best = _bisect_feasible(distance_m, v0_mps, vf_mps, t, cand, lo, ok)
+            return Plan(best, t_ok, True)
         lo = t
     return None
 
@@ -236,17 +229,25 @@ def plan_profile_earlier(distance_m: float, v0_mps: float, vf_mps: float, durati
         t = lo if k == grid else duration_s / ratio**k
         cand = unconstrained_profile(distance_m, v0_mps, vf_mps, t)
         if within_bounds(cand, bounds):
-            best, good = cand, t
-            while hi - good > 1e-6:
-                mid = 0.5 * (good + hi)
-                m = unconstrained_profile(distance_m, v0_mps, vf_mps, mid)
-                if within_bounds(m, bounds):
-                    good, best = mid, m
-                else:
-                    hi = mid
+            good, best = _bisect_feasible(distance_m, v0_mps, vf_mps, t, cand, hi,
+                                          lambda m: within_bounds(m, bounds))
             return Plan(best, good, True)
         hi = t
     return None
+
+
+def _bisect_feasible(distance_m: float, v0_mps: float, vf_mps: float, t_ok_s: float, prof_ok: Profile,
+                     t_bad_s: float, ok: Callable[[Profile], bool]) -> tuple[float, Profile]:
+    """Bisect between a feasible duration and an infeasible one (either side) to 1e-6 s, keeping
+    the feasible end: the boundary of the bounded set, where a re-timed arc costs least."""
+    while abs(t_ok_s - t_bad_s) > 1e-6:
+        mid = 0.5 * (t_ok_s + t_bad_s)
+        m = unconstrained_profile(distance_m, v0_mps, vf_mps, mid)
+        if ok(m):
+            t_ok_s, prof_ok = mid, m
+        else:
+            t_bad_s = mid
+    return t_ok_s, prof_ok
 
 
 def safe_gap_m(v_mps: float, v_lead_mps: float, delta_m: float, u_min_mps2: float, reaction_s: float) -> float:
