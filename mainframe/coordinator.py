@@ -100,6 +100,8 @@ class _Car:
     has_pose: bool = False
     fresh: bool = False  # a new valid pose since the last step
     info_road: str | None = None
+    info_route: str | None = None  # the route its InfoSet names (a car that turns from road to road)
+    route_d: float | None = None  # its last distance along that route (projection window)
     nearest_road: str | None = None
     station: dict[str, float] = field(default_factory=dict)  # last station per road (projection window)
     last_projection: tuple[str, float, float, float, float] | None = None  # road, x, y, yaw -> lateral
@@ -143,8 +145,17 @@ class Coordinator:
         c = self._car(car_id)
         c.x, c.y, c.yaw, c.has_pose, c.fresh = x, y, yaw, True, True
 
-    def set_info_road(self, car_id: str, road: str) -> bool:
-        """The road named by the car's InfoSet; an unknown road is ignored (and counted)."""
+    def set_info_road(self, car_id: str, road: str, route: str = "") -> bool:
+        """The road (a car on a route: its approach) and route named by the car's InfoSet; an
+        unknown road or route is ignored (and counted)."""
+        if route:
+            if route not in self.city.routes:
+                self.rejected_roads += 1
+                return False
+            c = self._car(car_id)
+            if c.info_route != route:
+                c.info_route, c.route_d = route, None
+            return True
         if road not in self.city.roads:
             self.rejected_roads += 1
             return False
@@ -209,6 +220,9 @@ class Coordinator:
             if not c.fresh:
                 continue
             c.fresh = False
+            if c.info_route is not None:
+                self._step_route(car_id, c, arrivals, exits)
+                continue
             road = self.road_of(car_id)
             if road is None:
                 continue
@@ -225,12 +239,34 @@ class Coordinator:
             if pos is not None and pos.region in ("control", "merge") and pos.zone.id not in queued_in:
                 arrivals[pos.zone.id].append((car_id, road))
         changed = []
-        for zid, q in self.queues.items():
+        for zid, q in self.queues.items():  # (admitted in a canonical order, then drawn: MergeQueue.admit)
             removed = q.remove(exits[zid])
             added = q.admit(t_s, arrivals[zid])
             if removed or added:
                 changed.append(zid)
         return changed
+
+    def _step_route(self, car_id: str, c: _Car, arrivals: dict[str, list[tuple[str, str]]],
+                    exits: dict[str, list[str]]) -> None:
+        """A car on a route: where it is along it (projected from its pose, near where it was), and
+        so which zones' control or merging zones it is in now — one queue per zone, each under the
+        approach the route enters it by (several at once where control zones overlap)."""
+        assert c.info_route is not None
+        route = self.city.route(c.info_route)
+        d, _, _ = self.city.route_project(route, c.x, c.y, c.yaw, near_m=c.route_d)
+        c.route_d = d
+        places = self.city.route_zones(route, d)
+        inside = {z.zone.id: z for z in places if z.region in ("control", "merge")}
+        margin = self.config.exit_margin_m
+        for zid, q in self.queues.items():
+            if car_id in q and zid not in inside and not any(
+                    z.zone.id == zid and z.region == "approach" and z.p_m >= -margin for z in places):
+                exits[zid].append(car_id)
+        if self.config.require_liveliness and car_id not in self._alive:
+            return
+        for zid, z in inside.items():
+            if car_id not in self.queues[zid]:
+                arrivals[zid].append((car_id, z.zone_pass.entry.id))
 
     def snapshots(self, t_s: float, zone_ids: Sequence[str] | None = None) -> list[QueueSnapshot]:
         ids = self.queues.keys() if zone_ids is None else zone_ids

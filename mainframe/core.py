@@ -84,7 +84,7 @@ class MainframeCore:
         self._pending_poses.extend(self.mapper.poses(frame))
 
     def on_info(self, info: InfoSet) -> None:
-        self.coordinator.set_info_road(info.car_id, info.road)
+        self.coordinator.set_info_road(info.car_id, info.road, info.route)
         old = self._infos.get(info.car_id)
         if old is None or info.t_s >= old.t_s:
             self._infos[info.car_id] = info

@@ -75,7 +75,15 @@ def check_startup(cfg: CarConfig) -> None:
         road = city.road(cfg.map.road)
     except ValueError as exc:  # MapError names the roads it has
         raise StartupError(f"map.road: {exc}") from exc
-    if not 0 <= cfg.map.start_station_m <= road.length_m:
+    if cfg.map.route:
+        try:
+            route = city.route(cfg.map.route)
+        except ValueError as exc:  # RouteError names the routes it has
+            raise StartupError(f"map.route: {exc}") from exc
+        if not 0 <= cfg.map.start_station_m <= route.length_m:
+            raise StartupError(f"map.start_station_m {cfg.map.start_station_m} is off route {route.id!r} "
+                               f"(0 .. {route.length_m:.3f} m)")
+    elif not 0 <= cfg.map.start_station_m <= road.length_m:
         raise StartupError(f"map.start_station_m {cfg.map.start_station_m} is off road {road.id!r} "
                            f"(0 .. {road.length_m:.3f} m)")
     if cfg.firmware.auto_flash:

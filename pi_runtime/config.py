@@ -102,7 +102,10 @@ class MapConfig:
     name: str = "merge"
     road: str = "main"
     lane: int = 0
-    start_station_m: float = 0.0  # simulation: where the car is placed
+    start_station_m: float = 0.0  # simulation: where the car is placed (on its route: the route distance)
+    # a route of the map (roads with turns, through several zones): the car drives it, and ``road`` and
+    # ``lane`` are then where the route is at start_station_m; "" = the car drives ``road`` (a loop)
+    route: str = ""
 
     def __post_init__(self) -> None:
         _req(bool(self.name), "map.name", "must not be empty")

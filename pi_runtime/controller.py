@@ -24,11 +24,12 @@ from dataclasses import dataclass, replace
 
 from pi_runtime.config import CarConfig
 from pi_runtime.estimator import Estimate, PoseEstimator
-from pi_runtime.lane import Lane, LaneFieldParams, VirtualRobot, lane_follow
-from pi_runtime.merging import MergeController, merge_params
+from pi_runtime.lane import Lane, LaneFieldParams, RouteLane, VirtualRobot, lane_follow
+from pi_runtime.merging import MergeController, active_pass, merge_params, stop_accel
+from pi_runtime.path import Path
 from pi_runtime.tracking import Pose2D, TrackingGains, track, wheel_command_mmps
 from protocol import zenoh_v1 as z
-from protocol.citymap import CityMap, ZonePos, load_map
+from protocol.citymap import CityMap, RouteZonePos, ZonePos, load_map
 from protocol.serial_messages import SetWheelSpeeds, Stop, Telemetry
 
 Command = SetWheelSpeeds | Stop
@@ -36,6 +37,7 @@ Command = SetWheelSpeeds | Stop
 # stops that end by themselves when what was missing returns (a command's or a fault's never do)
 AUTO_RESUME_REASONS = frozenset({"pose stale", "no pose", "firmware link lost"})
 RESUME_AFTER_TICKS = 10  # fresh pose and link for this many ticks in a row (0.2 s at 50 Hz)
+ROUTE_END_GAP_M = 0.05  # a car on an open route stops this far before its end
 
 # a car whose information set is older than this (50 Hz in a zone, 1 Hz outside) has gone silent;
 # it is kept as a stopped obstacle until SILENT_FORGET_S, or until it publishes again
@@ -107,12 +109,17 @@ class CarController:
         self.cfg = cfg
         self.cmap = cmap or load_map(cfg.map.name)
         self.road = self.cmap.road(cfg.map.road)
-        self.lane = Lane(self.road, cfg.map.lane)
+        # a car on a route turns from road to road: its station is the distance along the route
+        self.route = self.cmap.route(cfg.map.route) if cfg.map.route else None
+        self.path = Path(self.cmap, self.route) if self.route is not None else None
+        self.lane: Lane | RouteLane = (RouteLane(self.cmap, self.route) if self.route is not None
+                                       else Lane(self.road, cfg.map.lane))
+        self._loop_m = self.lane.length_m if self.lane.closed else None
         self.estimator = PoseEstimator(cfg.estimator)
         self.vr = VirtualRobot(self.lane, cfg.map.start_station_m, 0.0)
         self.params = merge_params(cfg)
         self.bounds = self.params.bounds
-        self.merge = MergeController(cfg.id, self.cmap, cfg.map.road, cfg.map.lane, self.params)
+        self.merge = MergeController(cfg.id, self.cmap, cfg.map.road, cfg.map.lane, self.params, path=self.path)
         t = cfg.tracking
         self.gains = TrackingGains(t.zeta, t.a_radps, t.v_floor_mps)
         self.field = LaneFieldParams(t.lane_gain_1pm)
@@ -263,7 +270,8 @@ class CarController:
                 del silent[cid]
         return out
 
-    def _update_interest(self, others: Mapping[str, z.InfoSet], pos: ZonePos | None) -> None:
+    def _update_interest(self, others: Mapping[str, z.InfoSet], pos: ZonePos | RouteZonePos | None,
+                         s_est: float = 0.0) -> None:
         """The cars this car may follow or yield to next tick (their Y at full rate): the nearest
         INTEREST_AHEAD ahead on its lane, its INTEREST_QUEUE predecessors in the zone's queue (the
         queue's last cars while approaching: it will queue behind them), and the cars of other
@@ -275,11 +283,17 @@ class CarController:
             return
         road, lane = self.cfg.map.road, self.cfg.map.lane
         p_own = _p(pos)
-        loop_m = self.road.length_m if self.road.closed else None
+        loop_m = self._loop_m
         ahead: list[tuple[float, str]] = []
         wanted: set[str] = set()
+        path = self.path
         for cid, o in others.items():
-            if o.road == road and o.lane == lane:
+            if path is not None:  # a car on a route: ahead along it, whatever road it is on
+                g = path.gap_m(s_est, o)
+                if g is not None and g > 0:
+                    ahead.append((g, cid))
+                    continue
+            if path is None and o.road == road and o.lane == lane:
                 d = o.p_m - p_own
                 if loop_m is not None:
                     d %= loop_m
@@ -327,18 +341,23 @@ class CarController:
             self._begin_stop("pose stale" if est.initialized else "no pose")
 
         s_est = self._station_of(est)
-        pos_est = self.cmap.zone_pos(self.cfg.map.road, s_est)  # once: merging and Y_i both use it
+        pos_est = self.zone_at(s_est)  # once: merging and Y_i both use it
         others = self._fresh_infos(now_s)
         if self.state == "running":
-            pos = self.cmap.zone_pos(self.cfg.map.road, self.vr.s_m)
+            pos = self.zone_at(self.vr.s_m)
+            if pos is not None and pos_est is not None and pos_est.zone.id != pos.zone.id:
+                pos_est = None if self.route is None else self._same_pass(pos, s_est)
             zone_queue = self.queues.get(pos.zone.id) if pos else None
             lc = self.merge.step(now_s, pos, self.vr.v_mps, _p(pos_est), est.v_mps, zone_queue,
-                                 others, ref_t_s=now_s - dt)
+                                 others, ref_t_s=now_s - dt, d_est_m=s_est)
+            u = lc.u_mps2
             if lc.p_m is not None and pos is not None:
                 self.vr.set_state(max(lc.p_m - pos.p_m, 0.0), max(lc.v_mps or 0.0, 0.0))
             else:
-                self.vr.step(dt, lc.u_mps2, 0.0, max(self.bounds.v_max_mps, self.cfg.limits.v_srz_mps))
-            self._u_ref = lc.u_mps2
+                if self.route is not None and not self.route.closed:
+                    u = min(u, self._route_end_accel())
+                self.vr.step(dt, u, 0.0, max(self.bounds.v_max_mps, self.cfg.limits.v_srz_mps))
+            self._u_ref = u
             command = SetWheelSpeeds(*self._track(est))
         elif self.state == "stopping":
             self._u_ref = self.bounds.u_min_mps2
@@ -353,8 +372,8 @@ class CarController:
                 self.vr.s_m, self.vr.v_mps = s_est, 0.0
         ref = self.vr.reference()
         err = math.hypot(ref.x_m - est.x_m, ref.y_m - est.y_m) if est.initialized else 0.0
-        info = self._info_due(now_s, est, pos_est)
-        self._update_interest(others, pos_est)
+        info = self._info_due(now_s, est, pos_est, s_est)
+        self._update_interest(others, pos_est, s_est)
         # periodic, and at once when the state changes (the fleet view and an operator's e-stop see it now)
         tel_due = (now_s - self._last_tel_t >= 1.0 / self.cfg.service.telemetry_pub_hz - 1e-9
                    or self.state != state_before)
@@ -369,6 +388,38 @@ class CarController:
         return CarOutputs(self.state, command, info, tel_due, err, compute_s, est)
 
     # ------------------------------------------------------------------ pieces of the tick
+
+    def zone_at(self, s_m: float) -> ZonePos | RouteZonePos | None:
+        """The zone a station (on a route: a route distance) is in or approaching: the one zone
+        geometry of the map (:meth:`CityMap.zone_pos`; on a route :meth:`CityMap.route_zones`,
+        the pass the car deals with now: :func:`pi_runtime.merging.active_pass`)."""
+        if self.route is None:
+            return self.cmap.zone_pos(self.cfg.map.road, s_m)
+        return active_pass(self.cmap.route_zones(self.route, s_m))
+
+    def _same_pass(self, pos: ZonePos | RouteZonePos, s_m: float) -> RouteZonePos | None:
+        """The estimate's place in the virtual robot's zone pass (the estimate and the reference may
+        straddle the boundary between two passes; merging compares them in one pass)."""
+        assert self.route is not None and isinstance(pos, RouteZonePos)
+        zp = pos.zone_pass
+        p = s_m - zp.control_start_m
+        if self.route.closed:  # the nearest lap
+            n = self.route.length_m
+            p = (p + n / 2) % n - n / 2
+        big_l = zp.zone.control_length_m
+        region = ("approach" if p < 0 else "control" if p < big_l else "merge" if p < big_l + zp.length_m
+                  else "exit")
+        return RouteZonePos(zp, region, p)  # type: ignore[arg-type]
+
+    def _route_end_accel(self) -> float:
+        """Brake to a stop ROUTE_END_GAP_M before the end of an open route (the end of the table),
+        from where braking gently (half of |u_min|) begins; no limit before that."""
+        assert self.route is not None
+        left = self.route.length_m - ROUTE_END_GAP_M - self.vr.s_m
+        v = max(self.vr.v_mps, 0.0)
+        if left > v * v / -self.bounds.u_min_mps2 + 1e-3:
+            return math.inf
+        return stop_accel(v, max(left, 0.0), self.bounds.u_min_mps2) if left > 1e-3 else self.bounds.u_min_mps2
 
     def _station_of(self, est: Estimate) -> float:
         if not est.initialized:
@@ -447,7 +498,8 @@ class CarController:
     def shutdown(self) -> None:
         self.state, self.stop_reason = "stopped", "shutdown"
 
-    def _info_due(self, now_s: float, est: Estimate, pos_est: ZonePos | None) -> z.InfoSet | None:
+    def _info_due(self, now_s: float, est: Estimate, pos_est: ZonePos | RouteZonePos | None,
+                  s_est: float = 0.0) -> z.InfoSet | None:
         """Y_i at the control rate in the zone, in the exit region after it, on the last
         ``full_rate_before_m`` of the approach, and wherever a car of this lane follows within
         delta plus what it can drive in one slow period; info_outside_hz elsewhere, and at once on
@@ -466,10 +518,15 @@ class CarController:
         period = 0.0 if in_zone else 1.0 / cfg.service.info_outside_hz
         region = pos_est.region if pos_est else ""
         due = now_s - self._last_info_t >= period - 1e-9 or region != self._last_info_region
-        if not due and pos_est is not None:
+        if not due and self.path is not None:
+            reach_m = cfg.limits.delta_m + cfg.limits.v_max_mps * period
+            path = self.path
+            due = any(-reach_m < g < 0.0 for others in (self.infos, self.digest) for o in others.values()
+                      if (g := path.gap_m(s_est, o)) is not None)
+        elif not due and pos_est is not None:
             # a follower this close reads our position to keep its gap: a slow Y is a stale gap to it
             reach_m = cfg.limits.delta_m + cfg.limits.v_max_mps * period
-            loop_m = self.road.length_m if self.road.closed else None
+            loop_m = self._loop_m
             road, lane, p_own = cfg.map.road, cfg.map.lane, pos_est.p_m
             for others in (self.infos, self.digest):
                 for o in others.values():
@@ -485,8 +542,10 @@ class CarController:
         if not due:
             return None
         self._last_info_t, self._last_info_region = now_s, region
-        pos_ref = self.cmap.zone_pos(cfg.map.road, self.vr.s_m)
-        info = self.merge.info(now_s, pos_est, _p(pos_est), est.v_mps)
+        pos_ref = self.zone_at(self.vr.s_m)
+        if pos_ref is not None and pos_est is not None and pos_ref.zone.id != pos_est.zone.id:
+            pos_ref = None if self.route is None else self._same_pass(pos_est, self.vr.s_m)
+        info = self.merge.info(now_s, pos_est, _p(pos_est), est.v_mps, s_est)
         return replace(info, p_ref_m=_clip(_p(pos_ref), 1e3), v_ref_mps=_clip(self.vr.v_mps, 2.0),
                        u_ref_mps2=_clip(self._u_ref, 20.0), controller=cfg.service.controller)
 

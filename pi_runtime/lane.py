@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 from pi_runtime.tracking import Pose2D, Reference, wrap_angle
-from protocol.citymap import Road
+from protocol.citymap import CityMap, Road, Route
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,13 @@ class Lane:
         k = p.curvature_1pm / (1.0 - o * p.curvature_1pm) if o else p.curvature_1pm
         return x, y, p.heading_rad, k
 
+    @property
+    def closed(self) -> bool:
+        return self.road.closed
+
+    def normalize(self, s_m: float) -> float:
+        return self.road.normalize(s_m)
+
     def project(self, x_m: float, y_m: float, heading_rad: float = 0.0,
                 near_s_m: float | None = None) -> tuple[float, float, float]:
         """(station, lateral offset from the lane centre (left +), heading error)."""
@@ -49,7 +56,40 @@ class Lane:
         return pr.station_m, pr.lateral_m - self.offset_m, pr.heading_error_rad
 
 
-def field_heading(lane: Lane, x_m: float, y_m: float, params: LaneFieldParams,
+class RouteLane:
+    """The lane a car drives along a route (roads with turns): :class:`Lane`'s interface with the
+    station s replaced by the distance d along the route, so the virtual robot, the lane field and
+    the tracking law run unchanged while the car turns from road to road."""
+
+    def __init__(self, cmap: CityMap, route: Route) -> None:
+        for leg in route.legs:
+            road = cmap.road(leg.road)
+            if not 0 <= leg.lane < len(road.lanes):
+                raise ValueError(f"route {route.id!r}: road {leg.road!r} has no lane {leg.lane}")
+        self.cmap = cmap
+        self.route = route
+        self.length_m = route.length_m
+        self.closed = route.closed
+
+    def normalize(self, d_m: float) -> float:
+        return self.route.normalize(d_m)
+
+    def point(self, d_m: float) -> tuple[float, float, float, float]:
+        """Route distance -> (x, y, heading, curvature) of the lane centre."""
+        p = self.cmap.route_point(self.route, d_m)
+        return p.x_m, p.y_m, p.heading_rad, p.curvature_1pm
+
+    def project(self, x_m: float, y_m: float, heading_rad: float = 0.0,
+                near_s_m: float | None = None) -> tuple[float, float, float]:
+        """(route distance, lateral offset from the lane centre (left +), heading error); with
+        ``near_s_m`` (the last route distance) only the legs within 0.5 m of it (see route_project)."""
+        d, road_id, pr = self.cmap.route_project(self.route, x_m, y_m, heading_rad, near_m=near_s_m)
+        lane = next((leg.lane for leg, d0 in zip(self.route.legs, self.route.leg_starts, strict=True)
+                     if leg.road == road_id and d0 - 1e-9 <= d <= d0 + leg.length_m + 1e-9), 0)
+        return d, pr.lateral_m - self.cmap.road(road_id).lanes[lane], pr.heading_error_rad
+
+
+def field_heading(lane: Lane | RouteLane, x_m: float, y_m: float, params: LaneFieldParams,
                   near_s_m: float | None = None) -> tuple[float, float, float]:
     """Vector field of the lane potential: desired heading = tangent - atan(gain * lateral).
 
@@ -60,7 +100,7 @@ def field_heading(lane: Lane, x_m: float, y_m: float, params: LaneFieldParams,
     return wrap_angle(tangent - math.atan(params.gain_1pm * lateral)), lateral, s
 
 
-def lane_follow(pose: Pose2D, v_mps: float, lane: Lane, params: LaneFieldParams,
+def lane_follow(pose: Pose2D, v_mps: float, lane: Lane | RouteLane, params: LaneFieldParams,
                 near_s_m: float | None = None) -> tuple[float, float]:
     """Direct lane tracking in the potential field: (v, omega) steering onto the field heading."""
     desired, _, s = field_heading(lane, pose.x_m, pose.y_m, params, near_s_m)
@@ -71,9 +111,9 @@ def lane_follow(pose: Pose2D, v_mps: float, lane: Lane, params: LaneFieldParams,
 class VirtualRobot:
     """A point moving exactly on the lane centre: station s(t), speed v(t), acceleration u(t)."""
 
-    def __init__(self, lane: Lane, s_m: float = 0.0, v_mps: float = 0.0) -> None:
+    def __init__(self, lane: Lane | RouteLane, s_m: float = 0.0, v_mps: float = 0.0) -> None:
         self.lane = lane
-        self.s_m = lane.road.normalize(s_m)
+        self.s_m = lane.normalize(s_m)
         self.v_mps = v_mps
         self.distance_m = 0.0  # total distance travelled (does not wrap)
         self._ref: tuple[float, float, Reference] | None = None  # (s, v, reference()) of the last call
@@ -93,7 +133,7 @@ class VirtualRobot:
 
     def advance(self, ds_m: float) -> None:
         self.distance_m += ds_m
-        self.s_m = self.lane.road.normalize(self.s_m + ds_m)
+        self.s_m = self.lane.normalize(self.s_m + ds_m)
 
     def reference(self) -> Reference:
         """x_d, y_d, theta_d, v_d, omega_d = v_d * kappa (the tick asks twice: remembered for (s, v))."""

@@ -33,10 +33,12 @@ from typing import Any
 
 from pi_runtime.config import CarConfig
 from pi_runtime.controllers.api import Decision, Pass, Share, ZoneContext, ZoneController
-from protocol.citymap import CityMap, MergingZone, Region, ZonePos
+from pi_runtime.path import Path
+from protocol.citymap import CityMap, MergingZone, Region, RouteZonePos, ZonePos
 from protocol.zenoh_v1 import InfoSet, QueueSnapshot
 
 BOUND_TOL = 1e-9
+_LATERAL = frozenset({"merging", "crossing"})  # conflict kinds the lateral constraint (seed eq. lateral) covers
 
 
 @dataclass(frozen=True)
@@ -329,6 +331,24 @@ def zone_pos(cmap: CityMap, road_id: str, s_m: float) -> ZonePos | None:
     return cmap.zone_pos(road_id, s_m)
 
 
+def active_pass(places: tuple[RouteZonePos, ...]) -> RouteZonePos | None:
+    """The one zone pass a car on a route deals with now, of :meth:`CityMap.route_zones`: the zone
+    it is inside, else the control zone whose merging zone comes first, else the next zone ahead,
+    else the exit region of the zone it passed last. In a compact city the control zones of neighbouring zones
+    overlap; the choice only ever moves forward along the route (never back to a zone already
+    handed over), so a pass's plan is not reset by a neighbour's."""
+    inside = [z for z in places if z.region == "merge"]
+    if inside:
+        return inside[0]
+    control = [z for z in places if z.region == "control"]
+    if control:
+        return min(control, key=lambda z: z.zone.control_length_m - z.p_m)
+    ahead = [z for z in places if z.region == "approach"]
+    if ahead:
+        return ahead[0]
+    return min(places, key=lambda z: z.p_m) if places else None  # the exit of the zone passed last
+
+
 def leader_gap(own: InfoSet, others: list[InfoSet], road_length_m: float | None) -> tuple[InfoSet, float] | None:
     """The nearest car physically ahead on our lane and its centre-to-centre distance.
 
@@ -494,9 +514,13 @@ class MergeController:
     elsewhere the car follows the road (IDM at v_cruise)."""
 
     def __init__(self, car_id: str, cmap: CityMap, road_id: str, lane: int, params: MergeParams,
-                 controller: ZoneController | None = None) -> None:
+                 controller: ZoneController | None = None, path: Path | None = None) -> None:
         """``controller``: a controller object to run instead of the one ``params.controller`` names
-        (embedding, tests); by default the installed plugin of that name with ``params.controller_params``."""
+        (embedding, tests); by default the installed plugin of that name with ``params.controller_params``.
+        ``path``: the car's route (a car that turns from road to road; None: it drives ``road_id``).
+        On a route, the car's "road" (``road_id``, Y_i's road, the queue's approach: the seed's j) is
+        the approach of the zone pass it is in or heading for, and the car ahead is found along the
+        route (:class:`pi_runtime.path.Path`)."""
         from pi_runtime.controllers import load_controller
 
         self.car_id = car_id
@@ -505,40 +529,64 @@ class MergeController:
         self.lane = lane
         self.params = params
         self.road = cmap.road(road_id)
+        self.path = path
         if controller is None:
             controller = load_controller(params.controller)(params.controller_params)
         self.controller: ZoneController = controller
         self.state = MergeState(memo=self.controller.Memo())
         self._ref_t_s = 0.0
-        self._loop_m = self.road.length_m if self.road.closed else None
+        if path is not None:
+            self._loop_m = path.length_m if path.closed else None
+        else:
+            self._loop_m = self.road.length_m if self.road.closed else None
+        self._lead_on_path = False  # the car ahead this tick was found along the route (a route car)
+
+    def approach_of(self, pos: ZonePos | RouteZonePos | None, d_m: float = 0.0) -> str:
+        """The car's "road" at a place: its one road, or on a route the approach of the zone pass
+        (the road it physically is on where no zone lies ahead)."""
+        if self.path is None:
+            return self.road_id
+        if isinstance(pos, RouteZonePos):
+            return pos.zone_pass.entry.id
+        return self.cmap.route_station(self.path.route, d_m)[0]
 
     def interrupt(self) -> None:
         """Something outside the controller moved the car (a monitor, a stop, a re-seat): it must re-plan."""
         self.controller.interrupt(self.state.memo)
 
-    def info(self, now_s: float, pos: ZonePos | None, p_est_m: float, v_est_mps: float) -> InfoSet:
-        """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), with the fields a follower needs."""
+    def info(self, now_s: float, pos: ZonePos | RouteZonePos | None, p_est_m: float, v_est_mps: float,
+             d_est_m: float = 0.0) -> InfoSet:
+        """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), with the fields a follower needs; ``d_est_m``
+        is where the car is along its route (its station, for a car on one road)."""
         st = self.state
         if st.t_f_s > 0:
             t_f = st.t_f_s  # announced by the controller: crossing slower than v_srz
         else:
             t_f = st.t_m_s + (pos.zone.length_m / self.params.v_srz_mps if pos else 0.0) if st.t_m_s > 0 else 0.0
-        return InfoSet(car_id=self.car_id, t_s=max(now_s, 0.0), road=self.road_id, lane=self.lane,
+        path = self.path
+        return InfoSet(car_id=self.car_id, t_s=max(now_s, 0.0), road=self.approach_of(pos, d_est_m), lane=self.lane,
                        zone_id=pos.zone.id if pos else "", region=pos.region if pos else "approach",
                        p_m=max(-1e3, min(1e3, p_est_m)), v_mps=max(-2.0, min(2.0, v_est_mps)),
                        queue_i=st.queue_i, queue_j=st.queue_j, t0_s=max(st.t0_s, 0.0),
-                       t_m_s=max(st.t_m_s, 0.0), t_f_s=max(t_f, 0.0), feasible=st.feasible)
+                       t_m_s=max(st.t_m_s, 0.0), t_f_s=max(t_f, 0.0), feasible=st.feasible,
+                       route=path.route.id if path is not None else "", d_m=max(-1e4, min(1e4, d_est_m)))
 
     def step(self, now_s: float, pos: ZonePos | None, v_ref_mps: float, p_est_m: float, v_est_mps: float,
-             queue: QueueSnapshot | None, infos: dict[str, InfoSet], ref_t_s: float | None = None) -> Longitudinal:
+             queue: QueueSnapshot | None, infos: dict[str, InfoSet], ref_t_s: float | None = None,
+             d_est_m: float = 0.0) -> Longitudinal:
         """One decision at ``now_s``. ``pos``/``v_ref`` are the virtual robot's state at ``ref_t_s``
         (the previous tick; default now), ``p_est``/``v_est`` the car's. A plan starts from the
         virtual robot's state at the time that state holds, so the reference is the closed form from
         the entry (t_i^0, v_i(t_i^0)) and never stands still for a tick when it starts."""
         prm, st = self.params, self.state
         self._ref_t_s = now_s if ref_t_s is None else ref_t_s
+        if self.path is not None:
+            self.road_id = self.approach_of(pos, d_est_m)
         if pos is None:
             st.mode = "cruise"
+            if self.path is not None:  # past its last zone: follow the car ahead along the route
+                own = self.info(now_s, pos, p_est_m, v_est_mps, d_est_m)
+                return Longitudinal(follow_accel(prm, v_ref_mps, prm.v_cruise_mps, self._route_leader(own, infos)))
             return Longitudinal(toward_accel(v_ref_mps, prm.v_cruise_mps, prm.bounds))
         prev_region = st.region
         if pos.zone.id != st.zone_id:
@@ -563,9 +611,12 @@ class MergeController:
                 st.queue_i = st.queue_j = 0  # left the queue (the coordinator drops us too)
         st.region = pos.region
 
-        own = self.info(now_s, pos, p_est_m, v_est_mps)
+        own = self.info(now_s, pos, p_est_m, v_est_mps, d_est_m)
         others = {cid: o for cid, o in infos.items() if cid != self.car_id}
-        lead = leader_gap(own, list(others.values()), self.road.length_m if self.road.closed else None)
+        if self.path is not None:
+            lead = self._route_leader(own, others)
+        else:
+            lead = leader_gap(own, list(others.values()), self.road.length_m if self.road.closed else None)
 
         # Rear-end monitor (seed eq. rearend), outside every plan: brake whenever the car ahead is
         # closer than delta plus the distance we close on it while braking at u_min (and while its
@@ -651,7 +702,8 @@ class MergeController:
             return u_mps2  # it stops before the entry anyway (waiting, or following a stopped car)
         v_e = math.sqrt(v_e2)
         crowded = False
-        if lead is not None and lead[0].road == self.road_id:  # (another road's car: the lateral monitor's)
+        if lead is not None and (self._lead_on_path if self.path is not None else lead[0].road == self.road_id):
+            # (another road's car: the lateral monitor's)
             v_lead = lead[0].v_mps
             need_gap = safe_gap_m(max(v_e, b.v_min_mps), v_lead, prm.delta_m, b.u_min_mps2, prm.reaction_s)
             # ... and a car ahead slower than v_min within two deltas would brake us below it in the zone
@@ -743,7 +795,7 @@ class MergeController:
         before the zone if it would not be out in time), so only their footprints must stay apart:
         one car length plus the lateral monitor's hold gap. Braking to delta behind it took planned
         cars below v_min in the control zone and set off the cars behind (issue 11)."""
-        if lead.road == self.road_id or pos.region == "merge":
+        if lead.road == self.road_id or pos.region == "merge" or (self.path is not None and self._lead_on_path):
             return self.params.delta_m
         return min(self.params.delta_m, self.params.car_length_m + self.params.hold_gap_m)
 
@@ -753,8 +805,38 @@ class MergeController:
 
     def _zone_occupant(self, pos: ZonePos, others: Iterable[InfoSet]) -> InfoSet | None:
         """A car of another road inside this car's merging zone (by its latest Y), if any."""
+        if self.path is not None:  # only the approaches whose paths meet ours inside the zone
+            zone = pos.zone
+            return next((o for o in others if o.zone_id == zone.id and o.road != self.road_id and o.region == "merge"
+                         and zone.conflict(self.road_id, o.road) in _LATERAL), None)
         return next((o for o in others if o.zone_id == pos.zone.id and o.road != self.road_id
                      and o.region == "merge"), None)
+
+    def _route_leader(self, own: InfoSet, others: dict[str, InfoSet]) -> tuple[InfoSet, float] | None:
+        """:func:`leader_gap` for a car on a route: the nearest car ahead along the route (whatever
+        road either is on), or a car of a conflicting approach inside the shared merging zone that
+        this car has not passed (as on one road: by p). Sets ``_lead_on_path``."""
+        path = self.path
+        assert path is not None
+        best: tuple[InfoSet, float] | None = None
+        on_path = False
+        in_box = own.region in ("approach", "control", "merge")
+        zone = self.cmap.zone(own.zone_id) if own.zone_id and in_box else None
+        for o in others.values():
+            if o.car_id == own.car_id:
+                continue
+            d = path.gap_m(own.d_m, o)
+            along = d is not None
+            if d is None or d <= 0:
+                if (zone is not None and o.zone_id == own.zone_id and o.region == "merge" and o.road != own.road
+                        and zone.conflict(own.road, o.road) is not None):
+                    d, along = o.p_m - own.p_m, False
+                else:
+                    continue
+            if d > 0 and (best is None or d < best[1]):
+                best, on_path = (o, d), along
+        self._lead_on_path = on_path
+        return best
 
 
 def merge_params(cfg: CarConfig) -> MergeParams:

@@ -554,9 +554,12 @@ class ZenohIO:
 
         self._svc = svc
         sub(z.key_pose(cfg.id), svc.on_pose, RING_POSES)
-        for zone in svc.cmap.merging_zones:
-            if zone.entry_for(cfg.map.road) is not None:
-                sub(z.key_queue(zone.id), svc.on_queue, RING_QUEUES)
+        if cfg.map.route:  # every zone the route passes (one queue per zone)
+            zone_ids = sorted({zp.zone.id for zp in svc.cmap.zone_passes(cfg.map.route)})
+        else:
+            zone_ids = [zone.id for zone in svc.cmap.merging_zones if zone.entry_for(cfg.map.road) is not None]
+        for zone_id in zone_ids:
+            sub(z.key_queue(zone_id), svc.on_queue, RING_QUEUES)
         sub(z.KEY_INFO_DIGEST, svc.on_digest, RING_DIGESTS)
         self.set_info_interest(None)
         if cfg.service.clock == "wall":

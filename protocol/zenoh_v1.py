@@ -188,6 +188,12 @@ class InfoSet:
     v_ref_mps: float = field(default=0.0, metadata=_rng(-2.0, 2.0))
     u_ref_mps2: float = field(default=0.0, metadata=_rng(-20.0, 20.0))
     controller: str = ""  # the name of an installed controller plugin (`udssc controllers`)
+    # where the car physically is, for the cars around it (car following across roads): a car on a
+    # route names it and its distance along it; a car on one road ("" route) its station on ``road``.
+    # On a route, ``road`` is the approach of the zone pass the car is in or heading for (the seed's
+    # "road" of the queue: j = 1 for the same approach), and p_m is measured along that pass.
+    route: str = ""
+    d_m: float = field(default=0.0, metadata=_rng(-1e4, 1e4))
 
 
 @dataclass(frozen=True)

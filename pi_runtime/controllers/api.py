@@ -119,11 +119,24 @@ class ZoneContext:
         return self.pos.zone.control_length_m - self.pos.p_m
 
     def relation(self, road_id: str) -> Relation:
-        """How a car on ``road_id`` conflicts with this one in this zone: it follows the same lane
-        (rear-end constraint), merges into it in the merging zone (lateral constraint), or never meets it."""
+        """How a car on ``road_id`` (its approach of this zone) conflicts with this one here: it
+        follows the same lane (rear-end constraint: the same approach, or one sharing our lane into
+        the zone, as before a diverge), meets it inside the zone (lateral constraint: merging or
+        crossing paths), or never meets it (:meth:`protocol.citymap.MergingZone.conflict`)."""
         if road_id == self.road_id:
             return "same_road"
-        return "merging" if self.pos.zone.entry_for(road_id) is not None else "none"
+        kind = self.pos.zone.conflict(self.road_id, road_id)
+        if kind is None:
+            return "none"
+        return "same_road" if kind == "same_lane" else "merging"
+
+    def zone_info(self, car_id: str) -> InfoSet | None:
+        """A car's newest information set if it is about this zone (None otherwise). A car that
+        passes several zones announces its t_m for the one it is crossing next; while it is still
+        in this zone's queue, its Y may be about a zone it reaches first, or already the next one:
+        its t_m then says nothing about this zone (wait for it, as for a Y not received)."""
+        info = self.infos.get(car_id)
+        return info if info is not None and info.zone_id == self.pos.zone.id else None
 
     def own_entry(self) -> QueueEntry | None:
         """This car's entry in the coordinator's queue of this zone."""

@@ -148,7 +148,7 @@ class OptimalController(ZoneController):
         if not ahead:
             return None
         last = max(ahead, key=lambda e: e.i)
-        info = ctx.infos.get(last.car_id)
+        info = ctx.zone_info(last.car_id)
         if info is None or info.t_m_s <= 0.0:
             return f"waiting before the control zone for Y of {last.car_id}, the last car in the queue"
         prm, b, pas = ctx.params, ctx.params.bounds, ctx.entry
@@ -266,12 +266,12 @@ class OptimalController(ZoneController):
             return self._yield(ctx, memo, share, "wait_queue", "in the control zone without the coordinator's queue")
         share = replace(ctx.share, queue_i=entry.i, queue_j=entry.j)
         pred = ctx.predecessor()
-        pred_info = ctx.infos.get(pred.car_id) if pred else None
+        pred_info = ctx.zone_info(pred.car_id) if pred else None
         if memo.plan is not None:
             # t_i^m, once computed, stands (seed §III.B: later arrivals and the departure of cars that
             # already merged do not change it); re-plan only when the same predecessor re-timed
             planned = memo.planned_pred_car_id
-            info = ctx.infos.get(planned) if planned else None
+            info = ctx.zone_info(planned) if planned else None
             retimed = (info is not None and info.region == "control" and info.t_m_s > 0.0
                        and abs(info.t_m_s - (memo.planned_pred_t_m_s or 0.0)) > prm.replan_tol_s)
             if not retimed:

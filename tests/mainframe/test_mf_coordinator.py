@@ -117,3 +117,32 @@ def test_that_cars_entering_in_the_same_step_are_ordered_by_the_seed() -> None:
 def test_that_a_config_road_missing_from_the_map_is_rejected_by_name() -> None:
     with pytest.raises(MapError, match=r"coordinator\.roads\.car1"):
         Coordinator(CITY, replace(CoordinatorConfig(), roads={"car1": "nowhere"}))
+
+
+def test_that_a_car_on_a_route_joins_each_zone_it_passes_under_its_approach() -> None:
+    """Issue 12: one queue per zone, the queue's road is the approach the route enters it by (the
+    seed's j = 1 for the same approach, 2 otherwise), and a route the map lacks is refused."""
+    city = load_map("city")
+    c = Coordinator(city, CoordinatorConfig(require_liveliness=False))
+    routes = {"w": "west_to_east", "t": "west_to_south", "s": "south_to_west"}
+    for car, route in routes.items():
+        assert c.set_info_road(car, "x_w_in", route)
+    # each just inside the intersection's control zone, w first on x_w_in (t behind it), s from the south
+    for step, (car, into_m) in enumerate((("w", 0.3), ("t", 0.1), ("s", 0.05))):
+        zp = next(p for p in city.zone_passes(routes[car]) if p.zone.id == "x")
+        pt = city.route_point(routes[car], zp.control_start_m + into_m)
+        c.update_pose(car, pt.x_m, pt.y_m, pt.heading_rad)
+        c.step(float(step))
+    entries = c.queues["x"].entries()
+    assert [(e.car_id, e.road, e.j) for e in entries] == [("w", "x_we", 1), ("t", "x_ws", 2), ("s", "x_sw", 2)]
+    # w drives on past the intersection onto st_e: it leaves x's queue and joins o_w_in's
+    passes = {p.zone.id: p for p in city.zone_passes("west_to_east")}
+    x_pass, next_pass = passes["x"], passes["o_w_in"]
+    d = x_pass.control_start_m + 0.3
+    while d < next_pass.control_start_m + 0.2:  # driving: 5 cm a step (its projection window follows it)
+        d += 0.05
+        pt = city.route_point("west_to_east", d)
+        c.update_pose("w", pt.x_m, pt.y_m, pt.heading_rad)
+        c.step(3.0 + d)
+    assert "w" not in c.queues["x"] and "w" in c.queues["o_w_in"]
+    assert not c.set_info_road("w", "st_e", "no-such-route") and c.rejected_roads == 1

@@ -69,7 +69,7 @@ class VirtualPlatoonController(ZoneController):
                             share=replace(ctx.share, queue_i=0, queue_j=0))
         share = replace(ctx.share, queue_i=me.i, queue_j=me.j)
         pred = ctx.predecessor()
-        info = ctx.infos.get(pred.car_id) if pred is not None else None
+        info = ctx.zone_info(pred.car_id) if pred is not None else None
         if info is None or info.zone_id != ctx.zone.id or info.region not in ("control", "merge"):
             return Decision(u_phys, share=share, mode="free")  # first in the queue: lead the platoon
         p_pred = info.p_m + max(info.v_mps, 0.0) * max(ctx.now_s - info.t_s, 0.0)
