@@ -13,11 +13,11 @@ rules can be property-tested.
 from __future__ import annotations
 
 import random
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 from mainframe.config import CoordinatorConfig
-from protocol.citymap import CityMap, MapError
+from protocol.citymap import CityMap, MapError, MergingZone
 from protocol.zenoh_v1 import QueueEntry, QueueSnapshot
 
 
@@ -38,9 +38,12 @@ class MergeQueue:
     on every change and repeats unchanged when the same queue is republished.
     """
 
-    def __init__(self, zone_id: str, rng: random.Random) -> None:
+    def __init__(self, zone_id: str, rng: random.Random, lane_of: Callable[[str], str] | None = None) -> None:
+        """``lane_of``: the lane an approach enters the zone by (approaches sharing it, as before a
+        diverge or an intersection's turns from one road, have the same); default: its own."""
         self.zone_id = zone_id
         self._rng = rng
+        self._lane_of = lane_of or (lambda road: road)
         self._members: list[_Member] = []
         self.seq = 0
 
@@ -57,17 +60,34 @@ class MergeQueue:
     def road_of(self, car_id: str) -> str | None:
         return next((m.road for m in self._members if m.car_id == car_id), None)
 
-    def admit(self, t_s: float, arrivals: Iterable[tuple[str, str]]) -> list[str]:
-        """Append the cars (car id, road) that entered in this step; returns them in queue order."""
+    def admit(self, t_s: float, arrivals: Iterable[tuple[str, str] | tuple[str, str, float]]) -> list[str]:
+        """Append the cars (car id, road[, p]) that entered in this step; returns them in queue order.
+
+        The draw orders cars of different lanes; cars of one lane that entered together (placed
+        inside the control zone, or a coarse step) keep the order they drive in, the one furthest
+        into the zone (largest p) first: a queue that puts a car before the one physically ahead of
+        it on its lane asks it to overtake (both wait for each other)."""
         seen = set(self.car_ids)
         fresh: dict[str, str] = {}
-        for car_id, road in arrivals:
+        p_of: dict[str, float] = {}
+        for item in arrivals:
+            car_id, road = item[0], item[1]
             if car_id not in seen and car_id not in fresh:
                 fresh[car_id] = road
+                if len(item) > 2:
+                    p_of[car_id] = item[2]  # type: ignore[misc]
         if not fresh:
             return []
         order = sorted(fresh)  # a canonical order first, so the draw depends on the seed only
         self._rng.shuffle(order)
+        if p_of:
+            lanes: dict[str, list[int]] = {}
+            for k, c in enumerate(order):
+                lanes.setdefault(self._lane_of(fresh[c]), []).append(k)
+            for slots in lanes.values():
+                cars = sorted((order[k] for k in slots), key=lambda c: (-p_of.get(c, 0.0), c))
+                for k, c in zip(slots, cars, strict=True):
+                    order[k] = c
         self._members.extend(_Member(c, fresh[c], t_s) for c in order)
         self.seq += 1
         return order
@@ -126,7 +146,7 @@ class Coordinator:
         self.config = config
         rng = random.Random(config.seed)
         self.queues: dict[str, MergeQueue] = {
-            z.id: MergeQueue(z.id, random.Random(rng.getrandbits(64))) for z in city.merging_zones
+            z.id: MergeQueue(z.id, random.Random(rng.getrandbits(64)), _lane_function(z)) for z in city.merging_zones
         }
         self._cars: dict[str, _Car] = {}
         self._alive: set[str] = set()
@@ -214,7 +234,7 @@ class Coordinator:
 
     def step(self, t_s: float) -> list[str]:
         """One coordinator step at time t_s; returns the ids of the zones whose queue changed."""
-        arrivals: dict[str, list[tuple[str, str]]] = {zid: [] for zid in self.queues}
+        arrivals: dict[str, list[tuple[str, str, float]]] = {zid: [] for zid in self.queues}
         exits: dict[str, list[str]] = {zid: [] for zid in self.queues}
         for car_id, c in self._cars.items():
             if not c.fresh:
@@ -237,7 +257,7 @@ class Coordinator:
             if self.config.require_liveliness and car_id not in self._alive:
                 continue
             if pos is not None and pos.region in ("control", "merge") and pos.zone.id not in queued_in:
-                arrivals[pos.zone.id].append((car_id, road))
+                arrivals[pos.zone.id].append((car_id, road, pos.p_m))
         changed = []
         for zid, q in self.queues.items():  # (admitted in a canonical order, then drawn: MergeQueue.admit)
             removed = q.remove(exits[zid])
@@ -246,7 +266,7 @@ class Coordinator:
                 changed.append(zid)
         return changed
 
-    def _step_route(self, car_id: str, c: _Car, arrivals: dict[str, list[tuple[str, str]]],
+    def _step_route(self, car_id: str, c: _Car, arrivals: dict[str, list[tuple[str, str, float]]],
                     exits: dict[str, list[str]]) -> None:
         """A car on a route: where it is along it (projected from its pose, near where it was), and
         so which zones' control or merging zones it is in now — one queue per zone, each under the
@@ -266,8 +286,30 @@ class Coordinator:
             return
         for zid, z in inside.items():
             if car_id not in self.queues[zid]:
-                arrivals[zid].append((car_id, z.zone_pass.entry.id))
+                arrivals[zid].append((car_id, z.zone_pass.entry.id, z.p_m))
 
     def snapshots(self, t_s: float, zone_ids: Sequence[str] | None = None) -> list[QueueSnapshot]:
         ids = self.queues.keys() if zone_ids is None else zone_ids
         return [self.queues[z].snapshot(t_s) for z in ids]
+
+
+def _lane_function(zone: MergingZone) -> Callable[[str], str]:
+    lanes = _lanes(zone)
+    return lambda approach: lanes.get(approach, approach)
+
+
+def _lanes(zone: MergingZone) -> dict[str, str]:
+    """Approach -> the lane it enters the zone by: approaches related ``same_lane`` (transitively)
+    share one, named by the first of them (a union of the zone's same-lane pairs)."""
+    parent = {e.id: e.id for e in zone.entries}
+
+    def root(a: str) -> str:
+        while parent[a] != a:
+            a = parent[a]
+        return a
+
+    for c in zone.conflicts:
+        if c.kind == "same_lane" and c.a in parent and c.b in parent:
+            ra, rb = sorted((root(c.a), root(c.b)))
+            parent[rb] = ra
+    return {a: root(a) for a in parent}

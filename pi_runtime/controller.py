@@ -115,6 +115,7 @@ class CarController:
         self.lane: Lane | RouteLane = (RouteLane(self.cmap, self.route) if self.route is not None
                                        else Lane(self.road, cfg.map.lane))
         self._loop_m = self.lane.length_m if self.lane.closed else None
+        self._lateral_passes: dict[tuple[str, str], bool] = {}
         self.estimator = PoseEstimator(cfg.estimator)
         self.vr = VirtualRobot(self.lane, cfg.map.start_station_m, 0.0)
         self.params = merge_params(cfg)
@@ -395,7 +396,17 @@ class CarController:
         the pass the car deals with now: :func:`pi_runtime.merging.active_pass`)."""
         if self.route is None:
             return self.cmap.zone_pos(self.cfg.map.road, s_m)
-        return active_pass(self.cmap.route_zones(self.route, s_m))
+        return active_pass(self.cmap.route_zones(self.route, s_m), self._has_lateral)
+
+    def _has_lateral(self, place: RouteZonePos) -> bool:
+        """Whether any approach of the zone merges into or crosses this pass's (remembered per pass)."""
+        key = (place.zone.id, place.zone_pass.entry.id)
+        known = self._lateral_passes.get(key)
+        if known is None:
+            zone, mine = place.zone, place.zone_pass.entry.id
+            known = self._lateral_passes[key] = any(zone.conflict(mine, e.id) in ("merging", "crossing")
+                                                    for e in zone.entries)
+        return known
 
     def _same_pass(self, pos: ZonePos | RouteZonePos, s_m: float) -> RouteZonePos | None:
         """The estimate's place in the virtual robot's zone pass (the estimate and the reference may

@@ -331,12 +331,23 @@ def zone_pos(cmap: CityMap, road_id: str, s_m: float) -> ZonePos | None:
     return cmap.zone_pos(road_id, s_m)
 
 
-def active_pass(places: tuple[RouteZonePos, ...]) -> RouteZonePos | None:
+def active_pass(places: tuple[RouteZonePos, ...],
+                lateral: Callable[[RouteZonePos], bool] = lambda z: True) -> RouteZonePos | None:
     """The one zone pass a car on a route deals with now, of :meth:`CityMap.route_zones`: the zone
     it is inside, else the control zone whose merging zone comes first, else the next zone ahead,
-    else the exit region of the zone it passed last. In a compact city the control zones of neighbouring zones
-    overlap; the choice only ever moves forward along the route (never back to a zone already
-    handed over), so a pass's plan is not reset by a neighbour's."""
+    else the exit region of the zone it passed last. In a compact city the control zones of
+    neighbouring zones overlap; the choice only ever moves forward along the route (never back to
+    a zone already handed over), so a pass's plan is not reset by a neighbour's.
+
+    Passes where no path crosses or merges into the car's (``lateral`` false: a diverge, where the
+    cars of both approaches share the lane in, or an approach nobody conflicts with) are left to car
+    following when a pass that has such conflicts is at hand: a roundabout's exit lies just before
+    its next entry, and a car that dealt with the exit until its end reached the entry's merging
+    zone with no time left to keep the separation from the cars entering there."""
+    if not places:
+        return None
+    crossing = tuple(z for z in places if lateral(z))
+    places = crossing or places
     inside = [z for z in places if z.region == "merge"]
     if inside:
         return inside[0]
@@ -346,7 +357,7 @@ def active_pass(places: tuple[RouteZonePos, ...]) -> RouteZonePos | None:
     ahead = [z for z in places if z.region == "approach"]
     if ahead:
         return ahead[0]
-    return min(places, key=lambda z: z.p_m) if places else None  # the exit of the zone passed last
+    return min(places, key=lambda z: z.p_m)  # the exit of the zone passed last
 
 
 def leader_gap(own: InfoSet, others: list[InfoSet], road_length_m: float | None) -> tuple[InfoSet, float] | None:
@@ -562,7 +573,9 @@ class MergeController:
         if st.t_f_s > 0:
             t_f = st.t_f_s  # announced by the controller: crossing slower than v_srz
         else:
-            t_f = st.t_m_s + (pos.zone.length_m / self.params.v_srz_mps if pos else 0.0) if st.t_m_s > 0 else 0.0
+            # S of this pass (an approach's path through an intersection is longer or shorter than another's)
+            span_m = pos.zone_pass.length_m if isinstance(pos, RouteZonePos) else pos.zone.length_m if pos else 0.0
+            t_f = st.t_m_s + span_m / self.params.v_srz_mps if st.t_m_s > 0 else 0.0
         path = self.path
         return InfoSet(car_id=self.car_id, t_s=max(now_s, 0.0), road=self.approach_of(pos, d_est_m), lane=self.lane,
                        zone_id=pos.zone.id if pos else "", region=pos.region if pos else "approach",
@@ -822,6 +835,11 @@ class MergeController:
         on_path = False
         in_box = own.region in ("approach", "control", "merge")
         zone = self.cmap.zone(own.zone_id) if own.zone_id and in_box else None
+        # merging zones this car is inside where another approach shares its lane in (a diverge, the
+        # turns from one road): just after the split the two branches are closer than a car's width
+        split = [z for z in self.cmap.route_zones(path.route, own.d_m) if z.region == "merge"
+                 and any(z.zone.conflict(z.zone_pass.entry.id, e.id) == "same_lane"
+                         for e in z.zone.entries if e.id != z.zone_pass.entry.id)]
         for o in others.values():
             if o.car_id == own.car_id:
                 continue
@@ -831,12 +849,32 @@ class MergeController:
                 if (zone is not None and o.zone_id == own.zone_id and o.region == "merge" and o.road != own.road
                         and zone.conflict(own.road, o.road) is not None):
                     d, along = o.p_m - own.p_m, False
+                elif split and (d := self._split_gap(split, o)) is not None:
+                    along = False
                 else:
                     continue
             if d > 0 and (best is None or d < best[1]):
                 best, on_path = (o, d), along
         self._lead_on_path = on_path
         return best
+
+    def _split_gap(self, places: list[RouteZonePos], o: InfoSet) -> float | None:
+        """How far ahead (by p) another car is inside one of these merging zones on a branch that
+        shares our lane in (a diverge); None if it is in none of them."""
+        assert self.path is not None
+        at = self.path.where(o)
+        if at is None:
+            return None
+        road, s_m, _ = at
+        for z in places:
+            zone, mine = z.zone, z.zone_pass.entry.id
+            for e in zone.entries:
+                if e.road != road or e.id == mine or zone.conflict(mine, e.id) != "same_lane":
+                    continue
+                into = s_m - e.merge_start_m
+                if 0.0 <= into <= zone.span_m(e):
+                    return zone.control_length_m + into - z.p_m
+        return None
 
 
 def merge_params(cfg: CarConfig) -> MergeParams:

@@ -111,3 +111,14 @@ def test_that_the_first_car_has_j_1_and_a_car_behind_on_the_other_road_has_j_2()
     assert [(e.car_id, e.i, e.j) for e in q.entries()] == [("m1", 1, 1), ("s1", 2, 2), ("s2", 3, 1)]
     q.remove(["m1"])
     assert [(e.car_id, e.i, e.j) for e in q.entries()] == [("s1", 1, 1), ("s2", 2, 1)]
+
+
+def test_that_cars_of_one_lane_entering_together_keep_the_order_they_drive_in() -> None:
+    """A draw orders the lanes, never the cars of one lane: the car further into the zone is first
+    (else the one behind it would be asked to pass first, and each would wait for the other)."""
+    lanes = {"main": "main", "secondary": "secondary"}
+    for seed in range(50):
+        q = MergeQueue("z", random.Random(seed), lanes.__getitem__)
+        order = q.admit(0.0, [("a", "main", 0.2), ("b", "main", 0.6), ("c", "secondary", 0.4), ("d", "main", 0.4)])
+        mains = [c for c in order if c != "c"]
+        assert mains == ["b", "d", "a"], (seed, order)

@@ -97,8 +97,12 @@ def test_that_a_car_drives_its_route_through_every_zone_and_stops_before_its_end
     run(cars, 70.0, trace)
     ctl = cars["a1"].ctl
     passed = [zp.zone.id for zp in CITY.zone_passes(route)]
-    # it announced every zone of its route, in the route's order
-    assert [zid for zid in cars["a1"].zones_seen if zid in passed] == passed
+    # it announced every zone of its route where paths merge or cross, in the route's order (a diverge,
+    # where both branches share the lane in, is car following: active_pass)
+    lateral = [zp.zone.id for zp in CITY.zone_passes(route)
+               if any(zp.zone.conflict(zp.entry.id, e.id) in ("merging", "crossing") for e in zp.zone.entries)]
+    assert lateral == ["x", "o_w_in", "o_s_in"]
+    assert [zid for zid in cars["a1"].zones_seen if zid in lateral] == lateral
     # ... and the coordinator had it in each zone's queue at some time
     queued = {zid for _, _, qs in trace for zid, ids in qs.items() if "a1" in ids}
     assert queued == set(passed)
@@ -162,3 +166,53 @@ def test_that_a_car_follows_another_across_a_turn_at_the_rear_end_gap() -> None:
         c = cars[cid]
         d, _, _ = CITY.route_project(c.ctl.route, c.x, c.y, c.yaw)
         assert d > 2.5, f"{cid} stuck at d = {d:.2f} m"
+
+
+def overlapping_pairs(trace: list, ids: list[str]) -> set[tuple[str, str]]:
+    """Pairs of cars whose footprints (0.13 x 0.105 m oriented rectangles) overlapped at some tick."""
+    from sim_harness.footprint import separations_m
+
+    out = set()
+    for _, poses, _ in trace:
+        for i, a in enumerate(ids):
+            for b in ids[i + 1:]:
+                pa, pb = poses[a], poses[b]
+                if math.hypot(pa[0] - pb[0], pa[1] - pb[1]) < 0.2 and separations_m(
+                        [(pa[0], pa[1], pa[2])], [(pb[0], pb[1], pb[2])], 0.13, 0.105)[0] <= 0.0:
+                    out.add((a, b))
+    return out
+
+
+def test_that_cars_entering_a_roundabout_and_circulating_in_it_never_touch_and_all_get_through() -> None:
+    """Six cars enter the roundabout from the east and the south while two come round it from the
+    west (their exit zones lie 0.27 m before the next entry: the case active_pass's rule is for)."""
+    cars = {}
+    for k in range(3):
+        cars[f"e{k}"] = make_car(f"e{k}", "east_to_west", 0.9 - 0.4 * k)
+        cars[f"s{k}"] = make_car(f"s{k}", "rb_south_to_x", 0.9 - 0.4 * k)
+    for k in range(2):
+        cars[f"r{k}"] = make_car(f"r{k}", "hw_to_east", 6.0 - 0.5 * k)
+    trace: list = []
+    run(cars, 70.0, trace)
+    assert overlapping_pairs(trace, list(cars)) == set()
+    for cid, c in cars.items():
+        d, _, _ = CITY.route_project(c.ctl.route, c.x, c.y, c.yaw)
+        assert d > c.ctl.route.length_m - 0.7, f"{cid} stopped at d = {d:.2f} of {c.ctl.route.length_m:.2f} m"
+
+
+def test_that_eight_cars_from_two_approaches_through_the_intersection_never_touch_and_all_get_through() -> None:
+    """Straight on, left and right turns from the west and the south at once, four cars a road, two
+    of each road placed inside the control zone: the queue keeps each lane's cars in the order they
+    drive (MergeQueue.admit), the rest is the recursion and the monitors."""
+    west = ["west_to_east", "west_to_south", "west_to_hw"]
+    south = ["south_to_west", "south_to_hw", "south_to_east_x"]
+    cars = {}
+    for k in range(4):
+        cars[f"w{k}"] = make_car(f"w{k}", west[k % 3], 1.3 - 0.4 * k)
+        cars[f"s{k}"] = make_car(f"s{k}", south[k % 3], 1.3 - 0.4 * k)
+    trace: list = []
+    run(cars, 60.0, trace)
+    assert overlapping_pairs(trace, list(cars)) == set()
+    for cid, c in cars.items():
+        d, _, _ = CITY.route_project(c.ctl.route, c.x, c.y, c.yaw)
+        assert d > c.ctl.route.length_m - 0.7, f"{cid} stopped at d = {d:.2f} of {c.ctl.route.length_m:.2f} m"
