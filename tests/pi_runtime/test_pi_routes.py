@@ -183,6 +183,16 @@ def overlapping_pairs(trace: list, ids: list[str]) -> set[tuple[str, str]]:
     return out
 
 
+def assert_no_touch_and_all_through(cars: dict[str, Car], duration_s: float) -> None:
+    """Run; no two footprints ever overlap, and every car ends near the end of its open route."""
+    trace: list = []
+    run(cars, duration_s, trace)
+    assert overlapping_pairs(trace, list(cars)) == set()
+    for cid, c in cars.items():
+        d, _, _ = CITY.route_project(c.ctl.route, c.x, c.y, c.yaw)
+        assert d > c.ctl.route.length_m - 0.7, f"{cid} stopped at d = {d:.2f} of {c.ctl.route.length_m:.2f} m"
+
+
 def test_that_cars_entering_a_roundabout_and_circulating_in_it_never_touch_and_all_get_through() -> None:
     """Six cars enter the roundabout from the east and the south while two come round it from the
     west (their exit zones lie 0.27 m before the next entry: the case active_pass's rule is for)."""
@@ -192,12 +202,7 @@ def test_that_cars_entering_a_roundabout_and_circulating_in_it_never_touch_and_a
         cars[f"s{k}"] = make_car(f"s{k}", "rb_south_to_x", 0.9 - 0.4 * k)
     for k in range(2):
         cars[f"r{k}"] = make_car(f"r{k}", "hw_to_east", 6.0 - 0.5 * k)
-    trace: list = []
-    run(cars, 70.0, trace)
-    assert overlapping_pairs(trace, list(cars)) == set()
-    for cid, c in cars.items():
-        d, _, _ = CITY.route_project(c.ctl.route, c.x, c.y, c.yaw)
-        assert d > c.ctl.route.length_m - 0.7, f"{cid} stopped at d = {d:.2f} of {c.ctl.route.length_m:.2f} m"
+    assert_no_touch_and_all_through(cars, 70.0)
 
 
 def test_that_eight_cars_from_two_approaches_through_the_intersection_never_touch_and_all_get_through() -> None:
@@ -210,9 +215,4 @@ def test_that_eight_cars_from_two_approaches_through_the_intersection_never_touc
     for k in range(4):
         cars[f"w{k}"] = make_car(f"w{k}", west[k % 3], 1.3 - 0.4 * k)
         cars[f"s{k}"] = make_car(f"s{k}", south[k % 3], 1.3 - 0.4 * k)
-    trace: list = []
-    run(cars, 60.0, trace)
-    assert overlapping_pairs(trace, list(cars)) == set()
-    for cid, c in cars.items():
-        d, _, _ = CITY.route_project(c.ctl.route, c.x, c.y, c.yaw)
-        assert d > c.ctl.route.length_m - 0.7, f"{cid} stopped at d = {d:.2f} of {c.ctl.route.length_m:.2f} m"
+    assert_no_touch_and_all_through(cars, 60.0)
