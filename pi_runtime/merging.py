@@ -306,16 +306,20 @@ def crossing_time(distance_m: float, v_mps: float, a_mps2: float, v_max_mps: flo
 
 
 def gap_accepted(p_self_m: float, v_self_mps: float, zone: MergingZone, others: list[InfoSet],
-                 priority_road: str, margin_s: float, a_mps2: float = 0.3, v_cruise_mps: float = 0.2) -> bool:
+                 priority_road: str | frozenset[str], margin_s: float, a_mps2: float = 0.3,
+                 v_cruise_mps: float = 0.2) -> bool:
     """Baseline yielding: cross only if the merging zone is empty and no priority-road car arrives
-    at it before we have cleared it (plus a margin)."""
+    at it before we have cleared it (plus a margin). ``priority_road``: the road (approach) to yield
+    to, or the set of them (an intersection: every conflicting approach of higher priority)."""
+    if isinstance(priority_road, str):
+        priority_road = frozenset((priority_road,))
     crossing_s = crossing_time(zone.control_length_m + zone.length_m - p_self_m, v_self_mps, a_mps2, v_cruise_mps)
     for o in others:
         if o.zone_id != zone.id:
             continue
         if o.region == "merge":
             return False
-        if o.road == priority_road and o.region in ("approach", "control"):
+        if o.road in priority_road and o.region in ("approach", "control"):
             eta = (zone.control_length_m - o.p_m) / max(o.v_mps, 0.05)
             if eta < crossing_s + margin_s:
                 return False

@@ -3,6 +3,8 @@
 IDM car following at road speed everywhere; a car on a non-priority road (not the zone's first
 entry) treats its stop line as a stopped leader until the merging zone is empty and no
 priority-road car reaches it before it has crossed (plus ``idm.gap_margin_s``): a yield sign.
+With more approaches (an intersection) they rank in the map's order, and a car yields to every
+approach ranked above its own whose path merges into or crosses its own.
 """
 
 from __future__ import annotations
@@ -43,20 +45,25 @@ class BaselineController(ZoneController):
         prm, pos, v_mps = ctx.params, ctx.pos, ctx.v_mps
         if pos.region == "merge":
             return Decision(follow_accel(prm, v_mps, prm.v_cruise_mps, ctx.lead), mode="follow")
-        priority_road = pos.zone.entries[0].road
+        zone = pos.zone
+        # the seed's priority road is the zone's first approach; at an intersection the approaches
+        # rank in the map's order, and a car yields to every conflicting approach ranked above its own
+        ids = [e.id for e in zone.entries]
+        rank = ids.index(ctx.road_id) if ctx.road_id in ids else len(ids)
+        yield_to = frozenset(a for a in ids[:rank] if ctx.relation(a) == "merging")
         stop_line = None
         reason = None
         # decide near the line (like a driver at a yield sign), with a fresh view of the other cars;
         # the map's stop line: closer to the merging zone the roads are less than a lane apart
-        entry = pos.zone.entry_for(ctx.road_id)
+        entry = next((e for e in zone.entries if e.id == ctx.road_id), None)
         stop_margin_m = entry.stop_line_m if entry is not None else 0.05
         # (IDM holds its standstill gap s0 short of the line, so the decision zone reaches past it)
         decide_m = (max(self.params.decide_min_m, v_mps * v_mps / (2.0 * -prm.bounds.u_min_mps2)) + stop_margin_m
                     + prm.idm.s0_m)
         near_line = (pos.p_m >= pos.zone.control_length_m - decide_m
                      and ctx.now_s - ctx.entry.t0_s >= self.params.settle_s)
-        if ctx.road_id != priority_road and not memo.accepted_gap:
-            if near_line and gap_accepted(pos.p_m, v_mps, pos.zone, list(ctx.infos.values()), priority_road,
+        if rank > 0 and not memo.accepted_gap:
+            if near_line and gap_accepted(pos.p_m, v_mps, pos.zone, list(ctx.infos.values()), yield_to,
                                           prm.gap_margin_s, prm.idm.a_max_mps2, prm.v_cruise_mps):
                 memo.accepted_gap = True
             else:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import pytest
+
 from mainframe.config import CoordinatorConfig
 from mainframe.coordinator import Coordinator
 from pi_runtime.config import config_from_dict
@@ -38,11 +40,12 @@ class Car:
     zones_seen: list[str] = field(default_factory=list)  # zone ids of its Y, in order of first sight
 
 
-def make_car(car_id: str, route: str, d_m: float) -> Car:
+def make_car(car_id: str, route: str, d_m: float, controller: str = "optimal") -> Car:
     road, _ = CITY.route_station(route, d_m)
     cfg = config_from_dict({"id": car_id, "map": {"name": "city", "road": road, "route": route,
                                                   "start_station_m": d_m},
-                            "limits": LIMITS, "service": {"clock": "sim", "autostart": True}})
+                            "limits": LIMITS, "service": {"clock": "sim", "autostart": True,
+                                                          "controller": controller}})
     p = CITY.route_point(route, d_m)
     return Car(CarController(cfg, CITY), p.x_m, p.y_m, p.heading_rad)
 
@@ -205,14 +208,18 @@ def test_that_cars_entering_a_roundabout_and_circulating_in_it_never_touch_and_a
     assert_no_touch_and_all_through(cars, 70.0)
 
 
-def test_that_eight_cars_from_two_approaches_through_the_intersection_never_touch_and_all_get_through() -> None:
+@pytest.mark.parametrize("controller", ["optimal", "time_optimal", "baseline"])
+def test_that_eight_cars_from_two_approaches_through_the_intersection_never_touch_and_all_get_through(
+        controller: str) -> None:
     """Straight on, left and right turns from the west and the south at once, four cars a road, two
     of each road placed inside the control zone: the queue keeps each lane's cars in the order they
-    drive (MergeQueue.admit), the rest is the recursion and the monitors."""
+    drive (MergeQueue.admit), the rest is the recursion and the monitors. The baseline yields to
+    every conflicting approach ranked above its own (it yielded only to the first: two cars of
+    lower-ranked crossing approaches accepted the same gap and touched)."""
     west = ["west_to_east", "west_to_south", "west_to_hw"]
     south = ["south_to_west", "south_to_hw", "south_to_east_x"]
     cars = {}
     for k in range(4):
-        cars[f"w{k}"] = make_car(f"w{k}", west[k % 3], 1.3 - 0.4 * k)
-        cars[f"s{k}"] = make_car(f"s{k}", south[k % 3], 1.3 - 0.4 * k)
+        cars[f"w{k}"] = make_car(f"w{k}", west[k % 3], 1.3 - 0.4 * k, controller)
+        cars[f"s{k}"] = make_car(f"s{k}", south[k % 3], 1.3 - 0.4 * k, controller)
     assert_no_touch_and_all_through(cars, 60.0)
