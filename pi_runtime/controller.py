@@ -396,7 +396,8 @@ class CarController:
         the pass the car deals with now: :func:`pi_runtime.merging.active_pass`)."""
         if self.route is None:
             return self.cmap.zone_pos(self.cfg.map.road, s_m)
-        return active_pass(self.cmap.route_zones(self.route, s_m), self._has_lateral)
+        assert self.path is not None
+        return active_pass(self.path.places(s_m), self._has_lateral)
 
     def _has_lateral(self, place: RouteZonePos) -> bool:
         """Whether any approach of the zone merges into or crosses this pass's (remembered per pass)."""

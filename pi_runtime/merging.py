@@ -841,7 +841,7 @@ class MergeController:
         zone = self.cmap.zone(own.zone_id) if own.zone_id and in_box else None
         # merging zones this car is inside where another approach shares its lane in (a diverge, the
         # turns from one road): just after the split the two branches are closer than a car's width
-        split = [z for z in self.cmap.route_zones(path.route, own.d_m) if z.region == "merge"
+        split = [z for z in path.places(own.d_m) if z.region == "merge"
                  and any(z.zone.conflict(z.zone_pass.entry.id, e.id) == "same_lane"
                          for e in z.zone.entries if e.id != z.zone_pass.entry.id)]
         for o in others.values():

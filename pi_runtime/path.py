@@ -9,7 +9,7 @@ turns that into a distance along this car's own route, ahead (+) or behind (-).
 
 from __future__ import annotations
 
-from protocol.citymap import CityMap, MapError, Route
+from protocol.citymap import CityMap, MapError, Route, RouteZonePos
 from protocol.zenoh_v1 import InfoSet
 
 ON_ROAD_TOL_M = 1e-6  # a station this close beyond a leg's end is still on the leg
@@ -30,6 +30,17 @@ class Path:
             self._legs.setdefault(leg.road, []).append(
                 (d0, leg.from_m, leg.length_m, leg.lane, road.length_m if road.closed else 0.0))
         self._located: dict[str, tuple[InfoSet, tuple[str, float, int] | None]] = {}
+        self._places: list[tuple[float, tuple[RouteZonePos, ...]]] = []  # the last two route_zones asked
+
+    def places(self, d_m: float) -> tuple[RouteZonePos, ...]:
+        """:meth:`CityMap.route_zones` at d along the route, remembered for the last two distances (a
+        tick asks for the estimate's and the reference's places several times)."""
+        for d, found in self._places:
+            if d == d_m:
+                return found
+        found = self.cmap.route_zones(self.route, d_m)
+        self._places = [(d_m, found), *self._places[:1]]
+        return found
 
     def where(self, info: InfoSet) -> tuple[str, float, int] | None:
         """The physical (road, station, lane) of another car by its information set; None if it

@@ -30,9 +30,11 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
+
+from udssc.accel import pickle_frozen_dataclasses
 
 MAX_GAP_M = 1e-3
 MAX_HEADING_JUMP_RAD = math.radians(0.1)
@@ -604,9 +606,15 @@ class CityMap:
         car that turns from road to road tracks its place: project, then ``route_zones``."""
         r = self.route(route)
         best: tuple[float, float, str, Projection] | None = None
+        closed = r.closed
         for leg, d0 in zip(r.legs, r.leg_starts, strict=True):
-            if near_m is not None and _route_gap(r, near_m, d0, d0 + leg.length_m) > window_m:
-                continue
+            if near_m is not None:
+                d1 = d0 + leg.length_m
+                if closed:
+                    if _route_gap(r, near_m, d0, d1) > window_m:
+                        continue
+                elif near_m < d0 - window_m or near_m > d1 + window_m:  # (_route_gap, open route)
+                    continue
             road = self.roads[leg.road]
             proj = road.project(x_m, y_m, heading_rad, near_s=road.normalize(leg.from_m + leg.length_m / 2),
                                 window_m=leg.length_m / 2 + 1e-6)
@@ -659,10 +667,22 @@ class CityMap:
         """Every passage of the route through a zone, in route order: which zones a car on this
         route takes part in, through which approach, and where (computed once per route)."""
         r = self.route(route)
+        if self.routes.get(r.id) is r:  # a route of the map: found by id (hashing a Route walks its legs)
+            known = self._passes_by_id.get(r.id)
+            if known is None:
+                known = self._passes_by_id[r.id] = self._passes_of(r)
+            return known
+        return self._passes_of(r)
+
+    def _passes_of(self, r: Route) -> tuple[ZonePass, ...]:
         cache = self._passes_cache
         if r not in cache:
             cache[r] = self._compute_passes(r)
         return cache[r]
+
+    @cached_property
+    def _passes_by_id(self) -> dict[str, tuple[ZonePass, ...]]:
+        return {}
 
     @cached_property
     def _passes_cache(self) -> dict[Route, tuple[ZonePass, ...]]:
@@ -1133,7 +1153,8 @@ def _parse_zone(z: dict, roads: dict[str, Road]) -> MergingZone:
                 raise ZoneError(f"{here}: conflict relation not symmetric: {aid!r} lists {other!r} as {ckind!r}, "
                                 f"{other!r} lists {aid!r} as {back!r}", where)
     ids = list(relation)
-    pairs = tuple(Conflict(a, b, relation[a][b]) for i, a in enumerate(ids) for b in ids[i + 1:] if b in relation[a])
+    pairs = tuple(Conflict(a, b, cast(ConflictKind, relation[a][b]))  # (checked in CONFLICT_KINDS above)
+                  for i, a in enumerate(ids) for b in ids[i + 1:] if b in relation[a])
     return MergingZone(zid, big_s, big_l, tuple(entries), kind, pairs)
 
 
@@ -1237,3 +1258,6 @@ def load_map(path_or_name: str | Path) -> CityMap:
     except json.JSONDecodeError as exc:
         raise MapError(f"{path_or_name}: not JSON ({exc})") from None
     return parse_map(data)
+
+
+pickle_frozen_dataclasses(globals())  # (compiled by mypyc: see udssc/accel.py; pure Python: nothing)
