@@ -128,10 +128,12 @@ def merge_main(argv: list[str]) -> int:
             return 1
     figures.plot_trajectories(reports, args.out / "trajectories.png")
     figures.plot_soc(reports, args.out / "soc.png")
+    if figures.has_zone_figures(reports):
+        figures.plot_zones(reports, args.out / "zones.png")  # one panel per zone of the routes
     print(summary_table(reports))
     print(f"outputs in {args.out}/ (reports, trajectories.png, soc.png, MCAP recordings); "
           f"fields that depend on the wall clock: {', '.join(WALL_CLOCK_FIELDS)}")
-    ok = all(r["all_merged"] and r["collisions"] == 0 for r in reports)
+    ok = all(r["all_merged"] and r.get("all_through", True) and r["collisions"] == 0 for r in reports)
     return 0 if ok else 3
 
 

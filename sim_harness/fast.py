@@ -36,7 +36,17 @@ from protocol.citymap import CityMap
 from protocol.serial import PROTOCOL_VERSION, StreamDecoder, encode_frame, message_from_wire_values
 from protocol.serial_messages import Ack, Configure, ConfigureWheels, Hello, Nack, Ping, RequestHello, Telemetry
 from sim_harness.firmware import EmulatedFirmware
-from sim_harness.merge import SUBSTEP_S, _attach_reference, _mainframe_config, _Progress, _record, run_over
+from sim_harness.merge import (
+    SUBSTEP_S,
+    RunGoals,
+    _attach_reference,
+    _mainframe_config,
+    _Progress,
+    _record,
+    run_over,
+    start_pose,
+    start_station,
+)
 from sim_harness.report import CarTrace, build_report
 from sim_harness.scenario import Scenario
 from sim_harness.stepper import FleetStepper
@@ -212,15 +222,15 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
     substeps = round(dt / SUBSTEP_S)
     duration = duration_s if duration_s is not None else sc.duration_s
     cars: list[FastCar] = []
-    for cid, road_id, s0 in sc.placements():
-        pt = city.road(road_id).point_at(s0)
-        cfg = sc.car_config(cid, map={"name": sc.map_name, "road": road_id, "lane": 0, "start_station_m": s0},
-                            service={"clock": "sim", "controller": controller, "rate_hz": sc.control_hz})
+    for pl in sc.car_placements(city):
+        cid, road_id, s0 = pl.car_id, pl.road, start_station(pl)
+        # the car's [map] (road or route, start, lane) comes from its placement (Scenario.car_config)
+        cfg = sc.car_config(cid, service={"clock": "sim", "controller": controller, "rate_hz": sc.control_hz})
         fw = EmulatedFirmware(pty=False, model=model)
         fw.start()
-        cars.append(FastCar(cid, road_id, s0, cfg, Body(pt.x_m, pt.y_m, pt.heading_rad), Battery(battery_params),
-                            fw, MemoryLink(cfg, fw, deferred=True), CarController(cfg, city), CarTrace(cid, road_id),
-                            last_station=s0))
+        cars.append(FastCar(cid, road_id, s0, cfg, start_pose(city, pl), Battery(battery_params),
+                            fw, MemoryLink(cfg, fw, deferred=True), CarController(cfg, city),
+                            CarTrace(cid, road_id, route=pl.route), last_station=s0))
     core = MainframeCore(mainframe_config_from_dict(_mainframe_config(sc, "tcp/127.0.0.1:0",
                                                                      {c.car_id: c.road for c in cars})), city)
     try:
@@ -290,14 +300,15 @@ def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSe
 def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore, mocap: VirtualMocap, *,
           dt: float, substeps: int, duration: float, track_m: float, progress: bool,
           cpu: dict[str, float] | None = None) -> dict:
-    zone = city.merging_zones[0]
-    exit_p = zone.control_length_m + zone.length_m
+    goals = RunGoals(city, cars)
     bodies = [c.body for c in cars]
     by_id = {c.car_id: c for c in cars}
     car_ids = [c.car_id for c in cars]
+    active = list(cars)  # the cars on the table (a car at the end of its open route leaves it)
+    gone: list[FastCar] = []
+    leaving: list[FastCar] = []  # the cars that left the table in the last step
     start_step = max(1, round(sc.settle_s / dt))
     max_steps = round(max(sc.max_duration_s, duration) / dt)  # a longer --duration is what the user asked for
-    entry = {c.car_id: city.first_entry_station(c.road, c.start_station_m) for c in cars}
     telemetry_ms = {c.car_id: 1000 // c.cfg.serial.telemetry_hz for c in cars}
     world = FleetStepper([c.firmware for c in cars], bodies, [c.battery for c in cars], track_m, SUBSTEP_S)
     infos_prev: list[z.InfoSet] = []
@@ -318,11 +329,20 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         for c, (data, telemetry, taken) in zip(cars, outputs, strict=True):
             c.link.receive_split(data, telemetry, taken)
         # 2. the mainframe: mocap poses, then what the cars published in the previous step
-        core.on_mocap_captures(car_ids, mocap.deliver_captures(t))
+        captures = mocap.deliver_captures(t)
+        if gone:  # the motion capture no longer sees the cars that left the table
+            keep = [i for i, c in enumerate(cars) if c.trace.left_s is None]
+            captures = [(tc, [rows[i] for i in keep]) for tc, rows in captures]
+            core.on_mocap_captures([car_ids[i] for i in keep], captures)
+        else:
+            core.on_mocap_captures(car_ids, captures)
         for info in infos_prev:
             core.on_info(info)
         for tel in telemetry_prev:
             core.on_telemetry(tel, t)
+        for c in leaving:  # after its last information set, as a stopped process's token goes
+            core.on_liveliness(c.car_id, False, t)
+        leaving = []
         queues: list[z.QueueSnapshot] = []
         digests: list[z.InfoDigest] = []
         for msg in core.step(t):
@@ -336,9 +356,15 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
                 digests.append(msg)
         fleet = (z.FleetCommand("start", t, "scenario start", sc.name),) if step == start_step else ()
         # 3. the cars, each with the others' information sets of the previous step
-        infos_now, telemetry_now = tick_cars(cars, city, t, infos_prev, queues, fleet, digests, telemetry_ms, cpu)
+        infos_now, telemetry_now = tick_cars(active, city, t, infos_prev, queues, fleet, digests, telemetry_ms, cpu)
+        for c in gone:  # still sampled (lockstep traces), no longer driven
+            _record(c, city, t)  # type: ignore[arg-type]
         infos_prev, telemetry_prev = infos_now, telemetry_now
-        done = all(c.trace.station[-1] - entry[c.car_id] >= exit_p + 0.05 for c in cars)
+        leaving = goals.leaving(active, t)  # off the table: no longer driven, its liveliness goes
+        for c in leaving:
+            active.remove(c)
+            gone.append(c)
+        done = goals.done(cars)
         if done and all_done_step is None:
             all_done_step = step
         bar.update(step, t)

@@ -38,14 +38,18 @@ from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from sim_harness.faults import Fault, FaultOutcome, NoisyLine, check_faults
 from sim_harness.proxy import LinkProxy
-from sim_harness.report import CarTrace, build_report
-from sim_harness.scenario import Scenario, deep_merge
+from sim_harness.report import CarTrace, build_report, zones_goal_m
+from sim_harness.scenario import Placement, Scenario, deep_merge
 from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
 
 SEED_OPTIMAL_S, SEED_BASELINE_S = 16.5, 20.3  # the seed's ten real cars (§IV): 18.7 % saving
 SUBSTEP_S = 0.001  # body integration at 1 kHz
 READY_TIMEOUT_S = 20.0
+# a car at the end of its open route has left the table once it stands (slower than LEAVE_SPEED_MPS)
+# within LEAVE_M of the route's end (it brakes to a stop just before it): the world takes it off
+LEAVE_M = 0.15
+LEAVE_SPEED_MPS = 0.01
 
 
 class SimError(RuntimeError):
@@ -110,17 +114,24 @@ def _toml_value(v: Any) -> str:
 
 
 def write_toml(path: Path, data: dict) -> None:
-    """A small TOML writer for our configs (the stdlib reads TOML but does not write it)."""
+    """A small TOML writer for our configs (the stdlib reads TOML but does not write it); a list of
+    tables is written as an array of tables (``[[group]]``, the scenarios' route groups)."""
     lines: list[str] = []
 
-    def table(prefix: str, d: dict) -> None:
-        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+    def is_tables(v: Any) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    def table(prefix: str, d: dict, array: bool = False) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict) and not is_tables(v)}
         if prefix:
-            lines.extend(["", f"[{prefix}]"])
+            lines.extend(["", f"[[{prefix}]]" if array else f"[{prefix}]"])
         lines.extend(f"{json.dumps(k) if not k.isidentifier() else k} = {_toml_value(v)}" for k, v in scalars.items())
         for k, v in d.items():
             if isinstance(v, dict):
                 table(f"{prefix}.{k}" if prefix else k, v)
+            elif is_tables(v):
+                for item in v:
+                    table(f"{prefix}.{k}" if prefix else k, item, array=True)
 
     table("", data)
     path.write_text("\n".join(lines) + "\n")
@@ -245,12 +256,26 @@ class AliveLog:
             return cars <= self.alive
 
 
+def start_pose(city: CityMap, p: Placement) -> Body:
+    """A body at a car's start: on its road, or at ``route_point`` of its route, with the lane's heading."""
+    pt = city.route_point(p.route, p.route_m) if p.route else city.road(p.road).point_at(p.station_m)
+    return Body(pt.x_m, pt.y_m, pt.heading_rad)
+
+
+def start_station(p: Placement) -> float:
+    """Where a car's trace starts: its road station, or its distance along its route."""
+    return p.route_m if p.route else p.station_m
+
+
 def _car_config(sc: Scenario, car: SimCar, controller: str, endpoint: str, pki: Path | None = None) -> dict:
     """The car's TOML: the scenario's [car] sections plus what the simulator owns (validated first)."""
+    placement = sc.placement_of(car.car_id)
+    if placement is None:
+        raise SimError(f"{car.car_id} is not a car of scenario {sc.name!r}")
     own: dict[str, Any] = {
         "serial": {"port": car.port},
         "zenoh": {"connect": [_via_proxy(endpoint, car.proxy)], "lease_ms": 10_000},
-        "map": {"name": sc.map_name, "road": car.road, "lane": 0, "start_station_m": float(car.start_station_m)},
+        "map": placement.map_section(sc.map_name),
         "service": {"clock": "sim", "controller": controller, "rate_hz": sc.control_hz},
     }
     if car.line is not None:  # bit errors lose telemetry frames: go on with older ones (service.run_sim)
@@ -338,15 +363,10 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
     duration = duration_s if duration_s is not None else sc.duration_s
 
     cars: list[SimCar] = []
-    for group, prefix in ((sc.main, "m"), (sc.secondary, "s")):
-        road = city.road(group.road)
-        for k, station in enumerate(group.stations()):
-            s0 = road.normalize(station)
-            pt = road.point_at(s0)
-            cid = f"{prefix}{k + 1}"
-            cars.append(SimCar(cid, group.road, s0, Body(pt.x_m, pt.y_m, pt.heading_rad),
-                               Battery(battery_params), make_target(firmware), CarTrace(cid, group.road),
-                               last_station=s0))
+    for pl in sc.car_placements(city):
+        s0 = start_station(pl)
+        cars.append(SimCar(pl.car_id, pl.road, s0, start_pose(city, pl), Battery(battery_params), make_target(firmware),
+                           CarTrace(pl.car_id, pl.road, route=pl.route), last_station=s0))
     check_faults(list(faults), {c.car_id for c in cars})
     if firmware != "emulator" and any(f.kind in ("serial-errors", "kill-car") for f in faults):
         raise SimError("serial-errors and kill-car faults run with --firmware emulator")
@@ -531,7 +551,11 @@ class _FaultContext:
         """Kills, restarts and rejoins due at simulated time ``t`` (the step about to run)."""
         for k, f in enumerate(self.faults):
             o = self.outcome(k)
-            if f.kind == "kill-car" and o.began_s is None and t >= f.at_s:
+            if f.kind in ("kill-car", "freeze-car") and o.began_s is None and t >= f.at_s \
+                    and f.car not in self.processes:  # it has left the table (its process stopped)
+                o.began_s = o.ended_s = o.recovered_s = t
+                o.notes.append(f"{f.car} had left the table: nothing to {f.kind.split('-')[0]}")
+            elif f.kind == "kill-car" and o.began_s is None and t >= f.at_s:
                 proc = self.processes.pop(f.car)
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
@@ -687,12 +711,15 @@ def _attach_reference(car: SimCar, infos: list[z.InfoSet]) -> None:
             tr.ref_p.append(info.p_ref_m)
             tr.ref_v.append(info.v_ref_mps)
             tr.ref_u.append(info.u_ref_mps2)
+            if tr.route:  # p runs along the pass the car is in or heading for: where the reference is
+                tr.ref_d.append(info.d_m - info.p_m + info.p_ref_m)
         if info.queue_i and not tr.queue_index:
             tr.queue_index = info.queue_i
         if info.region == "merge":
             first_pass_done = True
         if info.t_m_s and info.region == "control" and not first_pass_done:
             tr.planned_tm = info.t_m_s  # the last plan before the car first enters the merging zone
+            tr.planned_zone = info.zone_id
             tr.feasible = tr.feasible and info.feasible
 
 
@@ -708,22 +735,24 @@ def _fleet_stepper(cars: list[SimCar], track_m: float) -> Any:
 
 
 def _step_emulators(cars: list[SimCar], stepper: Any, faults: _FaultContext | None, t0_s: float, substeps: int,
-                    mocap: VirtualMocap) -> None:
-    """Emulators: the whole fleet through the step as arrays, the bytes moved through the ptys."""
+                    mocap: VirtualMocap, gone: frozenset[str] | set[str] = frozenset()) -> None:
+    """Emulators: the whole fleet through the step as arrays, the bytes moved through the ptys (none
+    awaited from a car that has ``gone``: left the table, its process stopped)."""
     for c in cars:
-        up = faults is None or faults.up(c.car_id)
+        up = (faults is None or faults.up(c.car_id)) and c.car_id not in gone
         c.target.take_host_bytes(c.serial_offset + c.serial_bytes if up else None)
     for c, data in zip(cars, stepper.step(t0_s, substeps, mocap), strict=True):
         c.target.send_to_host(data)  # also what a full pty left pending
 
 
 def _step_car_by_car(cars: list[SimCar], bodies: list[Body], faults: _FaultContext | None, t0_s: float,
-                     substeps: int, mocap: VirtualMocap, track_m: float) -> None:
+                     substeps: int, mocap: VirtualMocap, track_m: float,
+                     gone: frozenset[str] | set[str] = frozenset()) -> None:
     """simavr targets: each car's target, body and battery substep by substep; the first substep
     waits for the bytes the car wrote."""
     for k in range(substeps):
         for c in cars:
-            wait_bytes = k == 0 and (faults is None or faults.up(c.car_id))
+            wait_bytes = k == 0 and (faults is None or faults.up(c.car_id)) and c.car_id not in gone
             gt = c.target.step(SUBSTEP_S, host_bytes=c.serial_offset + c.serial_bytes if wait_bytes else None)
             c.body.integrate(gt.speed_mps[0], gt.speed_mps[1], track_m, SUBSTEP_S)
             c.battery.step(gt.pwm, gt.speed_mps, SUBSTEP_S)
@@ -739,8 +768,8 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
     names = {c.car_id for c in cars}
     by_id = {c.car_id: c for c in cars}
     aborted = ""
-    zone = city.merging_zones[0]
-    exit_p = zone.control_length_m + zone.length_m
+    goals = RunGoals(city, cars)
+    gone: set[str] = set()  # cars that left the table (the end of their open route): processes stopped
     bodies = [c.body for c in cars]
     track_m = load_vehicle_model().track_m
     start_step = max(1, round(sc.settle_s / dt))
@@ -750,7 +779,6 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
     step = 0
     wall0 = time.perf_counter()
     bar = _Progress(max_steps if duration <= 0 else round(duration / dt), enabled=progress)
-    entry = {c.car_id: None for c in cars}
     stepper = _fleet_stepper(cars, track_m)
     while step < max_steps:
         step += 1
@@ -762,15 +790,15 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
                 break
         # 1. firmware + bodies, 1 kHz substeps, after the cars' serial bytes of the step have arrived
         if stepper is not None:
-            _step_emulators(cars, stepper, faults, (step - 1) * dt, substeps, mocap)
+            _step_emulators(cars, stepper, faults, (step - 1) * dt, substeps, mocap, gone)
         else:
-            _step_car_by_car(cars, bodies, faults, (step - 1) * dt, substeps, mocap, track_m)
+            _step_car_by_car(cars, bodies, faults, (step - 1) * dt, substeps, mocap, track_m, gone)
         t = round(step * dt, 9)
         # 2. motion capture -> mainframe, then its trigger
         seen = []
         for frame in mocap.deliver(t):
             c = cars[frame.car_index]
-            if faults is not None and faults.hides(c.car_id, frame.t_capture_s):
+            if c.car_id in gone or (faults is not None and faults.hides(c.car_id, frame.t_capture_s)):
                 continue
             seen.append(z.Pose(c.car_id, frame.t_capture_s, frame.x_m, frame.y_m, frame.yaw_rad, t_publish_s=t))
         if seen:
@@ -793,9 +821,11 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
             if c.car_id in ready:
                 c.serial_bytes = ready[c.car_id].serial_bytes_written
             _record(c, city, t)
-            if entry[c.car_id] is None:
-                entry[c.car_id] = city.first_entry_station(c.road, c.trace.station[0])
-        done = all(c.trace.station[-1] - entry[c.car_id] >= exit_p + 0.05 for c in cars)
+        for c in goals.leaving(cars, t):  # off the table: its process is stopped, the coordinator drops it
+            _stop_process(processes.pop(c.car_id, None))
+            names.discard(c.car_id)
+            gone.add(c.car_id)
+        done = goals.done(cars)
         if done and all_done_step is None:
             all_done_step = step
         bar.update(step, t)
@@ -810,6 +840,60 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
             "faults": [faults.outcome(k) for k in range(len(faults.faults))] if faults is not None else []}
 
 
+class RunGoals:
+    """When a run's cars are done (both engines): each has been through every zone of its route (a
+    road car on the original maps: left the merging zone once, as always) and, on an open route, has
+    left the table; and which cars leave the table at a step."""
+
+    def __init__(self, city: CityMap, cars: list[Any]) -> None:
+        self.city = city
+        self._entry: dict[str, float] = {}
+        self._threshold: dict[str, float] = {}
+        zone = city.merging_zones[0]
+        exit_p = zone.control_length_m + zone.length_m
+        for c in cars:
+            tr = c.trace
+            if not tr.route and len(city.merging_zones) == 1 and zone.entry_for(c.road) is not None:
+                self._entry[c.car_id] = city.first_entry_station(c.road, c.start_station_m)
+                self._threshold[c.car_id] = exit_p + 0.05
+            else:
+                self._entry[c.car_id] = 0.0
+                self._threshold[c.car_id] = zones_goal_m(city, tr, c.start_station_m)
+        self._open = {c.car_id: self.city.route(c.trace.route).length_m for c in cars
+                      if c.trace.route and not self.city.route(c.trace.route).closed}
+
+    def leaving(self, cars: list[Any], t: float) -> list[Any]:
+        """The cars that leave the table now (marked in their traces): within LEAVE_M of the end of their
+        open route, standing."""
+        out = []
+        for c in cars:
+            length = self._open.get(c.car_id)
+            tr = c.trace
+            if (length is not None and tr.left_s is None and length - tr.station[-1] <= LEAVE_M
+                    and abs(c.body.v_mps) < LEAVE_SPEED_MPS):
+                tr.left_s = t
+                out.append(c)
+        return out
+
+    def done(self, cars: list[Any]) -> bool:
+        return all(c.trace.station[-1] - self._entry[c.car_id] >= self._threshold[c.car_id]
+                   and (c.car_id not in self._open or c.trace.left_s is not None) for c in cars)
+
+
+def _stop_process(proc: subprocess.Popen | None) -> None:
+    """Stop a car's process as the end of a run does (SIGTERM: it stops its motors and closes its
+    session, so its liveliness token goes and the coordinator drops it); SIGKILL if it hangs."""
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    time.sleep(0.2)  # its token's removal reaches the mainframe before the next step
+
+
 def run_over(step: int, t: float, dt: float, duration: float, all_done_step: int | None) -> bool:
     """The end of a run (both engines): the requested duration, or 0.5 s after every car merged."""
     if duration > 0:
@@ -818,12 +902,29 @@ def run_over(step: int, t: float, dt: float, duration: float, all_done_step: int
 
 
 def _record(c: SimCar, city: CityMap, t: float) -> None:
-    """One lockstep sample of the car's ground truth into its trace (both engines, every step)."""
-    road = city.road(c.road)
+    """One lockstep sample of the car's ground truth into its trace (both engines, every step): its
+    unwrapped station on its road, or on a route its unwrapped distance along the route."""
     tr = c.trace
     body, battery = c.body, c.battery
     x, y, yaw = body.x_m, body.y_m, body.yaw_rad
     station = tr.station
+    if tr.route:
+        route = city.route(tr.route)
+        near = c.last_station if station else route.normalize(c.start_station_m)
+        d = city.route_project(route, x, y, yaw, near_m=near, window_m=0.5)[0]
+        if station:
+            advance = d - c.last_station
+            if route.closed and advance > route.length_m / 2:  # a small backwards move across the wrap
+                advance -= route.length_m
+            elif route.closed and advance < -route.length_m / 2:  # forwards across the wrap
+                advance += route.length_m
+            s = station[-1] + advance
+        else:
+            s = c.start_station_m
+        c.last_station = d
+        _append(tr, t, x, y, yaw, body.v_mps, s, battery)
+        return
+    road = city.road(c.road)
     if station:
         # near the last station: the full-road search costs more than the rest of the record
         proj = road.project(x, y, yaw, near_s=c.last_station, window_m=0.5)
@@ -835,12 +936,16 @@ def _record(c: SimCar, city: CityMap, t: float) -> None:
         proj = road.project(x, y, yaw)
         s = c.start_station_m
     c.last_station = proj.station_m
+    _append(tr, t, x, y, yaw, body.v_mps, s, battery)
+
+
+def _append(tr: CarTrace, t: float, x: float, y: float, yaw: float, v: float, s: float, battery: Battery) -> None:
     tr.t.append(t)
     tr.x.append(x)
     tr.y.append(y)
     tr.yaw.append(yaw)
-    tr.v.append(body.v_mps)
-    station.append(s)
+    tr.v.append(v)
+    tr.station.append(s)
     tr.soc.append(battery.soc)
     tr.drawn_mah.append(battery.drawn_mah)
 
@@ -885,7 +990,24 @@ def summary_table(reports: list[dict]) -> str:
         rows.append(("seed: optimal", _f(SEED_OPTIMAL_S), f"{100 * (1 - SEED_OPTIMAL_S / SEED_BASELINE_S):.1f} %",
                      "-", "-", "-", "-", "-", "-", "-"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)) for row in rows)
+    table = "\n".join("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)) for row in rows)
+    return table + "".join(_zone_lines(r) for r in reports)
+
+
+def _zone_lines(rep: dict) -> str:
+    """Per zone, for runs through several zones (route cars): cars through, completion, conflicts, gap."""
+    zones = rep.get("zones", {})
+    if len(zones) < 2 and not any(v.get("route") for v in rep["vehicles"]):
+        return ""
+    left = sum(v.get("left_s") is not None for v in rep["vehicles"] if v.get("route"))
+    lines = [f"\n{rep['controller']}: all through {rep.get('all_through')}, stalls {rep['stalls']}, "
+             f"{left} of {len(rep['vehicles'])} cars left the table"]
+    for zid, zr in zones.items():
+        cars = len({p["car"] for p in zr["passes"]})
+        lines.append(f"  {zid:>8} {zr['kind']:>12}  through {zr['cars_through']}/{cars}"
+                     f"  done {_f(zr['completion_s'])} s  conflicts {zr['lateral_conflicts']}"
+                     f"  min gap {_f(zr['min_rear_gap_m'], 3)} m")
+    return "\n".join(lines)
 
 
 def _f(v: float | None, nd: int = 2) -> str:

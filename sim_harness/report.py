@@ -35,6 +35,15 @@ Safety and sweep fields of the report (top level, SI units):
   v_srz / S is its bound for alternating roads (consecutive entries at least Delta = S / v_srz apart),
   so a sweep can say how close a controller comes to the zone's capacity.
 
+Zones (issue 12): ``zones`` has one entry per zone a car's route passes (a road car: its road as a
+route, ``CityMap.road_route``), with each car's pass (``t_control``, ``t_m``, ``t_f`` from the trajectory
+projected onto its route), completion, lateral conflicts by the zone's relation (``merging`` /
+``crossing``), the min rear gap and the throughput; ``all_through``: every car through every zone of
+its route (:func:`zones_section`). On the original maps (one zone, road cars) the fields above are
+computed as they always were; with route cars or several zones they summarise the zones
+(:func:`build_report`, sim_harness/README.md). Samples after a car left the table (``left_s``) are
+not in the world: no collision, conflict or gap.
+
 Per vehicle, ``optimum_max_err_p_m`` / ``optimum_max_err_v_mps``: the largest deviation of the
 reference (ref_p, ref_v) over [t0, planned_tm] from the unconstrained energy-optimal profile of eq.
 (decentral) (REFERENCE §6, ``pi_runtime.merging.unconstrained_profile``) from (t0, v0 = ref_v(t0), p = 0)
@@ -52,12 +61,12 @@ recursion's t0 + L/v0.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from pi_runtime.merging import unconstrained_profile
-from protocol.citymap import CityMap
+from protocol.citymap import CityMap, Route, ZonePass
 from sim_harness.footprint import separations_m
 from sim_harness.vehicle_model import load_vehicle_model
 
@@ -94,6 +103,11 @@ class CarTrace:
     queue_index: int = 0
     planned_tm: float = 0.0
     feasible: bool = True
+    route: str = ""  # a route car: ``station`` is then its unwrapped distance along this route of the map
+    ref_d: list[float] = field(default_factory=list)  # route cars: the reference's route distance per ref_t
+    planned_zone: str = ""  # route cars: the zone of planned_tm (the first zone the car planned through)
+    left_s: float | None = None  # when it left the table at the end of its open route (samples from then on
+    # are not in the world: no collisions, conflicts or gaps)
 
 
 def _crossing(t: np.ndarray, p: np.ndarray, level: float) -> float | None:
@@ -115,6 +129,11 @@ class VehicleResult:
     tf: float | None
     v0: float
     p: np.ndarray  # measured p over the whole run
+    # multi-zone runs (route cars, maps of several zones): the first pass's L and its merging-zone exit,
+    # and where the car is in a control zone of any of its passes (None: the one zone of the original maps)
+    big_l: float | None = None
+    tf_first: float | None = None
+    control_mask: np.ndarray | None = None
 
 
 def analyse_vehicle(trace: CarTrace, city: CityMap) -> VehicleResult:
@@ -143,15 +162,23 @@ def tracking_rms(vr: VehicleResult, city: CityMap) -> float:
     if vr.t0 is None or vr.tf is None or not tr.ref_t:
         return math.nan
     road = city.road(tr.road)
+    route = city.route(tr.route) if tr.route else None
     t = np.asarray(tr.t)
     rt = np.asarray(tr.ref_t)
     rp = np.asarray(tr.ref_p)
     errs = []
-    for i in np.nonzero(_window(t, vr.t0, vr.tf))[0]:
+    # a route car without the reference's route distance: its reference p is taken as its first pass's
+    t_end = vr.tf if vr.tf_first is None or tr.ref_d else vr.tf_first
+    for i in np.nonzero(_window(t, vr.t0, t_end))[0]:
         j = int(np.searchsorted(rt, t[i] - 1e-9))
         if j >= len(rt) or abs(rt[j] - t[i]) > 1e-6:
             continue
-        ref = road.point_at(vr.entry_station + rp[j])
+        if route is None:
+            ref = road.point_at(vr.entry_station + rp[j])
+        elif tr.ref_d:  # the reference's own place (its p runs along the zone pass it was planned in)
+            ref = city.route_point(route, tr.ref_d[j])
+        else:
+            ref = city.route_point(route, vr.entry_station + rp[j])
         errs.append(math.hypot(tr.x[i] - ref.x_m, tr.y[i] - ref.y_m))
     return float(math.sqrt(np.mean(np.square(errs)))) if errs else math.nan
 
@@ -176,6 +203,9 @@ def _yaw(trace: CarTrace, city: CityMap) -> np.ndarray:
         if len(trace.yaw) != len(trace.t):
             raise ValueError(f"car {trace.car_id}: {len(trace.yaw)} yaw samples for {len(trace.t)} times")
         return np.asarray(trace.yaw, dtype=float)
+    if trace.route:
+        route = city.route(trace.route)
+        return np.array([city.route_point(route, d).heading_rad for d in trace.station])
     road = city.road(trace.road)
     return np.array([road.point_at(s).heading_rad for s in trace.station])
 
@@ -191,6 +221,9 @@ def footprint_episodes(results: list[VehicleResult], city: CityMap, length_m: fl
         return {"collisions": 0, "near_misses": 0, "safety_events": []}
     xs = np.array([r.trace.x for r in results], dtype=float)
     ys = np.array([r.trace.y for r in results], dtype=float)
+    for i, r in enumerate(results):  # a car that has left the table is no longer in the world
+        gone = _gone(r.trace)
+        xs[i, gone] = ys[i, gone] = np.nan  # (NaN is never within reach: no candidate sample)
     yaws = np.array([_yaw(r.trace, city) for r in results])
     ia, ib = np.triu_indices(n, 1)
     reach2 = (math.hypot(length_m, width_m) + near_miss_m) ** 2
@@ -271,15 +304,22 @@ def _lap_p(vr: VehicleResult, city: CityMap) -> np.ndarray:
     return np.mod(vr.p, road.length_m) if road.closed else vr.p
 
 
+def _in_control(vr: VehicleResult, city: CityMap) -> np.ndarray:
+    """Per ground-truth sample: the car is in a control zone (0 <= p < L; the original maps' one zone on
+    any lap, or any zone pass of a route car's)."""
+    if vr.control_mask is not None:
+        return vr.control_mask
+    p = _lap_p(vr, city)
+    return (p >= 0.0) & (p < city.merging_zones[0].control_length_m)
+
+
 def stalls(results: list[VehicleResult], city: CityMap, speed_mps: float = STALL_SPEED_MPS,
            min_s: float = STALL_S, t_start_s: float = 0.0) -> int:
     """Cars that stood still in the control zone for more than ``min_s`` without a break, after ``t_start_s``."""
-    big_l = city.merging_zones[0].control_length_m
     count = 0
     for r in results:
         t = np.asarray(r.trace.t, dtype=float)
-        p = _lap_p(r, city)
-        still = ((np.abs(np.asarray(r.trace.v, dtype=float)) < speed_mps) & (p >= 0.0) & (p < big_l)
+        still = ((np.abs(np.asarray(r.trace.v, dtype=float)) < speed_mps) & _in_control(r, city)
                  & (t >= t_start_s - 1e-9))
         if any(t[b] - t[a] > min_s for a, b in _runs(still)):
             count += 1
@@ -294,7 +334,6 @@ def bound_violations(results: list[VehicleResult], city: CityMap, params: dict, 
 def bound_violation_events(results: list[VehicleResult], city: CityMap, params: dict,
                            tol: float = BOUND_TOL) -> list[dict]:
     """Every bound violation episode (module docstring): car, began/ended, the bound, the furthest value."""
-    big_l = city.merging_zones[0].control_length_m
     lo = {"v": params["v_min"], "u": params["u_min"]}
     hi = {"v": params["v_max"], "u": params["u_max"]}
     t_start = float(params.get("settle_s", 0.0))
@@ -307,11 +346,11 @@ def bound_violation_events(results: list[VehicleResult], city: CityMap, params: 
         # the car's place at each reference sample: the last ground-truth sample at or before it
         # (no interpolation: p jumps back by a loop length at each lap)
         idx = np.clip(np.searchsorted(np.asarray(tr.t, dtype=float), rt + 1e-9, side="right") - 1, 0, len(tr.t) - 1)
-        p_at = _lap_p(r, city)[idx]
+        in_control = _in_control(r, city)[idx]
         series = {"v": np.asarray(tr.ref_v, dtype=float), "u": np.asarray(tr.ref_u, dtype=float)}
         below = {k: x < lo[k] - tol for k, x in series.items()}
         above = {k: x > hi[k] + tol for k, x in series.items()}
-        where = (p_at >= 0.0) & (p_at < big_l) & (rt >= t_start - 1e-9)
+        where = in_control & (rt >= t_start - 1e-9)
         bad = (below["v"] | above["v"] | below["u"] | above["u"]) & where
         for a, b in _runs(bad):
             # the bound broken furthest in the episode (relative to its range)
@@ -361,7 +400,7 @@ def optimum_check(vr: VehicleResult, city: CityMap, v_srz_mps: float, params: di
     m = _window(rt, vr.t0, tr.planned_tm)
     if not m.any():
         return None
-    big_l = city.merging_zones[0].control_length_m
+    big_l = city.merging_zones[0].control_length_m if vr.big_l is None else vr.big_l
     prof = unconstrained_profile(big_l, float(np.interp(vr.t0, rt, rv)), v_srz_mps, tr.planned_tm - vr.t0)
     tau = rt[m] - vr.t0
     dp = np.abs(np.asarray(tr.ref_p, dtype=float)[m] - prof.p(tau))
@@ -428,6 +467,223 @@ def _round(v: float | None, nd: int = 6) -> float | None:
     return None if v is None or (isinstance(v, float) and math.isnan(v)) else round(float(v), nd)
 
 
+# --- zones (issue 12): every zone a car's route passes ------------------------------------------
+
+DONE_MARGIN_M = 0.05  # a car has passed a zone this far beyond its exit (the engines' end of a run)
+CONFLICTING = ("merging", "crossing")  # relations whose cars must not be inside a zone together
+PASS_SERIES_STRIDE = 5  # a zone pass's measured series in the report: every 5th sample (10 Hz at 50 Hz)
+
+
+def _gone(trace: CarTrace) -> np.ndarray:
+    """Per sample: the car has left the table (the end of its open route)."""
+    t = np.asarray(trace.t, dtype=float)
+    if trace.left_s is None:
+        return np.zeros(t.shape, bool)
+    return t >= trace.left_s - 1e-9
+
+
+def car_route(trace: CarTrace, city: CityMap) -> Route:
+    """The route a trace's stations run along: its route, or its whole road (``road_route``)."""
+    return city.route(trace.route) if trace.route else city.road_route(trace.road)
+
+
+@dataclass(frozen=True)
+class CarPass:
+    """One passage of a car through a zone, placed in the trace's unwrapped station coordinates."""
+
+    zone_pass: ZonePass
+    control_start_m: float  # unwrapped route distance (road station) of the control-zone entry, p = 0
+
+    @property
+    def zone_id(self) -> str:
+        return self.zone_pass.zone.id
+
+    @property
+    def big_l(self) -> float:
+        return self.zone_pass.zone.control_length_m
+
+    @property
+    def exit_m(self) -> float:
+        """Where the car leaves the zone (p = L + this passage's S)."""
+        return self.control_start_m + self.big_l + self.zone_pass.length_m
+
+
+def car_passes(city: CityMap, route: Route, d0_m: float) -> list[CarPass]:
+    """The zone passages a car starting at distance ``d0_m`` of the route drives, each once: on an open
+    route those whose zone lies ahead (it starts before the zone's entry), on a closed one (a loop)
+    each passage's first occurrence whose control zone starts at or after d0 (the first pass the merge
+    report has always measured, ``CityMap.first_entry_station``)."""
+    out = []
+    for zp in city.zone_passes(route):
+        if route.closed:
+            k = math.ceil((d0_m - zp.control_start_m) / route.length_m)
+            out.append(CarPass(zp, zp.control_start_m + k * route.length_m))
+        elif zp.start_m >= d0_m - 1e-9:
+            out.append(CarPass(zp, zp.control_start_m))
+    return sorted(out, key=lambda c: (c.control_start_m, c.zone_id))
+
+
+def zones_goal_m(city: CityMap, trace: CarTrace, d0_m: float) -> float:
+    """The unwrapped distance past which the car has been through every zone of its route (``d0_m``
+    itself when there is none): the engines end a run once every car is past its goal."""
+    passes = car_passes(city, car_route(trace, city), d0_m)
+    return max((c.exit_m for c in passes), default=d0_m) + DONE_MARGIN_M if passes else d0_m
+
+
+@dataclass
+class PassResult:
+    """What one car did in one zone passage: its p along the passage and the crossing times."""
+
+    car_id: str
+    cp: CarPass
+    p: np.ndarray  # from the passage's control-zone entry, every sample
+    on_table: np.ndarray  # the samples before the car left the table
+    t0: float | None  # control-zone entry
+    tm: float | None  # merging-zone entry (p = L)
+    tf: float | None  # merging-zone exit (p = L + S)
+
+    @property
+    def approach(self) -> str:
+        return self.cp.zone_pass.entry.id
+
+    @property
+    def inside(self) -> np.ndarray:
+        big_l = self.cp.big_l
+        return (self.p >= big_l) & (self.p < big_l + self.cp.zone_pass.length_m) & self.on_table
+
+
+def analyse_passes(trace: CarTrace, city: CityMap) -> list[PassResult]:
+    """Every zone passage of the car, measured from its recorded (projected) trajectory."""
+    t = np.asarray(trace.t, dtype=float)
+    s = np.asarray(trace.station, dtype=float)
+    if len(s) == 0:
+        return []
+    on_table = ~_gone(trace)
+    out = []
+    for cp in car_passes(city, car_route(trace, city), float(s[0])):
+        p = s - cp.control_start_m
+        t0 = _crossing(t, p, 0.0)
+        if t0 is None and p[0] >= 0.0:
+            t0 = float(t[0])
+        big_l, big_s = cp.big_l, cp.zone_pass.length_m
+        out.append(PassResult(trace.car_id, cp, p, on_table, t0, _crossing(t, p, big_l),
+                              _crossing(t, p, big_l + big_s)))
+    return out
+
+
+def zone_report(city: CityMap, zone_id: str, passes: list[PassResult], t: np.ndarray) -> dict:
+    """One zone's section: its passes, completion, lateral conflicts, min rear gap, throughput.
+
+    Lateral conflicts are episodes of two cars whose approaches are ``merging`` or ``crossing``
+    (``MergingZone.conflict``) inside the zone at once. The rear gap is p_leader - p_follower while
+    the follower is in the control or merging zone, to a car ahead on a ``same_lane`` approach (one
+    that has not turned off onto another exit beyond the zone) or inside the zone on a ``merging``
+    one: on the original maps exactly the top-level ``min_rear_gap_m``."""
+    zone = city.zone(zone_id)
+    conflicts = 0
+    events: list[dict] = []
+    min_gap = math.inf
+    for i, a in enumerate(passes):
+        for b in passes[i + 1:]:
+            if a.car_id == b.car_id or zone.conflict(a.approach, b.approach) not in CONFLICTING:
+                continue
+            both = a.inside & b.inside
+            conflicts += _episodes(both)
+            for first, _ in _runs(both):
+                if len(events) < MAX_EVENTS:
+                    events.append({"a": a.car_id, "b": b.car_id, "kind": zone.conflict(a.approach, b.approach),
+                                   "t_s": round(float(t[first]), 3)})
+    for f in passes:
+        follower_in = (f.p >= 0.0) & (f.p < f.cp.big_l + f.cp.zone_pass.length_m) & f.on_table
+        if not follower_in.any():
+            continue
+        for lead in passes:
+            if lead.car_id == f.car_id:
+                continue
+            rel = zone.conflict(f.approach, lead.approach)
+            if rel == "same_lane":
+                same_exit = lead.cp.zone_pass.exit.id == f.cp.zone_pass.exit.id
+                where = lead.on_table if same_exit else (lead.p < lead.cp.big_l + lead.cp.zone_pass.length_m)
+                where = where & lead.on_table
+            elif rel == "merging":
+                where = lead.inside
+            else:
+                continue
+            ok = (lead.p >= f.p) & follower_in & where
+            if ok.any():
+                min_gap = min(min_gap, float((lead.p - f.p)[ok].min()))
+    t0s = [r.t0 for r in passes if r.t0 is not None]
+    tfs = [r.tf for r in passes if r.tf is not None]
+    tms = [r.tm for r in passes if r.tm is not None]
+    through = len(tfs) == len(passes)
+    throughput = (len(tfs) / (max(tfs) - min(tms))) if len(tfs) >= 2 and tms and max(tfs) > min(tms) else None
+    return {
+        "kind": zone.kind, "L": zone.control_length_m, "S": zone.length_m,
+        "passes": [{"car": r.car_id, "approach": r.approach, "exit": r.cp.zone_pass.exit.id,
+                    "S": _round(r.cp.zone_pass.length_m), "t_control": _round(r.t0), "t_m": _round(r.tm),
+                    "t_f": _round(r.tf), "measured": _pass_series(r, t)} for r in passes],
+        "cars_through": len({r.car_id for r in passes if r.tf is not None}),
+        "all_through": through,
+        "completion_s": _round(max(tfs) - min(t0s)) if through and t0s and tfs else None,
+        "lateral_conflicts": conflicts,
+        "conflict_events": events,
+        "min_rear_gap_m": None if math.isinf(min_gap) else float(min_gap),
+        "throughput_cps": _round(throughput),
+    }
+
+
+def _pass_series(r: PassResult, t: np.ndarray, stride: int = PASS_SERIES_STRIDE) -> dict:
+    """The measured p of one pass from its control-zone entry to its exit (or the end of the run, or
+    the car leaving the table), every ``stride``-th sample: the per-zone trajectory figures."""
+    if r.t0 is None or len(t) == 0:
+        return {"t": [], "p": []}
+    t_end = r.tf if r.tf is not None else float(t[-1])
+    m = _window(t, r.t0, t_end) & r.on_table
+    idx = np.flatnonzero(m)[::stride]
+    return {"t": _r(t[idx]), "p": _r(r.p[idx])}
+
+
+def zones_section(city: CityMap, traces: list[CarTrace],
+                  passes: list[list[PassResult]] | None = None) -> dict[str, dict]:
+    """The report's ``zones``: one entry per zone some car's route passes, in the map's order."""
+    if passes is None:
+        passes = [analyse_passes(tr, city) for tr in traces]
+    by_zone: dict[str, list[PassResult]] = {}
+    for car in passes:
+        for r in car:
+            by_zone.setdefault(r.cp.zone_id, []).append(r)
+    t = np.asarray(traces[0].t, dtype=float) if traces else np.zeros(0)
+    return {z.id: zone_report(city, z.id, by_zone[z.id], t) for z in city.merging_zones if z.id in by_zone}
+
+
+def _planned_pass(vr: VehicleResult, passes: list[PassResult]) -> VehicleResult:
+    """The car seen from the zone pass its planned_tm was planned for (the closed-form check's t0 and
+    L), the first pass if the trace does not say."""
+    pr = next((r for r in passes if r.cp.zone_id == vr.trace.planned_zone), passes[0] if passes else None)
+    if pr is None:
+        return vr
+    return replace(vr, t0=pr.t0, tm=pr.tm, tf=pr.tf, p=pr.p, big_l=pr.cp.big_l, entry_station=pr.cp.control_start_m)
+
+
+def route_vehicle(trace: CarTrace, city: CityMap, passes: list[PassResult]) -> VehicleResult:
+    """A car's VehicleResult over all its zone passes: t0 at its first control-zone entry, tm at its
+    first merging-zone entry, tf when it left its last zone (None until it has left every one), p
+    from its first control-zone entry (its reference's p, the first pass's, fits that window)."""
+    t = np.asarray(trace.t, dtype=float)
+    s = np.asarray(trace.station, dtype=float)
+    if not passes:
+        return VehicleResult(trace, float(s[0]), None, None, None, 0.0, s - s[0], big_l=None,
+                             tf_first=None, control_mask=np.zeros(t.shape, bool))
+    first = passes[0]
+    tf = passes[-1].tf if all(r.tf is not None for r in passes) else None
+    v0 = float(np.interp(first.t0, t, np.asarray(trace.v))) if first.t0 is not None else 0.0
+    mask = np.zeros(t.shape, bool)
+    for r in passes:
+        mask |= (r.p >= 0.0) & (r.p < r.cp.big_l) & r.on_table
+    return VehicleResult(trace, first.cp.control_start_m, first.t0, first.tm, tf, v0, first.p, big_l=first.cp.big_l,
+                         tf_first=first.tf, control_mask=mask)
+
+
 def build_report(*, controller: str, seed: int, firmware: str, params: dict, traces: list[CarTrace],
                  city: CityMap, realtime_factor: float, wall_s: float, body_length_m: float | None = None,
                  body_width_m: float | None = None, near_miss_m: float = NEAR_MISS_M,
@@ -442,20 +698,42 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
     lengths = {len(tr.t) for tr in traces}
     if len(lengths) > 1:
         raise ValueError(f"traces of different lengths {sorted(lengths)}: the report needs lockstep samples")
-    results = [analyse_vehicle(tr, city) for tr in traces]
+    passes = [analyse_passes(tr, city) for tr in traces]
+    zones = zones_section(city, traces, passes)
+    all_through = all(r.tf is not None for car in passes for r in car)
+    # the original maps' one zone and road cars: the seed's definitions (module docstring); on a map of
+    # several zones or with route cars the same fields summarise the zones (README, "zones")
+    single = len(city.merging_zones) == 1 and not any(tr.route for tr in traces)
+    if single:
+        results = [analyse_vehicle(tr, city) for tr in traces]
+    else:
+        results = [route_vehicle(tr, city, car) for tr, car in zip(traces, passes, strict=True)]
     violations = bound_violation_events(results, city, params)
     zone = city.merging_zones[0]
     t0s = [r.t0 for r in results if r.t0 is not None]
     tfs = [r.tf for r in results if r.tf is not None]
     all_merged = len(tfs) == len(results)
     completion = (max(tfs) - min(t0s)) if (t0s and all_merged) else None
+    if single:
+        pairwise = pairwise_metrics(results, city, body_length_m, body_width_m, near_miss_m)
+        throughput, bound = zone_throughput(results), params["v_srz"] / zone.length_m
+    else:
+        all_merged = all_through
+        pairwise = {**footprint_episodes(results, city, body_length_m, body_width_m, near_miss_m),
+                    "lateral_conflicts": sum(zr["lateral_conflicts"] for zr in zones.values()),
+                    "min_rear_gap_m": min((zr["min_rear_gap_m"] for zr in zones.values()
+                                           if zr["min_rear_gap_m"] is not None), default=None)}
+        busiest = max(zones, key=lambda k: zones[k]["cars_through"], default=None)
+        throughput = None if busiest is None else zones[busiest]["throughput_cps"]
+        bound = None if busiest is None else params["v_srz"] / city.zone(busiest).length_m
     vehicles = []
-    for r in results:
+    for r, car in zip(results, passes, strict=True):
         reference, measured = series(r, city)
-        check = optimum_check(r, city, params["v_srz"], params)
+        check = optimum_check(r if single else _planned_pass(r, car), city, params["v_srz"], params)
         err_p, err_v = (None, None) if check is None else (check["err_p"], check["err_v"])
+        route_fields = {"route": r.trace.route, "left_s": _round(r.trace.left_s)} if r.trace.route else {}
         vehicles.append({
-            "id": r.trace.car_id, "road": r.trace.road, "queue_index": r.trace.queue_index,
+            "id": r.trace.car_id, "road": r.trace.road, **route_fields, "queue_index": r.trace.queue_index,
             "t0": _round(r.t0), "v0": _round(r.v0), "tm": _round(r.tm), "tf": _round(r.tf),
             "planned_tm": _round(r.trace.planned_tm), "feasible": r.trace.feasible,
             "tracking_rms_m": _round(tracking_rms(r, city), 7),
@@ -477,17 +755,19 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
         "params": params,
         "merge_completion_s": _round(completion),
         "all_merged": all_merged,
-        **pairwise_metrics(results, city, body_length_m, body_width_m, near_miss_m),
+        **pairwise,
         "stalls": stalls(results, city, t_start_s=float(params.get("settle_s", 0.0))),
         "bound_violations": len(violations),
         "bound_violation_events": violations[:MAX_EVENTS],
-        "zone_throughput_cps": _round(zone_throughput(results)),
-        "zone_throughput_bound_cps": _round(params["v_srz"] / zone.length_m),
+        "zone_throughput_cps": _round(throughput),
+        "zone_throughput_bound_cps": _round(bound),
         "energy": {"sum_u2": _round(sum_u2(results), 9),
                    "battery_mAh": _round(sum(tr.drawn_mah[-1] for tr in traces if tr.drawn_mah))},
         "realtime_factor": round(realtime_factor, 3),
         "wall_s": round(wall_s, 3),
         "vehicles": vehicles,
+        "all_through": all_through,
+        "zones": zones,
     }
     if extra:
         report.update(extra)

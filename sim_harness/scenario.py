@@ -11,6 +11,25 @@ parameters are ``[car.controllers.<name>]``.
 Cars are placed per road either by ``cars``/``lead_station_m``/``spacing_m`` or by an explicit
 ``stations_m`` list (randomized sweeps write those). A scenario whose cars overlap at the start
 is refused (footprints from the vehicle model).
+
+Route groups (multi-zone maps such as ``city``): besides (or instead of) ``[main]`` and
+``[secondary]``, a scenario may list ``[[group]]`` tables, each a column of cars driving one route
+of the map (``protocol.citymap.Route``: roads with turns, through several zones)::
+
+    [[group]]
+    name = "ramp"          # car-id prefix: ramp1, ramp2, ... ([A-Za-z0-9_-], at most 12 characters,
+                           # not ending in a digit, unique; "m" and "s" are the road groups')
+    route = "ramp_to_hw"   # a route id of the scenario's map
+    cars = 3
+    lead_m = 1.0           # route distance of the first car (default 0)
+    spacing_m = 1.0        # route distance between consecutive cars, behind the first (default 1.0)
+    # stations_m = [1.0, 0.0]  # or explicit route distances (lead first); overrides lead_m/spacing_m
+
+A route car starts at ``city.route_point(route, d)`` (lane centre and heading); its car config gets
+``map.route``, ``map.start_station_m = d`` and the road and lane the route is on there
+(:meth:`Scenario.car_config`). Distances off an open route (< 0 or >= its length), an unknown
+route, cars of one group closer than ``car.limits.delta_m`` and overlapping footprints (any two
+cars, road or route) are refused with a ScenarioError naming the group.
 """
 
 from __future__ import annotations
@@ -18,13 +37,15 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from pi_runtime.config import CarConfig, ConfigError, LimitsConfig, config_from_dict
-from protocol.citymap import CityMap, load_map
+from protocol.citymap import CityMap, MapError, load_map
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SCHEMA = "udssc.scenario/1"
@@ -33,6 +54,9 @@ LOOP_FOLLOW_MARGIN_M = 0.03  # Scenario.loop_capacity: slack a queued car keeps 
 CAR_SECTIONS = ("serial", "vehicle", "limits", "tracking", "estimator", "idm", "merging", "service", "controllers")
 # per-car keys the simulator sets itself (one car's identity, port, endpoint, place, clock)
 _SIM_OWNED = {"service": {"clock", "controller"}}
+ROAD_PREFIXES = {"main": "m", "secondary": "s"}  # car-id prefixes of the two road groups
+GROUP_NAME = re.compile(r"[A-Za-z0-9_-]{0,11}[A-Za-z_-]")  # a group's car-id prefix (ids stay short)
+GROUP_KEYS = ("name", "route", "cars", "lead_m", "spacing_m", "stations_m")
 
 
 class ScenarioError(ValueError):
@@ -69,6 +93,80 @@ class RoadGroup:
 
 
 @dataclass(frozen=True)
+class RouteGroup:
+    """Cars driving one route of the map, ids ``<name>1``, ``<name>2``, ... (lead first)."""
+
+    name: str
+    route: str
+    cars: int
+    lead_m: float = 0.0  # route distance of the first car
+    spacing_m: float = 1.0  # route distance between consecutive cars (the followers behind the lead)
+    stations_m: tuple[float, ...] | None = None  # explicit route distances (lead first); overrides the above
+
+    def __post_init__(self) -> None:
+        where = f"group {self.name!r}"
+        if not isinstance(self.name, str) or not GROUP_NAME.fullmatch(self.name):
+            raise ScenarioError(f"{where}: name must be 1-12 characters of [A-Za-z0-9_-] not ending in a digit "
+                                f"(the car-id prefix: {self.name}1, {self.name}2, ...)")
+        if self.name.lower().startswith("operator"):
+            raise ScenarioError(f"{where}: car ids starting with 'operator' are the operator role's (fleet PKI)")
+        if not isinstance(self.route, str) or not self.route:
+            raise ScenarioError(f"{where}: route must name a route of the map")
+        if isinstance(self.cars, bool) or not isinstance(self.cars, int) or self.cars < 0:
+            raise ScenarioError(f"{where}: cars must be an integer >= 0, got {self.cars!r}")
+        for name in ("lead_m", "spacing_m"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ScenarioError(f"{where}: {name} must be a finite number, got {v!r}")
+        if self.spacing_m <= 0:
+            raise ScenarioError(f"{where}: spacing_m must be > 0, got {self.spacing_m}")
+        if self.stations_m is not None:
+            if len(self.stations_m) != self.cars:
+                raise ScenarioError(f"{where}: stations_m has {len(self.stations_m)} entries for {self.cars} cars")
+            if not all(math.isfinite(d) for d in self.stations_m):
+                raise ScenarioError(f"{where}: stations_m must be finite numbers")
+
+    def stations(self) -> list[float]:
+        """Route distances of the cars, lead first (not yet wrapped on a closed route)."""
+        if self.stations_m is not None:
+            return list(self.stations_m)
+        return [self.lead_m - k * self.spacing_m for k in range(self.cars)]
+
+    def car_ids(self) -> list[str]:
+        return [f"{self.name}{k + 1}" for k in range(self.cars)]
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"name": self.name, "route": self.route, "cars": self.cars, "lead_m": self.lead_m,
+                             "spacing_m": self.spacing_m}
+        if self.stations_m is not None:
+            d["stations_m"] = list(self.stations_m)
+        return d
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where one car starts: its road and station, and for a route car the route and its distance."""
+
+    car_id: str
+    road: str
+    station_m: float  # on ``road``
+    route: str = ""  # "" = a road car (it drives ``road``)
+    route_m: float = 0.0  # distance along the route (route cars)
+    lane: int = 0
+
+    def map_section(self, map_name: str) -> dict[str, Any]:
+        """The car config's ``[map]`` for this car (the one place a car's start is written)."""
+        if self.route:
+            return {"name": map_name, "route": self.route, "road": self.road, "lane": self.lane,
+                    "start_station_m": float(self.route_m)}
+        return {"name": map_name, "road": self.road, "lane": self.lane, "start_station_m": float(self.station_m)}
+
+
+def _empty_group(road: str) -> RoadGroup:
+    return RoadGroup(road, 0)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     map_name: str
@@ -77,20 +175,32 @@ class Scenario:
     duration_s: float
     max_duration_s: float
     settle_s: float
-    main: RoadGroup
-    secondary: RoadGroup
-    mocap_rate_hz: float
-    mocap_noise_pos_m: float
-    mocap_noise_yaw_rad: float
-    mocap_latency_s: float
+    main: RoadGroup = field(default_factory=lambda: _empty_group("main"))
+    secondary: RoadGroup = field(default_factory=lambda: _empty_group("secondary"))
+    mocap_rate_hz: float = 100.0
+    mocap_noise_pos_m: float = 0.001
+    mocap_noise_yaw_rad: float = math.radians(0.5)
+    mocap_latency_s: float = 0.005
     car: dict[str, Any] = field(default_factory=dict)  # CarConfig sections applied to every car
     controller: str = "optimal"  # the controller plugin run when the command line names none
+    groups: tuple[RouteGroup, ...] = ()  # [[group]] tables: cars on routes
 
     def city(self) -> CityMap:
+        """The scenario's map (loaded once per Scenario: a city map's checks take tens of ms)."""
+        return self._city
+
+    @cached_property
+    def _city(self) -> CityMap:
         return load_map(self.map_name)
 
     def car_config(self, car_id: str = "m1", **overrides: Any) -> CarConfig:
-        """The validated configuration of one car (the scenario's ``[car]`` plus ``overrides``)."""
+        """The validated configuration of one car: the scenario's ``[car]``, the car's ``[map]`` from
+        its placement (a car of the scenario: its road or route, start, lane), then ``overrides``."""
+        placement = self.placement_of(car_id)
+        place = {} if placement is None else {"map": placement.map_section(self.map_name)}
+        return self._config(car_id, deep_merge(place, overrides))
+
+    def _config(self, car_id: str, overrides: dict[str, Any]) -> CarConfig:
         data = deep_merge(copy.deepcopy(self.car), overrides)
         data["id"] = car_id
         try:
@@ -100,7 +210,11 @@ class Scenario:
 
     @property
     def limits(self) -> LimitsConfig:
-        return self.car_config().limits
+        return self._config("m1", {}).limits  # the same for every car (no placement needed)
+
+    def placement_of(self, car_id: str) -> Placement | None:
+        """The car's placement, None if the scenario has no such car."""
+        return next((p for p in self.car_placements() if p.car_id == car_id), None)
 
     def with_cars(self, main: int | None = None, secondary: int | None = None) -> Scenario:
         def group(g: RoadGroup, n: int | None) -> RoadGroup:
@@ -148,9 +262,9 @@ class Scenario:
 
     def validate(self) -> None:
         """Everything checkable before a car moves: counts, parameters, map fit."""
-        n = self.main.cars + self.secondary.cars
+        n = self.main.cars + self.secondary.cars + sum(g.cars for g in self.groups)
         if n < 1:
-            raise ScenarioError("the scenario has no cars (main.cars + secondary.cars = 0)")
+            raise ScenarioError("the scenario has no cars (main.cars + secondary.cars + the groups' cars = 0)")
         if n > MAX_CARS:
             raise ScenarioError(f"{n} cars: at most {MAX_CARS} (the UDSSC fleet)")
         for name in ("control_hz", "max_duration_s"):
@@ -170,7 +284,12 @@ class Scenario:
         lim = self.limits  # validates [car] (and its [car.controllers.<name>] tables)
         city = self.city()
         for group in (self.main, self.secondary):
-            road = city.road(group.road)
+            if group.cars == 0:
+                continue  # a route scenario's map need not have the road
+            try:
+                road = city.road(group.road)
+            except MapError as exc:
+                raise ScenarioError(f"[{group.road}]: {exc}") from None
             st = sorted(road.normalize(s) for s in group.stations())
             if group.cars and group.stations_m is None and (group.cars - 1) * group.spacing_m >= road.length_m:
                 raise ScenarioError(f"{group.road}: {group.cars} cars at {group.spacing_m} m do not fit the loop")
@@ -180,15 +299,50 @@ class Scenario:
             if gaps and min(gaps) < lim.delta_m - 1e-9:
                 raise ScenarioError(f"{group.road}: cars {min(gaps):.3f} m apart, closer than car.limits.delta_m "
                                     f"= {lim.delta_m} m")
+        self._check_groups(city, lim.delta_m)
         self._check_no_overlap(city)
+
+    def _check_groups(self, city: CityMap, delta_m: float) -> None:
+        """The [[group]] tables against the map: known routes, distances on them, spacing, unique ids."""
+        names: set[str] = set(ROAD_PREFIXES.values())
+        ids = {cid for cid, _, _ in self._road_placements(city)}
+        for g in self.groups:
+            where = f"group {g.name!r}"
+            if g.name in names:
+                raise ScenarioError(f"{where}: name used twice (or one of the road groups' prefixes 'm', 's')")
+            names.add(g.name)
+            clash = ids & set(g.car_ids())
+            if clash:
+                raise ScenarioError(f"{where}: car id {sorted(clash)[0]!r} is another group's")
+            ids |= set(g.car_ids())
+            if g.route not in city.routes:
+                raise ScenarioError(f"{where}: map {city.name!r} has no route {g.route!r} "
+                                    f"(routes: {', '.join(sorted(city.routes))})")
+            route = city.route(g.route)
+            ds = g.stations()
+            if not route.closed:
+                off = [d for d in ds if not 0.0 <= d < route.length_m]
+                if off:
+                    raise ScenarioError(f"{where}: route distance {off[0]:.3f} m is off route {g.route!r} "
+                                        f"(0 <= d < {route.length_m:.3f} m)")
+            elif g.cars and g.stations_m is None and (g.cars - 1) * g.spacing_m >= route.length_m:
+                raise ScenarioError(f"{where}: {g.cars} cars at {g.spacing_m} m do not fit route {g.route!r} "
+                                    f"({route.length_m:.3f} m)")
+            st = sorted(route.normalize(d) for d in ds)
+            gaps = [b - a for a, b in itertools.pairwise(st)]
+            if route.closed and len(st) > 1:
+                gaps.append(st[0] + route.length_m - st[-1])
+            if gaps and min(gaps) < delta_m - 1e-9:
+                raise ScenarioError(f"{where}: cars {min(gaps):.3f} m apart on route {g.route!r}, closer than "
+                                    f"car.limits.delta_m = {delta_m} m")
 
     def _check_no_overlap(self, city: CityMap) -> None:
         from sim_harness.footprint import overlapping_pairs
 
         poses = {}
-        for cid, road_id, s in self.placements():
-            pt = city.road(road_id).point_at(s)
-            poses[cid] = (pt.x_m, pt.y_m, pt.heading_rad)
+        for p in self.car_placements(city):
+            pt = city.route_point(p.route, p.route_m) if p.route else city.road(p.road).point_at(p.station_m)
+            poses[p.car_id] = (pt.x_m, pt.y_m, pt.heading_rad)
         from sim_harness.vehicle_model import load_vehicle_model
 
         model = load_vehicle_model()
@@ -199,13 +353,30 @@ class Scenario:
                                 f"({len(pairs)} overlapping pair(s))")
 
     def placements(self) -> list[tuple[str, str, float]]:
-        """(car id, road, start station) of every car, in the simulator's order."""
-        city = self.city()
+        """(car id, road, start station) of every car, in the simulator's order (route cars: the road
+        and station the route is on at their start; :meth:`car_placements` has the route)."""
+        return [(p.car_id, p.road, p.station_m) for p in self.car_placements()]
+
+    def _road_placements(self, city: CityMap) -> list[tuple[str, str, float]]:
         out = []
         for group, prefix in ((self.main, "m"), (self.secondary, "s")):
+            if group.cars == 0:
+                continue
             road = city.road(group.road)
             for k, station in enumerate(group.stations()):
                 out.append((f"{prefix}{k + 1}", group.road, road.normalize(station)))
+        return out
+
+    def car_placements(self, city: CityMap | None = None) -> list[Placement]:
+        """Every car's :class:`Placement`, in the simulator's order: main, secondary, then the groups."""
+        city = self.city() if city is None else city
+        out = [Placement(cid, road, s) for cid, road, s in self._road_placements(city)]
+        for g in self.groups:
+            route = city.route(g.route)
+            for cid, d in zip(g.car_ids(), g.stations(), strict=True):
+                d = route.normalize(d)
+                road, s = city.route_station(route, d)
+                out.append(Placement(cid, road, s, g.route, d, route.legs[route.leg_at(d)[0]].lane))
         return out
 
     def to_toml_dict(self) -> dict[str, Any]:
@@ -216,13 +387,20 @@ class Scenario:
                 d["stations_m"] = list(g.stations_m)
             return d
 
-        return {"schema": SCHEMA, "name": self.name, "map": self.map_name, "seed": self.seed,
-                "controller": self.controller, "control_hz": self.control_hz, "duration_s": self.duration_s,
-                "max_duration_s": self.max_duration_s,
-                "settle_s": self.settle_s, "car": copy.deepcopy(self.car), "main": group(self.main),
-                "secondary": group(self.secondary),
-                "mocap": {"rate_hz": self.mocap_rate_hz, "noise_pos_m": self.mocap_noise_pos_m,
-                          "noise_yaw_deg": math.degrees(self.mocap_noise_yaw_rad), "latency_s": self.mocap_latency_s}}
+        out: dict[str, Any] = {
+            "schema": SCHEMA, "name": self.name, "map": self.map_name, "seed": self.seed,
+            "controller": self.controller, "control_hz": self.control_hz, "duration_s": self.duration_s,
+            "max_duration_s": self.max_duration_s,
+            "settle_s": self.settle_s, "car": copy.deepcopy(self.car), "main": group(self.main),
+            "secondary": group(self.secondary),
+            "mocap": {"rate_hz": self.mocap_rate_hz, "noise_pos_m": self.mocap_noise_pos_m,
+                      "noise_yaw_deg": math.degrees(self.mocap_noise_yaw_rad), "latency_s": self.mocap_latency_s}}
+        for road in ROAD_PREFIXES:  # a route scenario writes no empty road group
+            if getattr(self, road) == _empty_group(road):
+                del out[road]
+        if self.groups:
+            out["group"] = [g.to_toml_dict() for g in self.groups]
+        return out
 
 
 def deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
@@ -258,6 +436,8 @@ def scenario_from_dict(d: dict[str, Any], where: Path | str = "scenario") -> Sce
         mocap = d["mocap"]
 
         def group(road: str) -> RoadGroup:
+            if road not in d and "group" in d:
+                return _empty_group(road)  # a route scenario: no road group needed
             g = dict(d[road])
             if "stations_m" in g:
                 g["stations_m"] = tuple(float(s) for s in g["stations_m"])
@@ -271,6 +451,7 @@ def scenario_from_dict(d: dict[str, Any], where: Path | str = "scenario") -> Sce
             mocap_rate_hz=float(mocap["rate_hz"]), mocap_noise_pos_m=float(mocap["noise_pos_m"]),
             mocap_noise_yaw_rad=math.radians(float(mocap["noise_yaw_deg"])),
             mocap_latency_s=float(mocap["latency_s"]), controller=str(d.get("controller", "optimal")),
+            groups=_route_groups(d.get("group", []), where),
         )
     except KeyError as exc:
         raise ScenarioError(f"{where}: missing key {exc}") from None
@@ -280,6 +461,35 @@ def scenario_from_dict(d: dict[str, Any], where: Path | str = "scenario") -> Sce
         raise ScenarioError(f"{where}: {exc}") from None
     sc.validate()
     return sc
+
+
+def _route_groups(raw: Any, where: Path) -> tuple[RouteGroup, ...]:
+    """The ``[[group]]`` tables (an array of tables), each checked for its keys."""
+    if not isinstance(raw, list) or not all(isinstance(g, dict) for g in raw):
+        raise ScenarioError(f"{where}: group must be an array of tables ([[group]])")
+    out = []
+    for k, g in enumerate(raw):
+        here = f"{where}: group {g.get('name', k)!r}"
+        unknown = sorted(set(g) - set(GROUP_KEYS))
+        if unknown:
+            raise ScenarioError(f"{here}: unknown key {unknown[0]!r} (known: {', '.join(GROUP_KEYS)})")
+        for key in ("name", "route", "cars"):
+            if key not in g:
+                raise ScenarioError(f"{here}: missing key {key!r}")
+        kw = dict(g)
+        if "stations_m" in kw:
+            st = kw["stations_m"]
+            if not isinstance(st, list) or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in st):
+                raise ScenarioError(f"{here}: stations_m must be a list of numbers")
+            kw["stations_m"] = tuple(float(v) for v in st)
+        for key in ("lead_m", "spacing_m"):
+            if key in kw and isinstance(kw[key], int) and not isinstance(kw[key], bool):
+                kw[key] = float(kw[key])
+        try:
+            out.append(RouteGroup(**kw))
+        except ScenarioError as exc:
+            raise ScenarioError(f"{where}: {exc}") from None
+    return tuple(out)
 
 
 def read_named_toml(path: str | Path, folder: Path, what: str, error: type[Exception]) -> tuple[dict, Path]:

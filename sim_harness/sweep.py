@@ -5,6 +5,13 @@ Scenario k of a sweep is a pure function of (master seed, k) and the ranges file
 (``sweeps/default.toml``): ``--runs 1000`` is reproducible, and ``--only K`` regenerates run K
 alone. Draws that :meth:`Scenario.validate` refuses are re-drawn from the same generator, never run.
 
+The base scenario (``--base``, default the ranges file's ``merge``) decides what is drawn: on the
+seed's two loops, the split of the cars between the roads; on a city scenario of ``[[group]]``
+routes (``intersection``, ``roundabout``, ``onramp``, ``city``), the cars over the entrances its
+open routes start from (the first road of each), each car given one of the routes leaving its
+entrance, all placed before the first zone where paths merge or cross. The same ranges apply
+(total, spacing, jitter, lead gap, limits, seed, time cap).
+
 Each (scenario, controller) is one call of :func:`run_task` (``engines.run_scenario``, no
 recording, until every car has merged). Locally a ``ProcessPoolExecutor`` runs them on the
 cores (``--jobs``); a run that raises is a row with an ``error``, and a worker that dies (a
@@ -39,8 +46,16 @@ from pathlib import Path
 from typing import Any
 
 from pi_runtime.controllers import UnknownController, controller_names, load_controller
-from protocol.citymap import EXIT_LENGTH_M
-from sim_harness.scenario import MAX_CARS, RoadGroup, Scenario, ScenarioError, load_scenario, read_named_toml
+from protocol.citymap import EXIT_LENGTH_M, ZonePass
+from sim_harness.scenario import (
+    MAX_CARS,
+    RoadGroup,
+    RouteGroup,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    read_named_toml,
+)
 
 SWEEP_SCHEMA = "udssc.sweep/1"
 SWEEP_DIR = Path(__file__).resolve().parent / "sweeps"
@@ -199,15 +214,16 @@ class Draw:
     scenario: Scenario
     spacing_m: float
     jitter_m: float
-    lead_gap_main_m: float
-    lead_gap_secondary_m: float
+    lead_gap_main_m: float | None  # (None in a route scenario: a lead gap per entrance)
+    lead_gap_secondary_m: float | None
     v_cruise_mps: float
     v_srz_mps: float
     attempts: int  # draws until one validated (1: the first)
 
     @property
     def cars(self) -> int:
-        return self.scenario.main.cars + self.scenario.secondary.cars
+        sc = self.scenario
+        return sc.main.cars + sc.secondary.cars + sum(g.cars for g in sc.groups)
 
     def params(self) -> dict[str, Any]:
         """The row's scenario columns."""
@@ -318,18 +334,121 @@ def _draw_once(r: Ranges, base: Scenario, ap: dict[str, _Approach], rng: _Rng, k
     return Draw(k, sc, spacing, jitter, lead_gap[main], lead_gap[sec], v_cruise, v_srz, attempt)
 
 
+@dataclass(frozen=True)
+class _Entrance:
+    """Where the cars of a route scenario may start: the first road of one or more of the base's
+    route groups, from its start up to ``room_m`` (half a car and lead gap before the control zone
+    of the first zone any of its routes passes); a car drawn there drives one of those routes."""
+
+    road: str
+    groups: tuple[RouteGroup, ...]
+    room_m: float
+
+
+def _entrances(base: Scenario) -> dict[str, _Entrance]:
+    from sim_harness.vehicle_model import load_vehicle_model
+
+    city = base.city()
+    tail = load_vehicle_model().body_length_m / 2 + 0.01
+    by_road: dict[str, list[RouteGroup]] = {}
+    for g in base.groups:
+        route = city.route(g.route)
+        if not route.closed:  # (a closed route's cars never finish: its groups get no cars in a draw)
+            by_road.setdefault(route.legs[0].road, []).append(g)
+    if not by_road:
+        raise SweepError("base scenario: no group drives an open route (a sweep draws cars on open routes)")
+    out = {}
+    for road, groups in by_road.items():
+        # before the first zone where paths merge or cross (a car may start in a diverge's control zone)
+        firsts = [next((p.control_start_m for p in city.zone_passes(g.route) if _lateral(p)), math.inf)
+                  for g in groups]
+        room = min(min(firsts), min(city.route(g.route).length_m for g in groups) - 1.0) - tail
+        if room <= 0:
+            raise SweepError(f"base scenario: the routes from road {road!r} enter a control zone at their start: "
+                             f"no room to place cars before it")
+        out[road] = _Entrance(road, tuple(groups), room)
+    return out
+
+
+def _lateral(zp: ZonePass) -> bool:
+    """Whether another approach's path merges into or crosses this pass's in its zone."""
+    return any(zp.zone.conflict(zp.entry.id, e.id) in ("merging", "crossing") for e in zp.zone.entries)
+
+
+def _draw_routes(r: Ranges, base: Scenario, ents: dict[str, _Entrance], rng: _Rng, k: int, attempt: int
+                 ) -> Draw | None:
+    """A route scenario's draw: the total, spread at random over the entrances (each holds what fits
+    at delta behind its lead), a lead gap per entrance, one spacing and jitter, and each car's route
+    drawn among those leaving its entrance; the limits, seed and cap as for the merge map."""
+    delta = base.limits.delta_m
+    names = sorted(ents)
+    cap = {e: road_capacity(ents[e].room_m, r.lead_gap_m[0], delta) for e in names}
+    total = rng.integer(r.cars_total[0], max(r.cars_total[0], min(r.cars_total[1], sum(cap.values()))))
+    counts = dict.fromkeys(names, 0)
+    for _ in range(total):
+        open_ = [e for e in names if counts[e] < cap[e]]
+        counts[open_[min(len(open_) - 1, int(rng.uniform(0, len(open_))))]] += 1
+    s_lo = max(r.spacing_m[0], delta)
+    lead_gap = {}
+    for e in names:
+        room = ents[e].room_m - max(counts[e] - 1, 0) * s_lo
+        lead_gap[e] = round(rng.uniform(r.lead_gap_m[0], max(r.lead_gap_m[0], min(r.lead_gap_m[1], room))), 4)
+    fit = min([(ents[e].room_m - lead_gap[e]) / (counts[e] - 1) for e in names if counts[e] > 1], default=math.inf)
+    s_hi = min(r.spacing_m[1], fit)
+    if s_hi < s_lo:
+        return None
+    spacing = round(rng.uniform(s_lo, s_hi), 4)
+    jitter = round(min(rng.uniform(*r.jitter_m), max(0.0, spacing - delta), max(0.0, fit - spacing)), 4)
+    stations: dict[str, list[float]] = {g.name: [] for g in base.groups}
+    if total > sum(cap.values()):
+        return None
+    for e in names:
+        d = round(ents[e].room_m - lead_gap[e], 4)
+        for i in range(counts[e]):
+            if i:
+                d = round(d - max(delta, round(spacing + jitter * rng.uniform(-1.0, 1.0), 4)), 4)
+            if d < 0:
+                return None
+            groups = ents[e].groups
+            stations[groups[min(len(groups) - 1, int(rng.uniform(0, len(groups))))].name].append(d)
+    new_groups = tuple(replace(g, cars=len(stations[g.name]), lead_m=stations[g.name][0] if stations[g.name] else 0.0,
+                               stations_m=tuple(stations[g.name])) for g in base.groups)
+    v_cruise = round(rng.uniform(*r.v_cruise_mps), 4)
+    v_srz = round(rng.uniform(*r.v_srz_mps), 4)
+    seed = rng.integer(*r.seed)
+    city = base.city()
+    far = max(city.route(g.route).length_m - d for g in new_groups for d in g.stations())
+    max_dur = max(r.duration_min_s, r.duration_factor * far / min(v_cruise, v_srz) + r.duration_per_car_s * total)
+    sc = replace(base, name=f"sweep-{r.master_seed}-{k}", seed=seed, duration_s=0.0, max_duration_s=round(max_dur, 1),
+                 groups=new_groups)
+    sc = sc.with_car("limits", v_cruise_mps=v_cruise, v_srz_mps=v_srz)
+    try:
+        sc.validate()
+    except ScenarioError:
+        return None
+    return Draw(k, sc, spacing, jitter, None, None, v_cruise, v_srz, attempt)
+
+
 def generate(ranges: Ranges, k: int) -> Draw:
     """Scenario k of the sweep: a pure function of (ranges, k), re-drawn until it validates."""
     base = _load_base(ranges.base)
-    return _generate(ranges, k, base, _approaches(base))
+    return _generate(ranges, k, base, _places(base))
 
 
-def _generate(ranges: Ranges, k: int, base: Scenario, ap: dict[str, _Approach]) -> Draw:
+def _places(base: Scenario) -> dict[str, _Approach] | dict[str, _Entrance]:
+    """Where the base's cars may start: its two loops' approaches, or its routes' entrances."""
+    return _entrances(base) if base.groups else _approaches(base)
+
+
+def _generate(ranges: Ranges, k: int, base: Scenario, places: dict[str, _Approach] | dict[str, _Entrance]) -> Draw:
     if k < 0:
         raise SweepError(f"run index must be >= 0, got {k}")
     rng = _Rng(ranges.master_seed, k)
     for attempt in range(1, MAX_ATTEMPTS + 1):
-        draw = _draw_once(ranges, base, ap, rng, k, attempt)
+        if base.groups:
+            draw = _draw_routes(ranges, base, places, rng, k, attempt)  # type: ignore[arg-type]
+        else:
+            draw = _draw_once(ranges, base, places, rng, k, attempt)  # type: ignore[arg-type]
         if draw is not None:
             return draw
     raise SweepError(f"run {k}: no valid scenario in {MAX_ATTEMPTS} draws: the ranges cannot be satisfied")
@@ -338,8 +457,8 @@ def _generate(ranges: Ranges, k: int, base: Scenario, ap: dict[str, _Approach]) 
 def generate_all(ranges: Ranges, runs: Iterable[int]) -> list[Draw]:
     """The draws of the given run indices (the base scenario is loaded once)."""
     base = _load_base(ranges.base)
-    ap = _approaches(base)
-    return [_generate(ranges, k, base, ap) for k in runs]
+    places = _places(base)
+    return [_generate(ranges, k, base, places) for k in runs]
 
 
 def _load_base(name: str) -> Scenario:
@@ -386,7 +505,8 @@ def report_metrics(rep: dict) -> dict[str, Any]:
             "stalls": _count(rep.get("stalls")), "bound_violations": _count(rep.get("bound_violations")),
             "zone_throughput_cps": rep.get("zone_throughput_cps"),
             "zone_throughput_bound_cps": rep.get("zone_throughput_bound_cps"),
-            "all_merged": rep.get("all_merged")}
+            # a route scenario: every car through every zone of its route
+            "all_merged": rep.get("all_through", rep.get("all_merged"))}
 
 
 def run_task(task: Task) -> dict[str, Any]:
@@ -590,8 +710,17 @@ def write_failure(folder: Path, draw: Draw, controller: str, reasons: Sequence[s
 
 
 def density(row: dict[str, Any], road_length_m: float) -> float:
-    """Cars per metre of road (both loops)."""
+    """Cars per metre of road (both loops; in a route scenario, every road its routes drive)."""
     return row["cars"] / road_length_m
+
+
+def road_length_m(sc: Scenario) -> float:
+    """The road a scenario's cars share: its two loops, or every road its routes drive (once each)."""
+    city = sc.city()
+    if sc.groups:
+        roads = {leg.road for g in sc.groups for leg in city.route(g.route).legs}
+        return sum(city.road(r).length_m for r in roads)
+    return sum(city.road(g.road).length_m for g in (sc.main, sc.secondary))
 
 
 def plot_figures(rows: Sequence[dict[str, Any]], out: Path, road_length_m: float) -> list[Path]:
@@ -722,9 +851,8 @@ def write_outputs(out: Path, draws: Sequence[Draw], results: Sequence[dict[str, 
         if why:
             failures.append(write_failure(fdir, by_run[r["run"]], r["controller"], why, engine=engine,
                                           error=r.get("error") or ""))
-    city = draws[0].scenario.city() if draws else None
-    if city is not None:
-        length = sum(city.road(g.road).length_m for g in (draws[0].scenario.main, draws[0].scenario.secondary))
+    if draws:
+        length = road_length_m(draws[0].scenario)
         plot_figures(rows, out, length)
         (out / "density.txt").write_text(density_table(rows, length) + "\n")
     return rows, failures
@@ -764,6 +892,8 @@ def _parser() -> argparse.ArgumentParser:
                                             "sweep.csv, figures, and each failure as a scenario file.")
     p.add_argument("--ranges", default=str(DEFAULT_RANGES),
                    help="ranges TOML, a path or a name in sim_harness/sweeps/ (default: default)")
+    p.add_argument("--base", help="the scenario every draw starts from, a name or a TOML path (default: the ranges "
+                                  "file's; a scenario of [[group]] routes draws cars over its routes' entrances)")
     p.add_argument("--runs", type=int, help="scenarios (default: the ranges file's runs)")
     p.add_argument("--master-seed", type=int, help="the seed every scenario is drawn from (default: ranges file)")
     p.add_argument("--only", type=int, nargs="+", metavar="K",
@@ -789,7 +919,8 @@ def sweep_main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     try:
         ranges = load_ranges(args.ranges)
-        ranges = replace(ranges, runs=args.runs if args.runs is not None else ranges.runs,
+        ranges = replace(ranges, base=args.base or ranges.base,
+                         runs=args.runs if args.runs is not None else ranges.runs,
                          master_seed=args.master_seed if args.master_seed is not None else ranges.master_seed,
                          controllers=tuple(args.controllers) if args.controllers else ranges.controllers)
         unknown = [c for c in ranges.controllers if c not in controller_names()]

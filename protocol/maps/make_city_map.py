@@ -309,6 +309,13 @@ ROUTES: list[tuple[str, str, list[str], bool]] = [
     ("rb_south_to_x", "the roundabout from its south arm to the intersection, then onto the highway",
      ["o_s_in", "ring", "st_w", "x_en", "ramp_on", "hw_e"], False),
     ("ring_loop", "around the roundabout for ever", ["ring"], True),
+    # scenario routes (sim_harness/scenarios: onramp, roundabout)
+    ("ramp_to_hw", "up the entrance ramp onto the highway eastbound", ["ramp_on", "hw_e"], False),
+    ("rb_west_to_south", "the roundabout from its west arm to its south arm", ["st_e", "ring", "o_s_out"], False),
+    ("rb_east_to_south", "the roundabout from its east arm, once round, to its south arm",
+     ["o_e_in", "ring", "o_s_out"], False),
+    ("rb_east_to_west", "the roundabout from its east arm to its west arm (the street to the intersection)",
+     ["o_e_in", "ring", "st_w"], False),
 ]
 
 

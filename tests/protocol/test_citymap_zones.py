@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+import protocol
 from protocol import citymap
 from protocol.citymap import (
     ClearanceError,
@@ -29,7 +30,7 @@ from protocol.citymap import (
 from protocol.maps import make_city_map
 from protocol.maps.make_merge_map import chain
 
-MAPS = Path(citymap.__file__).parent / "maps"
+MAPS = Path(protocol.__file__).parent / "maps"  # (not citymap's: compiled, in build/accel)
 CITY = load_map("city")
 MERGE = load_map("merge")
 CITY_RAW = json.loads((MAPS / "city.json").read_text())
@@ -61,6 +62,11 @@ EXPECTED_PASSES = {
                       ("x", "x_en"), ("hw_on", "ramp_on")],
     "ring_loop": [("o_e_in", "ring"), ("o_w_out", "ring"), ("o_w_in", "ring"), ("o_s_out", "ring"),
                   ("o_s_in", "ring"), ("o_e_out", "ring")],
+    # the scenarios' routes (sim_harness/scenarios: onramp, roundabout)
+    "ramp_to_hw": [("hw_on", "ramp_on")],
+    "rb_west_to_south": [("o_w_in", "st_e"), ("o_s_out", "ring")],
+    "rb_east_to_south": [("o_e_in", "o_e_in"), ("o_w_out", "ring"), ("o_w_in", "ring"), ("o_s_out", "ring")],
+    "rb_east_to_west": [("o_e_in", "o_e_in"), ("o_w_out", "ring")],
 }
 
 
