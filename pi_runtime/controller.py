@@ -26,7 +26,7 @@ from pi_runtime.config import CarConfig
 from pi_runtime.estimator import Estimate, PoseEstimator
 from pi_runtime.lane import Lane, LaneFieldParams, RouteLane, VirtualRobot, lane_follow
 from pi_runtime.merging import MergeController, active_pass, merge_params, stop_accel
-from pi_runtime.path import Path
+from pi_runtime.path import Path, has_left
 from pi_runtime.tracking import Pose2D, TrackingGains, track, wheel_command_mmps
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap, RouteZonePos, ZonePos, load_map
@@ -253,8 +253,8 @@ class CarController:
             if chosen is None:
                 continue
             age_s = now_s - chosen.t_s
-            if age_s > SILENT_FORGET_S:
-                continue
+            if age_s > SILENT_FORGET_S or (chosen.route and has_left(self.cmap, chosen, age_s)):
+                continue  # (a car at the end of its open route has left the table: pi_runtime.path.LEAVE_M)
             if age_s > (SILENT_IN_ZONE_S if chosen.region in _IN_ZONE else SILENT_OUTSIDE_S) + late_s:
                 # its car went silent (process killed, link cut): its firmware has stopped it, so it is
                 # an obstacle standing where it last was (a car never reverses: for the cars behind, the
@@ -557,9 +557,8 @@ class CarController:
         pos_ref = self.zone_at(self.vr.s_m)
         if pos_ref is not None and pos_est is not None and pos_ref.zone.id != pos_est.zone.id:
             pos_ref = None if self.route is None else self._same_pass(pos_est, self.vr.s_m)
-        info = self.merge.info(now_s, pos_est, _p(pos_est), est.v_mps, s_est)
-        return replace(info, p_ref_m=_clip(_p(pos_ref), 1e3), v_ref_mps=_clip(self.vr.v_mps, 2.0),
-                       u_ref_mps2=_clip(self._u_ref, 20.0), controller=cfg.service.controller)
+        reference = (_clip(_p(pos_ref), 1e3), _clip(self.vr.v_mps, 2.0), _clip(self._u_ref, 20.0))
+        return self.merge.info(now_s, pos_est, _p(pos_est), est.v_mps, s_est, reference, cfg.service.controller)
 
     def telemetry(self, now_s: float, extra_counters: Mapping[str, int] | None = None,
                   sw_version: str = "") -> z.CarTelemetry:

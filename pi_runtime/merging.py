@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Any
 
@@ -555,6 +555,7 @@ class MergeController:
         else:
             self._loop_m = self.road.length_m if self.road.closed else None
         self._lead_on_path = False  # the car ahead this tick was found along the route (a route car)
+        self._pass_prm: dict[tuple[str, str, float], MergeParams] = {}  # per zone pass (_pass_params)
 
     def approach_of(self, pos: ZonePos | RouteZonePos | None, d_m: float = 0.0) -> str:
         """The car's "road" at a place: its one road, or on a route the approach of the zone pass
@@ -570,9 +571,11 @@ class MergeController:
         self.controller.interrupt(self.state.memo)
 
     def info(self, now_s: float, pos: ZonePos | RouteZonePos | None, p_est_m: float, v_est_mps: float,
-             d_est_m: float = 0.0) -> InfoSet:
+             d_est_m: float = 0.0, reference: tuple[float, float, float] = (0.0, 0.0, 0.0),
+             controller: str = "") -> InfoSet:
         """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), with the fields a follower needs; ``d_est_m``
-        is where the car is along its route (its station, for a car on one road)."""
+        is where the car is along its route (its station, for a car on one road); ``reference`` the
+        (p, v, u) of the virtual robot it tracks, ``controller`` the plugin's name (what it publishes)."""
         st = self.state
         if st.t_f_s > 0:
             t_f = st.t_f_s  # announced by the controller: crossing slower than v_srz
@@ -586,6 +589,7 @@ class MergeController:
                        p_m=max(-1e3, min(1e3, p_est_m)), v_mps=max(-2.0, min(2.0, v_est_mps)),
                        queue_i=st.queue_i, queue_j=st.queue_j, t0_s=max(st.t0_s, 0.0),
                        t_m_s=max(st.t_m_s, 0.0), t_f_s=max(t_f, 0.0), feasible=st.feasible,
+                       p_ref_m=reference[0], v_ref_mps=reference[1], u_ref_mps2=reference[2], controller=controller,
                        route=path.route.id if path is not None else "", d_m=max(-1e4, min(1e4, d_est_m)))
 
     def step(self, now_s: float, pos: ZonePos | None, v_ref_mps: float, p_est_m: float, v_est_mps: float,
@@ -599,6 +603,8 @@ class MergeController:
         self._ref_t_s = now_s if ref_t_s is None else ref_t_s
         if self.path is not None:
             self.road_id = self.approach_of(pos, d_est_m)
+            if isinstance(pos, RouteZonePos):
+                prm = self._pass_params(pos)
         if pos is None:
             st.mode = "cruise"
             if self.path is not None:  # past its last zone: follow the car ahead along the route
@@ -829,6 +835,44 @@ class MergeController:
         return next((o for o in others if o.zone_id == pos.zone.id and o.road != self.road_id
                      and o.region == "merge"), None)
 
+    def _pass_params(self, pos: RouteZonePos) -> MergeParams:
+        """The merging parameters for one zone pass of a route: where a car waits before this zone
+        (``hold_margin_m`` of a yielding plan, ``hold_gap_m`` of the lateral monitor) moved back, if
+        it must, so that the car waits outside the merging zone of a zone just before it on its route
+        (a roundabout's exit lies 0.27 m before its next entry: a car held there stood where the
+        cars leaving by the exit pass it closer than a car's width). Remembered per pass."""
+        zp = pos.zone_pass
+        key = (zp.zone.id, zp.entry.id, zp.start_m)
+        known = self._pass_prm.get(key)
+        if known is not None:
+            return known
+        assert self.path is not None
+        prm = self.params
+        route = self.path.route
+        half, room = prm.car_length_m / 2, prm.hold_gap_m  # the car's half length; room kept to a zone
+        regions = []  # the merging zones of the other passes, as [start, end] from this zone's start
+        for other in self.cmap.zone_passes(route):
+            if other == zp:
+                continue
+            back = zp.start_m - other.start_m
+            if route.closed:
+                back %= route.length_m
+            if back > 0.0:
+                regions.append((-back, other.length_m - back))
+
+        def wait_at(hold_m: float) -> float:
+            """hold_m, or further back until the car waiting there touches no other merging zone."""
+            for start, end in sorted(regions, reverse=True):
+                if start - room < -hold_m + half and end + room > -hold_m - half:
+                    hold_m = -start + half + room
+            return hold_m
+
+        need_margin, need_gap = wait_at(prm.hold_margin_m), wait_at(prm.hold_gap_m)
+        limit = zp.zone.control_length_m - 1e-3  # never before the control zone (the road is there)
+        known = replace(prm, hold_margin_m=min(need_margin, limit), hold_gap_m=min(need_gap, limit))
+        self._pass_prm[key] = known
+        return known
+
     def _route_leader(self, own: InfoSet, others: dict[str, InfoSet]) -> tuple[InfoSet, float] | None:
         """:func:`leader_gap` for a car on a route: the nearest car ahead along the route (whatever
         road either is on), or a car of a conflicting approach inside the shared merging zone that
@@ -839,9 +883,9 @@ class MergeController:
         on_path = False
         in_box = own.region in ("approach", "control", "merge")
         zone = self.cmap.zone(own.zone_id) if own.zone_id and in_box else None
-        # merging zones this car is inside where another approach shares its lane in (a diverge, the
-        # turns from one road): just after the split the two branches are closer than a car's width
-        split = [z for z in path.places(own.d_m) if z.region == "merge"
+        # zones this car is in or about to cross where another approach shares its lane in (a diverge,
+        # the turns from one road): just after the split the two branches are closer than a car's width
+        split = [z for z in path.places(own.d_m) if z.region in ("control", "merge")
                  and any(z.zone.conflict(z.zone_pass.entry.id, e.id) == "same_lane"
                          for e in z.zone.entries if e.id != z.zone_pass.entry.id)]
         for o in others.values():
@@ -863,8 +907,10 @@ class MergeController:
         return best
 
     def _split_gap(self, places: list[RouteZonePos], o: InfoSet) -> float | None:
-        """How far ahead (by p) another car is inside one of these merging zones on a branch that
-        shares our lane in (a diverge); None if it is in none of them."""
+        """How far ahead (by p) another car that is not on our route is inside one of these merging
+        zones, on a branch that shares our lane in (a diverge): the other branch, or our own road
+        beyond where our route turns off it; None if it is in none of them. Inside the zone the
+        branches are closer than a car's width: a car standing there is in our way."""
         assert self.path is not None
         at = self.path.where(o)
         if at is None:
@@ -873,9 +919,10 @@ class MergeController:
         for z in places:
             zone, mine = z.zone, z.zone_pass.entry.id
             for e in zone.entries:
-                if e.road != road or e.id == mine or zone.conflict(mine, e.id) != "same_lane":
+                if e.road != road or zone.conflict(mine, e.id) != "same_lane":
                     continue
-                into = s_m - e.merge_start_m
+                r = self.cmap.roads[road]
+                into = (s_m - e.merge_start_m) % r.length_m if r.closed else s_m - e.merge_start_m
                 if 0.0 <= into <= zone.span_m(e):
                     return zone.control_length_m + into - z.p_m
         return None

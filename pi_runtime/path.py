@@ -13,6 +13,19 @@ from protocol.citymap import CityMap, MapError, Route, RouteZonePos
 from protocol.zenoh_v1 import InfoSet
 
 ON_ROAD_TOL_M = 1e-6  # a station this close beyond a leg's end is still on the leg
+# a car standing this close to the end of its open route has left the table (the roads' ends are the
+# table's edge): the simulator takes it off, and the other cars stop treating it as an obstacle
+LEAVE_M = 0.15
+LEAVE_SPEED_MPS = 0.01
+
+
+def has_left(cmap: CityMap, info: InfoSet, age_s: float = 0.0) -> bool:
+    """Whether the car of an information set has left the table at the end of its open route: it
+    was there, or (a Y up to a slow period old) would be by now at the speed it announced."""
+    route = cmap.routes.get(info.route) if info.route else None
+    if route is None or route.closed:
+        return False
+    return info.d_m + max(info.v_mps, 0.0) * max(age_s, 0.0) >= route.length_m - LEAVE_M
 
 
 class Path:

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from pi_runtime.path import LEAVE_M, LEAVE_SPEED_MPS
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from sim_harness.faults import Fault, FaultOutcome, NoisyLine, check_faults
@@ -48,8 +49,7 @@ SUBSTEP_S = 0.001  # body integration at 1 kHz
 READY_TIMEOUT_S = 20.0
 # a car at the end of its open route has left the table once it stands (slower than LEAVE_SPEED_MPS)
 # within LEAVE_M of the route's end (it brakes to a stop just before it): the world takes it off
-LEAVE_M = 0.15
-LEAVE_SPEED_MPS = 0.01
+# (pi_runtime.path: the cars' rule, defined once)
 
 
 class SimError(RuntimeError):

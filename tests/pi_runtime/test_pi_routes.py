@@ -18,7 +18,7 @@ from mainframe.config import CoordinatorConfig
 from mainframe.coordinator import Coordinator
 from pi_runtime.config import config_from_dict
 from pi_runtime.controller import ROUTE_END_GAP_M, CarController, CarInputs, FirmwareStatus
-from pi_runtime.path import Path
+from pi_runtime.path import LEAVE_M, LEAVE_SPEED_MPS, Path
 from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
 from protocol.serial_messages import SetWheelSpeeds, Telemetry
@@ -57,10 +57,13 @@ def run(cars: dict[str, Car], duration_s: float, record: list | None = None) -> 
     infos: list[z.InfoSet] = []
     queues: list[z.QueueSnapshot] = []
     t = 0.0
+    left: set[str] = set()  # cars that have left the table at the end of their open route (as the engines do)
     while t < duration_s:
         t = round(t + DT, 9)
         new_infos = []
         for cid, c in cars.items():
+            if cid in left:
+                continue
             track = c.ctl.cfg.vehicle.track_m
             v = (c.left_mmps + c.right_mmps) / 2000.0
             w = (c.right_mmps - c.left_mmps) / 1000.0 / track
@@ -81,13 +84,19 @@ def run(cars: dict[str, Car], duration_s: float, record: list | None = None) -> 
                 if out.info.zone_id and (not c.zones_seen or c.zones_seen[-1] != out.info.zone_id):
                     c.zones_seen.append(out.info.zone_id)
             coord.update_pose(cid, c.x, c.y, c.yaw)
+            route = c.ctl.route
+            if route is not None and not route.closed and abs(v) < LEAVE_SPEED_MPS:
+                d, _, _ = CITY.route_project(route, c.x, c.y, c.yaw)
+                if d >= route.length_m - LEAVE_M:
+                    left.add(cid)
+                    coord.set_alive(cid, False)
         for info in new_infos:
             coord.set_info_road(info.car_id, info.road, info.route)
         changed = coord.step(t)
         infos = new_infos
         queues = coord.snapshots(t, changed) if changed else []
         if record is not None:
-            record.append((t, {cid: (c.x, c.y, c.yaw, c.ctl.last_estimate, dict(c.ctl.queues))
+            record.append((t, {cid: None if cid in left else (c.x, c.y, c.yaw, c.ctl.last_estimate, dict(c.ctl.queues))
                                for cid, c in cars.items()},
                            {zid: [e.car_id for e in q.entries()] for zid, q in coord.queues.items()}))
     return coord
@@ -113,6 +122,8 @@ def test_that_a_car_drives_its_route_through_every_zone_and_stops_before_its_end
     path = Path(CITY, route)
     worst = 0.0
     for _, poses, _ in trace[50:]:
+        if poses["a1"] is None:  # left the table at the end of its route
+            break
         x, y, yaw, _, _ = poses["a1"]
         _, _, pr = CITY.route_project(route, x, y, yaw)
         worst = max(worst, abs(pr.lateral_m))
@@ -120,7 +131,8 @@ def test_that_a_car_drives_its_route_through_every_zone_and_stops_before_its_end
     # stopped before the end of the open route, not past it
     d_end, _, _ = CITY.route_project(route, cars["a1"].x, cars["a1"].y, cars["a1"].yaw)
     assert route.length_m - ROUTE_END_GAP_M - 0.05 < d_end < route.length_m
-    assert abs(cars["a1"].left_mmps) + abs(cars["a1"].right_mmps) <= 2 and ctl.state == "running"
+    # it stands there (it left the table: slower than LEAVE_SPEED_MPS)
+    assert abs(cars["a1"].left_mmps + cars["a1"].right_mmps) / 2000 < LEAVE_SPEED_MPS and ctl.state == "running"
     assert path.length_m == route.length_m
 
 
@@ -136,10 +148,14 @@ def test_that_cars_on_crossing_routes_never_share_the_intersection_and_keep_thei
     for _, poses, _ in trace:
         inside = []
         for cid, c in cars.items():
+            if poses[cid] is None:
+                continue
             x, y, yaw, _, _ = poses[cid]
             d, _, _ = CITY.route_project(c.ctl.route, x, y, yaw)
             inside += [cid for p in CITY.route_zones(c.ctl.route, d) if p.zone.id == zone.id and p.region == "merge"]
         both_inside += len(inside) == 2
+        if poses["w1"] is None or poses["s1"] is None:
+            continue
         (xa, ya, _, _, _), (xb, yb, _, _, _) = poses["w1"], poses["s1"]
         min_centre = max(0.0, min(min_centre, math.hypot(xa - xb, ya - yb)))
     assert both_inside == 0
@@ -162,6 +178,8 @@ def test_that_a_car_follows_another_across_a_turn_at_the_rear_end_gap() -> None:
     worst = math.inf
     for _, poses, _ in trace:
         for lead, fol in (("a", "b"), ("b", "c")):
+            if poses[lead] is None or poses[fol] is None:
+                continue
             (xa, ya, _, _, _), (xb, yb, _, _, _) = poses[lead], poses[fol]
             worst = min(worst, math.hypot(xa - xb, ya - yb))
     assert worst > 0.2, f"closest pair {worst:.3f} m"
@@ -180,6 +198,8 @@ def overlapping_pairs(trace: list, ids: list[str]) -> set[tuple[str, str]]:
         for i, a in enumerate(ids):
             for b in ids[i + 1:]:
                 pa, pb = poses[a], poses[b]
+                if pa is None or pb is None:
+                    continue
                 if math.hypot(pa[0] - pb[0], pa[1] - pb[1]) < 0.2 and separations_m(
                         [(pa[0], pa[1], pa[2])], [(pb[0], pb[1], pb[2])], 0.13, 0.105)[0] <= 0.0:
                     out.add((a, b))
