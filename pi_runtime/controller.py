@@ -570,6 +570,8 @@ class CarController:
         counters: dict[str, int] = {k: int(v) for k, v in self.counters.items()}
         counters.update({f"est_{k}": int(v) for k, v in self.estimator.counters.items()})
         counters.update({f"merge_{k}": int(v) for k, v in self.merge.state.counters.items()})
+        if self.path is not None:
+            counters["info_unknown_place"] = self.path.unknown_places
         counters.update(extra_counters or {})
         if fw.telemetry is not None:
             counters["fw_watchdog_trips"] = fw.telemetry.watchdog_trips

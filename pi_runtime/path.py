@@ -43,6 +43,7 @@ class Path:
             self._legs.setdefault(leg.road, []).append(
                 (d0, leg.from_m, leg.length_m, leg.lane, road.length_m if road.closed else 0.0))
         self._located: dict[str, tuple[InfoSet, tuple[str, float, int] | None]] = {}
+        self.unknown_places = 0  # information sets naming a route or road the map lacks (ignored)
         self._places: list[tuple[float, tuple[RouteZonePos, ...]]] = []  # the last two route_zones asked
 
     def places(self, d_m: float) -> tuple[RouteZonePos, ...]:
@@ -74,6 +75,7 @@ class Path:
                 out = (info.road, road.normalize(info.d_m), info.lane)
         except MapError:
             out = None
+            self.unknown_places += 1
         self._located[info.car_id] = (info, out)
         return out
 
