@@ -666,7 +666,10 @@ class MergeController:
             v = max(v_ref_mps, 0.0)
             braking_m = v * v / (2.0 * -prm.bounds.u_min_mps2) + v * prm.reaction_s + prm.hold_gap_m
             # it leaves before we arrive (the separation of the recursion, as planned): nothing to do
-            exit_s = (pos.zone.control_length_m + pos.zone.length_m - occupant.p_m) / max(occupant.v_mps, 0.01)
+            # (by the occupant's own path through the zone: an intersection's turns are longer than S)
+            occ_entry = next((e for e in pos.zone.entries if e.id == occupant.road), None)
+            occ_s = pos.zone.span_m(occ_entry) if occ_entry is not None else pos.zone.length_m
+            exit_s = (pos.zone.control_length_m + occ_s - occupant.p_m) / max(occupant.v_mps, 0.01)
             arrive_s = to_zone / max(v, 0.01)
             if 0.0 <= to_zone <= braking_m + prm.hold_gap_m and exit_s + prm.lateral_margin_s > arrive_s:
                 if st.mode != "hold_lateral":

@@ -98,3 +98,21 @@ def test_that_a_car_waits_for_a_roundabout_entry_outside_the_exit_just_before_it
     x_pass = CITY.zone_passes(west)[0]
     place = next(p for p in CITY.route_zones(west, x_pass.control_start_m + 0.1) if p.zone.id == "x")
     assert mw._pass_params(place) == base
+
+
+def test_that_the_lateral_monitor_waits_for_the_occupant_by_the_length_of_its_own_path_through_the_zone() -> None:
+    """Zone x's S is 0.5 m, but a left turn runs 0.512 m inside it: a car of a crossing approach 12 mm
+    before the end of its turn is still in the way (measured in the sweep: a 20 ms lateral conflict)."""
+    cfg = config_from_dict({"id": "s1", "map": {"name": "city", "road": "x_s_in", "route": "south_to_west"}})
+    route = CITY.route("south_to_west")
+    mc = MergeController("s1", CITY, "x_s_in", 0, merge_params(cfg), path=Path(CITY, route))
+    zone = CITY.zone("x")
+    turn_s = zone.span_m(zone.approach("x_wn"))
+    assert turn_s > zone.length_m + 0.01
+    x_pass = CITY.zone_passes(route)[0]
+    d = x_pass.start_m - 0.02  # 2 cm before the box at 0.22 m/s
+    place = next(p for p in CITY.route_zones(route, d) if p.zone.id == "x")
+    occupant = InfoSet("w1", 10.0, "x_wn", 0, "x", "merge", zone.control_length_m + turn_s - 0.012, 0.18, 1, 1,
+                       0.0, 7.0, 9.0, route="west_to_hw", d_m=CITY.zone_passes("west_to_hw")[0].end_m - 0.012)
+    mc.step(10.0, place, 0.22, place.p_m, 0.22, None, {"w1": occupant}, d_est_m=d)
+    assert mc.state.mode == "hold_lateral"
