@@ -8,12 +8,14 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-APT_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev avrdude systemd udev chromium chromium-driver
+# (gcc and python3-dev: make compile, mypyc's C against the Python headers)
+APT_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev avrdude systemd udev chromium chromium-driver \
+	gcc python3-dev
 SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
-.PHONY: test demo deps apt-deps venv firmware check-generated lint pytest bench clean
+.PHONY: test demo deps apt-deps venv compile firmware check-generated lint pytest bench clean
 
-test: deps firmware check-generated lint pytest
+test: deps compile firmware check-generated lint pytest
 
 deps: apt-deps venv
 
@@ -33,6 +35,19 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
+# the hot modules compiled with mypyc into build/accel/ (never next to the sources), with the manifest that
+# udssc/accel.py checks at import: used only if built from exactly the current sources (README: Compiled modules).
+# Rebuilt when a compiled source or a project file it imports changed (deps.mk, written by the build).
+ACCEL := build/accel
+ACCEL_SOURCES := $(shell $(PYTHON) udssc/accel.py sources)
+
+compile: $(ACCEL)/manifest.json
+
+$(ACCEL)/manifest.json: $(VENV)/.installed udssc/accel.py udssc/accel_build.py $(ACCEL_SOURCES)
+	$(PY) -m udssc.accel_build --out $(ACCEL)
+
+-include $(ACCEL)/deps.mk
+
 # the AVR .hex (what gets flashed) and the host build of the same core (host tests, emulator)
 firmware: apt-deps
 	$(MAKE) -C firmware_zumo all size host
@@ -45,14 +60,14 @@ check-generated: venv
 lint: venv
 	$(VENV)/bin/ruff check .
 
-pytest: venv firmware
+pytest: venv compile firmware
 	$(VENV)/bin/pytest -q
 
-demo: deps firmware
+demo: deps compile firmware
 	$(VENV)/bin/udssc sim merge --compare --out out/merge
 
-bench: deps firmware
+bench: deps compile firmware
 	$(PY) -m bench.run
 
 clean:
-	rm -rf $(VENV) .make firmware_zumo/build sim_harness/avr/build
+	rm -rf $(VENV) .make firmware_zumo/build sim_harness/avr/build $(ACCEL) $(ACCEL)-work

@@ -5,7 +5,10 @@ the engine and not how many cores the machine has)."""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -13,6 +16,7 @@ from pathlib import Path
 
 from bench.core import Result, bench
 from bench.runtime import run_sim
+from udssc import accel
 
 CMD = "python -m bench.run simulation"
 FAST_FLOOR = 20.0  # issue 11: the fast engine's real-time factor for the 10-car demo, floor 20x (aim 50x)
@@ -44,8 +48,33 @@ def simulation() -> list[Result]:
 @bench("fast_engine")
 def fast_engine() -> list[Result]:
     """Its own group (``python -m bench.run fast_engine``, a few seconds): the figure the issue's floor is on,
-    and the same run in CPU time, split into the car controllers' ticks and everything else."""
+    and the same run in CPU time, split into the car controllers' ticks and everything else, in this
+    process's mode (the mypyc-compiled modules if fresh, udssc/accel.py) and in pure Python."""
     return [fast_engine_on_one_core(), *fast_engine_cpu()]
+
+
+def cpu_split_once() -> tuple[float, float, float]:
+    """One 10-car demo in this process: (simulated s per loop CPU s, controller CPU s and the rest's per
+    simulated s)."""
+    from sim_harness.fast import run_fast
+    from sim_harness.scenario import load_scenario
+
+    cpu: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        rep = run_fast(load_scenario("merge"), controller="optimal", out_dir=Path(tmp), cpu=cpu)
+    sim_s = rep["sim_time_s"]
+    return sim_s / cpu["loop_s"], cpu["controller_s"] / sim_s, (cpu["loop_s"] - cpu["controller_s"]) / sim_s
+
+
+def _cpu_split_pure() -> tuple[float, float, float]:
+    """:func:`cpu_split_once` in a child process forced to pure Python (a process's mode is decided at
+    its first import), on the CPU this one is pinned to."""
+    env = {**os.environ, accel.ENV_PURE: "1"}
+    code = "import json; from bench.simulation import cpu_split_once; print(json.dumps(cpu_split_once()))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parent.parent, env=env,
+                         capture_output=True, text=True, check=True, timeout=600).stdout
+    a, b, c = json.loads(out.splitlines()[-1])
+    return a, b, c
 
 
 def fast_engine_cpu(runs: int = 5) -> list[Result]:
@@ -53,34 +82,34 @@ def fast_engine_cpu(runs: int = 5) -> list[Result]:
     neighbour on the core takes does not count, unlike the wall clock of the real-time factor): simulated
     seconds per CPU second of the loop, and the loop's CPU per simulated second inside the car controllers'
     ticks (``CarController.tick``) and outside them (firmware, world, serial lines, mainframe core, traces).
-    Medians of ``runs``; the limit of the two costs is the floor's whole budget, 1/20 s per simulated s."""
-    from sim_harness.fast import run_fast
-    from sim_harness.scenario import load_scenario
-
-    sc = load_scenario("merge")
-    splits = []
+    Medians of ``runs``; the limit of the two costs is the floor's whole budget, 1/20 s per simulated s.
+    The same in pure Python (a child process with UDSSC_PURE_PYTHON=1), run for run interleaved with these
+    on the same core, so that a neighbour's load falls on both alike."""
+    mode = accel.describe()
+    splits, pure = [], []
     with one_core() as cpu_id:
         for _ in range(runs):
-            cpu: dict[str, float] = {}
-            with tempfile.TemporaryDirectory() as tmp:
-                rep = run_fast(sc, controller="optimal", out_dir=Path(tmp), cpu=cpu)
-            sim_s = rep["sim_time_s"]
-            splits.append((sim_s / cpu["loop_s"], cpu["controller_s"] / sim_s,
-                           (cpu["loop_s"] - cpu["controller_s"]) / sim_s))
+            splits.append(cpu_split_once())
+            pure.append(_cpu_split_pure())
 
-    def median(k: int) -> float:
-        return sorted(x[k] for x in splits)[len(splits) // 2]
+    def median(xs: list[tuple[float, float, float]], k: int) -> float:
+        return sorted(x[k] for x in xs)[len(xs) // 2]
 
-    where = f"CPU {cpu_id}, median of {runs}"
+    where = f"CPU {cpu_id}, median of {runs}; {mode}"
     budget = 1.0 / FAST_FLOOR
     return [
-        Result("sim.cpu_rtf_10cars_fast_engine", median(0), "simulated s per CPU s", FAST_FLOOR, FAST_CMD,
+        Result("sim.cpu_rtf_10cars_fast_engine", median(splits, 0), "simulated s per CPU s", FAST_FLOOR, FAST_CMD,
                f"the loop's thread CPU time; {where}; limit = the issue's floor {FAST_FLOOR:.0f}x"),
-        Result("sim.fast_engine_cpu_controller", median(1), "CPU s per simulated s", budget, FAST_CMD,
+        Result("sim.fast_engine_cpu_controller", median(splits, 1), "CPU s per simulated s", budget, FAST_CMD,
                f"inside the 10 cars' CarController.tick; {where}; limit = the floor's budget 1/{FAST_FLOOR:.0f}"),
-        Result("sim.fast_engine_cpu_outside_controller", median(2), "CPU s per simulated s", budget, FAST_CMD,
+        Result("sim.fast_engine_cpu_outside_controller", median(splits, 2), "CPU s per simulated s", budget, FAST_CMD,
                f"the rest of the loop: firmware + world (one C call a step), serial lines, mainframe core, "
                f"traces; {where}; limit = the floor's budget 1/{FAST_FLOOR:.0f}"),
+        Result("sim.cpu_rtf_10cars_fast_engine_pure_python", median(pure, 0), "simulated s per CPU s", FAST_FLOOR,
+               FAST_CMD, f"as sim.cpu_rtf_10cars_fast_engine in pure Python ({accel.ENV_PURE}=1, interleaved with "
+               f"it run for run): CPU s per simulated s {median(pure, 1):.4f} in the controllers, "
+               f"{median(pure, 2):.4f} outside; this mode / pure = {median(splits, 0) / median(pure, 0):.2f}; "
+               f"CPU {cpu_id}, median of {runs}; limit = the issue's floor {FAST_FLOOR:.0f}x"),
     ]
 
 
@@ -99,7 +128,7 @@ def fast_engine_on_one_core(runs: int = 5) -> Result:
     return Result("sim.rtf_10cars_fast_engine_one_core", median, "x real time", FAST_FLOOR, ONE_CORE_CMD,
                   f"udssc sim merge --engine fast on CPU {cpu} alone, median of {runs} (min {rtf[0]:.1f}, max "
                   f"{rtf[-1]:.1f}); limit = the issue's floor {FAST_FLOOR:.0f}x (aim {FAST_AIM:.0f}x); wall "
-                  f"{rep['wall_s']:.1f} s for {rep['sim_time_s']:.1f} simulated s")
+                  f"{rep['wall_s']:.1f} s for {rep['sim_time_s']:.1f} simulated s; {accel.describe()}")
 
 
 @contextmanager

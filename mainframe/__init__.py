@@ -3,3 +3,7 @@
 It never decides for a car (seed §III.B): it tracks poses, assigns queue identities (i, j)
 and relays information. See ``mainframe/README.md``.
 """
+
+from udssc.accel import activate
+
+activate(__name__, __path__)  # the mypyc-compiled modules, if built from these very sources (udssc/accel.py)

@@ -27,8 +27,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from mypy_extensions import mypyc_attr
+
 from mainframe.config import MocapConfig, PosesConfig
 from protocol.zenoh_v1 import Pose
+from udssc.accel import pickle_frozen_dataclasses
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +87,7 @@ class PoseGate:
             self._candidates.clear()
             return Pose(self.car_id, t_s, x, y, yaw)
         self.jumps += 1
-        _, gx, gy, gyaw = self._good
+        _, gx, gy, gyaw = good  # (self._good: not changed since it was read)
         return Pose(self.car_id, t_s, gx, gy, gyaw, valid=False, flags=("jump",))
 
     def missing(self, t_s: float, flags: tuple[str, ...] = ("missing",)) -> Pose:
@@ -159,6 +162,7 @@ class MotionCaptureLike(Protocol):
     def waitForNextFrame(self) -> None: ...  # noqa: N802 (the library's name)
 
 
+@mypyc_attr(native_class=False)  # (mypyc compiles subclasses of a few builtin exceptions only)
 class MocapConnectError(RuntimeError):
     """The motion-capture system could not be reached (timeout or library error)."""
 
@@ -260,6 +264,7 @@ def _mocap_child(conn: Any, kind: str, hostname: str) -> None:
         return
 
 
+@mypyc_attr(native_class=False)  # (not hot; as a native class, mypyc 2.4 names _thread's C field __thread, a C keyword)
 class MocapStream:
     """Frames from a motion-capture system, delivered to ``on_frame`` on a reader thread.
 
@@ -398,3 +403,5 @@ class MocapStream:
     def child_pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 
+
+pickle_frozen_dataclasses(globals())  # (compiled by mypyc: see udssc/accel.py; pure Python: nothing)

@@ -7,4 +7,8 @@ decentralized merging + IDM baseline), ``service`` (the fixed-rate loop, Zenoh, 
 ``sdnotify`` (systemd readiness/watchdog), ``cli`` (``udssc car``).
 """
 
+from udssc.accel import activate
+
+activate(__name__, __path__)  # the mypyc-compiled modules, if built from these very sources (udssc/accel.py)
+
 __version__ = "0.1.0"

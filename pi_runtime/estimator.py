@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pi_runtime.config import EstimatorConfig
+from udssc.accel import pickle_frozen_dataclasses
 
 # The covariance P (symmetric 5x5) as the tuple of its upper triangle, row by row:
 #   (p00, p01, p02, p03, p04, p11, p12, p13, p14, p22, p23, p24, p33, p34, p44)
@@ -400,11 +401,10 @@ class PoseEstimator:
         x, y, th, v, w = self.ekf.xs
         dt = max(0.0, now_s - self.t_s)
         th_mid = th + 0.5 * w * dt
-        # Estimate(...) filled without its frozen __init__ (one field at a time through object.__setattr__:
-        # as much as the rest of this call), as the protocol's decoder fills its checked payloads
-        est = object.__new__(Estimate)
-        est.__dict__.update(x_m=x + v * dt * math.cos(th_mid), y_m=y + v * dt * math.sin(th_mid),
-                            theta_rad=_wrap(th + w * dt), v_mps=v, omega_radps=w, t_s=now_s,
-                            stale=now_s - self.last_pose_t_s > self.cfg.stale_after_s,
-                            pose_age_s=now_s - self.last_pose_t_s, initialized=self.initialized)
-        return est
+        # (its own __init__: compiled by mypyc, Estimate is a native class, which has no __dict__ to fill)
+        return Estimate(x + v * dt * math.cos(th_mid), y + v * dt * math.sin(th_mid), _wrap(th + w * dt), v, w,
+                        now_s, now_s - self.last_pose_t_s > self.cfg.stale_after_s, now_s - self.last_pose_t_s,
+                        self.initialized)
+
+
+pickle_frozen_dataclasses(globals())  # (compiled by mypyc: see udssc/accel.py; pure Python: nothing)

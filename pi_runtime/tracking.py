@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from protocol.citymap import wrap_angle
+from udssc.accel import pickle_frozen_dataclasses
 
 
 class Pose2D(NamedTuple):
@@ -107,3 +108,6 @@ def wheel_command_mmps(v_mps: float, omega_radps: float, track_m: float, max_mps
     left, right, _ = saturate_wheels(left, right, max_mps)
     lim = round(max_mps * 1000)
     return (max(-lim, min(lim, round(left * 1000))), max(-lim, min(lim, round(right * 1000))))
+
+
+pickle_frozen_dataclasses(globals())  # (compiled by mypyc: see udssc/accel.py; pure Python: nothing)

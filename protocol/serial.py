@@ -16,7 +16,7 @@ import struct
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 from cobs import cobs
 
@@ -30,6 +30,7 @@ from protocol.serial_messages import (
     MESSAGES_BY_NAME,
     PROTOCOL_VERSION,
 )
+from udssc.accel import pickle_frozen_dataclasses
 
 __all__ = [
     "ALL_MESSAGES",
@@ -59,7 +60,7 @@ __all__ = [
 class ProtocolError(ValueError):
     """Base of every decoding/encoding error; ``kind`` names the counter it increments."""
 
-    kind = "protocol"
+    kind: ClassVar[str] = "protocol"
 
 
 class BadFraming(ProtocolError):
@@ -172,7 +173,8 @@ def _codec(cls: type) -> _Codec:
         plain = (not hasattr(cls, "__post_init__") and "__slots__" not in vars(cls)
                  and [f.name for f in fields(cls)] == [f.name for f in specs])
         names = tuple(f.name for f in specs)
-        get = operator.attrgetter(*names) if names else None
+        # (Any: one name gets the value itself, which typeshed's overload for *names types as a tuple)
+        get: Callable[[Any], Any] | None = operator.attrgetter(*names) if names else None
         values: Callable[[Any], tuple[int, ...]] = (
             (lambda m: ()) if get is None else (lambda m: (get(m),)) if len(names) == 1 else get)  # type: ignore[assignment,return-value]
         fmt = cls.STRUCT  # type: ignore[attr-defined]
@@ -247,16 +249,15 @@ def decode_frame(frame: bytes) -> Decoded:
     for i in c.narrow:  # (a value that fits its wire type can only break a narrower spec range)
         if not c.lo[i] <= values[i] <= c.hi[i]:
             raise ValueOutOfRange(cls.NAME, c.names[i], values[i], c.lo[i], c.hi[i], i, seq)
-    out = object.__new__(Decoded)
-    out.__dict__.update(msg=_build(cls, c, values), seq=seq, version=version)
-    return out
+    # (its own __init__: compiled by mypyc, Decoded is a native class, which has no __dict__ to fill)
+    return Decoded(_build(cls, c, values), seq, version)
 
 
 def _build(cls: type, c: _Codec, values: tuple[int, ...] | list[int]) -> Any:
     if c.plain:
         # the frozen dataclass filled without its __init__ (a setattr per field: twenty for a
         # telemetry frame, the frame's largest cost), every field checked by the caller
-        msg = object.__new__(cls)
+        msg: Any = object.__new__(cls)
         msg.__dict__.update(zip(c.names, values, strict=True))
         return msg
     return cls(*values)
@@ -351,3 +352,6 @@ def message_to_dict(msg: Any) -> dict[str, Any]:
 def message_from_dict(d: dict[str, Any]) -> Any:
     cls = MESSAGES_BY_NAME[d["type"]]
     return cls(**{k: v for k, v in d.items() if k != "type"})
+
+
+pickle_frozen_dataclasses(globals())  # (compiled by mypyc: see udssc/accel.py; pure Python: nothing)

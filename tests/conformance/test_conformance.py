@@ -16,12 +16,14 @@ from typing import Any
 
 import pytest
 
+import protocol
 from protocol import serial as ps
 from protocol import serial_messages as sm
 from sim_harness.link import FrameLink
 from sim_harness.target import FirmwareTarget
 
-VECTORS = json.loads((Path(ps.__file__).parent / "vectors" / "serial_v1.json").read_text())
+# (the package's directory: a compiled protocol.serial's __file__ is in build/accel)
+VECTORS = json.loads((Path(protocol.__file__).parent / "vectors" / "serial_v1.json").read_text())
 RESPONSES = (sm.Ack, sm.Nack, sm.Pong, sm.Hello)
 WDRF = 0x08
 PORF = 0x01

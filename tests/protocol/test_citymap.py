@@ -5,16 +5,19 @@ from __future__ import annotations
 import copy
 import json
 import math
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import protocol
 from protocol import citymap
 from protocol.citymap import MapError, load_map, parse_map
 
 MERGE = load_map("merge")
-RAW = json.loads((citymap.Path(citymap.__file__).parent / "maps" / "merge.json").read_text())
+# (the package's directory, not citymap's: compiled, that one is in build/accel)
+RAW = json.loads((Path(protocol.__file__).parent / "maps" / "merge.json").read_text())
 
 
 def _station_error(road, a: float, b: float) -> float:
