@@ -598,7 +598,7 @@ def _odometry(left_mmps: int, right_mmps: int, track_m: float) -> tuple[float, f
     return 0.5 * (left + right), (right - left) / track_m
 
 
-def _p(pos: ZonePos | None) -> float:
+def _p(pos: ZonePos | RouteZonePos | None) -> float:
     """p (from the control-zone entry) of a ZonePos, 0 off every zone."""
     return 0.0 if pos is None else float(pos.p_m)
 

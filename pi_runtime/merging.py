@@ -556,6 +556,7 @@ class MergeController:
             self._loop_m = self.road.length_m if self.road.closed else None
         self._lead_on_path = False  # the car ahead this tick was found along the route (a route car)
         self._pass_prm: dict[tuple[str, str, float], MergeParams] = {}  # per zone pass (_pass_params)
+        self._held_for = ""  # the car the lateral monitor holds this one for
 
     def approach_of(self, pos: ZonePos | RouteZonePos | None, d_m: float = 0.0) -> str:
         """The car's "road" at a place: its one road, or on a route the approach of the zone pass
@@ -592,7 +593,8 @@ class MergeController:
                        p_ref_m=reference[0], v_ref_mps=reference[1], u_ref_mps2=reference[2], controller=controller,
                        route=path.route.id if path is not None else "", d_m=max(-1e4, min(1e4, d_est_m)))
 
-    def step(self, now_s: float, pos: ZonePos | None, v_ref_mps: float, p_est_m: float, v_est_mps: float,
+    def step(self, now_s: float, pos: ZonePos | RouteZonePos | None, v_ref_mps: float, p_est_m: float,
+             v_est_mps: float,
              queue: QueueSnapshot | None, infos: dict[str, InfoSet], ref_t_s: float | None = None,
              d_est_m: float = 0.0) -> Longitudinal:
         """One decision at ``now_s``. ``pos``/``v_ref`` are the virtual robot's state at ``ref_t_s``
@@ -671,9 +673,20 @@ class MergeController:
             occ_s = pos.zone.span_m(occ_entry) if occ_entry is not None else pos.zone.length_m
             exit_s = (pos.zone.control_length_m + occ_s - occupant.p_m) / max(occupant.v_mps, 0.01)
             arrive_s = to_zone / max(v, 0.01)
-            if 0.0 <= to_zone <= braking_m + prm.hold_gap_m and exit_s + prm.lateral_margin_s > arrive_s:
+            # once held, held until that car has left (a prediction from speeds that change flips back
+            # and forth: the plan accelerated between two holds and the car crept in behind the occupant)
+            held = st.mode == "hold_lateral" and self._held_for == occupant.car_id and to_zone >= 0.0
+            if held or (0.0 <= to_zone <= braking_m + prm.hold_gap_m and exit_s + prm.lateral_margin_s > arrive_s):
+                self._held_for = occupant.car_id
                 if st.mode != "hold_lateral":
                     st.counters["lateral_holds"] = st.counters.get("lateral_holds", 0) + 1
+                # announce the delay: held, the car enters no earlier than the occupant's exit plus the
+                # drive from here, so the cars behind it in the queue re-time now, while they can (a car
+                # held with its old t_m announced let its follower run into the zone behind it)
+                t_free = (now_s + max(exit_s, 0.0) + prm.lateral_margin_s
+                          + crossing_time(max(to_zone, 0.0), 0.0, prm.bounds.u_max_mps2, prm.v_srz_mps))
+                if 0.0 < st.t_m_s < t_free:
+                    st.t_m_s, st.t_f_s = t_free, 0.0
                 st.mode, st.reason = "hold_lateral", f"{occupant.car_id} of {occupant.road} is in the merging zone"
                 self.interrupt()
                 return Longitudinal(stop_accel(v, max(to_zone - prm.hold_gap_m, 0.0), prm.bounds.u_min_mps2))
@@ -689,7 +702,11 @@ class MergeController:
             u = delta_follow_accel(prm, v_ref_mps, prm.v_cruise_mps, lead)
         else:
             u = follow_accel(prm, v_ref_mps, prm.v_cruise_mps, lead)
-        if pos.region == "approach" and not st.admitted:
+        # a pass where no path merges into or crosses ours (a diverge) is car following: no admission,
+        # no entry speed to keep (its controller does not plan it: active_pass)
+        lateral = not isinstance(pos, RouteZonePos) or any(
+            pos.zone.conflict(pos.zone_pass.entry.id, e.id) in _LATERAL for e in pos.zone.entries)
+        if pos.region == "approach" and not st.admitted and lateral:
             wait = self._admission(now_s, pos, v_ref_mps, p_est_m, v_est_mps, queue, others, lead)
             if wait is not None:
                 if st.mode != "wait_entry":
@@ -697,12 +714,12 @@ class MergeController:
                 st.mode, st.reason = "wait_entry", wait
                 to_line = -pos.p_m - self._entry_gap_m()
                 u = min(u, stop_accel(max(v_ref_mps, 0.0), max(to_line, 0.0), prm.bounds.u_min_mps2))
-        if pos.region == "approach" and self.controller.promises_bounds and st.mode != "wait_entry":
+        if pos.region == "approach" and self.controller.promises_bounds and st.mode != "wait_entry" and lateral:
             u = self._entry_speed(pos, v_ref_mps, u, lead)
         return Longitudinal(u)
 
-    def _entry_speed(self, pos: ZonePos, v_ref_mps: float, u_mps2: float, lead: tuple[InfoSet, float] | None
-                     ) -> float:
+    def _entry_speed(self, pos: ZonePos | RouteZonePos, v_ref_mps: float, u_mps2: float,
+                     lead: tuple[InfoSet, float] | None) -> float:
         """Enter the control zone at v >= v_min with room ahead, or not yet (a controller that
         promises the bounds).
 
@@ -776,7 +793,8 @@ class MergeController:
             return Longitudinal(min(max(d.u_mps2, b.u_min_mps2), b.u_max_mps2))
         return Longitudinal(d.u_mps2, d.p_m, d.v_mps)
 
-    def _admission(self, now_s: float, pos: ZonePos, v_ref_mps: float, p_est_m: float, v_est_mps: float,
+    def _admission(self, now_s: float, pos: ZonePos | RouteZonePos, v_ref_mps: float, p_est_m: float,
+                   v_est_mps: float,
                    queue: QueueSnapshot | None, others: dict[str, InfoSet], lead: tuple[InfoSet, float] | None
                    ) -> str | None:
         """Ask the controller whether the coming pass may begin (:meth:`ZoneController.admit`), from
@@ -813,7 +831,7 @@ class MergeController:
         prm = self.params
         return max(prm.entry_gap_m, prm.v_cruise_mps ** 2 / (2.0 * prm.bounds.u_max_mps2))
 
-    def _rear_gap_m(self, lead: InfoSet, pos: ZonePos) -> float:
+    def _rear_gap_m(self, lead: InfoSet, pos: ZonePos | RouteZonePos) -> float:
         """The rear-end monitor's gap to the car ahead: delta (seed eq. rearend) behind a car of this
         road, and behind any car once this one is in the merging zone. A car of another road inside
         the merging zone while this one is still before it is not on this lane: the seed separates the
@@ -829,7 +847,7 @@ class MergeController:
         counters = self.state.counters
         self.state = MergeState(zone_id=zone_id, counters=counters, memo=self.controller.Memo())
 
-    def _zone_occupant(self, pos: ZonePos, others: Iterable[InfoSet]) -> InfoSet | None:
+    def _zone_occupant(self, pos: ZonePos | RouteZonePos, others: Iterable[InfoSet]) -> InfoSet | None:
         """A car of another road inside this car's merging zone (by its latest Y), if any."""
         if self.path is not None:  # only the approaches whose paths meet ours inside the zone
             zone = pos.zone

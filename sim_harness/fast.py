@@ -66,7 +66,7 @@ def _filler(cls: type, n: int) -> Callable[..., Any]:
     itself unless it is a plain frozen dataclass (no ``__post_init__``, no slots) of exactly ``n`` fields."""
     specs = dataclasses.fields(cls)
     if (len(specs) != n or not all(f.init for f in specs) or hasattr(cls, "__post_init__")
-            or "__slots__" in vars(cls)):
+            or "__slots__" in vars(cls) or hasattr(cls, "__mypyc_attrs__")):  # (compiled: no __dict__ to fill)
         return cls
     names = tuple(f.name for f in specs)
     new = object.__new__

@@ -402,9 +402,9 @@ def optimum_check(vr: VehicleResult, city: CityMap, v_srz_mps: float, params: di
         return None
     big_l = city.merging_zones[0].control_length_m if vr.big_l is None else vr.big_l
     prof = unconstrained_profile(big_l, float(np.interp(vr.t0, rt, rv)), v_srz_mps, tr.planned_tm - vr.t0)
-    tau = rt[m] - vr.t0
-    dp = np.abs(np.asarray(tr.ref_p, dtype=float)[m] - prof.p(tau))
-    dv = np.abs(rv[m] - prof.v(tau))
+    tau = (rt[m] - vr.t0).tolist()  # (Profile's p and v take a float: compiled by mypyc, nothing else)
+    dp = np.abs(np.asarray(tr.ref_p, dtype=float)[m] - np.array([prof.p(t) for t in tau]))
+    dv = np.abs(rv[m] - np.array([prof.v(t) for t in tau]))
     out: dict = {"err_p": float(np.max(dp)), "err_v": float(np.max(dv)), "left_at": None, "note": None}
     off = np.flatnonzero((dp > OPTIMUM_TOL_P_M) | (dv > OPTIMUM_TOL_V_MPS))
     if len(off) and params is not None:
@@ -679,7 +679,11 @@ def route_vehicle(trace: CarTrace, city: CityMap, passes: list[PassResult]) -> V
     v0 = float(np.interp(first.t0, t, np.asarray(trace.v))) if first.t0 is not None else 0.0
     mask = np.zeros(t.shape, bool)
     for r in passes:
-        mask |= (r.p >= 0.0) & (r.p < r.cp.big_l) & r.on_table
+        # (a pass where no path merges into or crosses the car's, a diverge, is car following: the
+        # controller is not in charge there, so its bounds are not promised: pi_runtime.merging.active_pass)
+        zp = r.cp.zone_pass
+        if any(zp.zone.conflict(zp.entry.id, e.id) in ("merging", "crossing") for e in zp.zone.entries):
+            mask |= (r.p >= 0.0) & (r.p < r.cp.big_l) & r.on_table
     return VehicleResult(trace, first.cp.control_start_m, first.t0, first.tm, tf, v0, first.p, big_l=first.cp.big_l,
                          tf_first=first.tf, control_mask=mask)
 

@@ -40,6 +40,10 @@ MODULES: tuple[str, ...] = (
     "mainframe/core.py",
     "mainframe/safety.py",
     "sim_harness/stepper.py",
+    "pi_runtime/controller.py",
+    "pi_runtime/merging.py",
+    "pi_runtime/lane.py",
+    "pi_runtime/controllers/optimal.py",
 )
 
 ENV_PURE = "UDSSC_PURE_PYTHON"  # set (not "0" or ""): pure Python whatever is built

@@ -18,6 +18,9 @@ import dataclasses
 from importlib.metadata import EntryPoint, entry_points
 
 from pi_runtime.controllers.api import ZoneController
+from udssc.accel import activate
+
+activate(__name__, __path__)  # the mypyc-compiled modules, if built from these very sources (udssc/accel.py)
 
 ENTRY_POINT_GROUP = "udssc.controllers"
 

@@ -468,3 +468,29 @@ def test_that_without_the_opt_in_no_car_is_held_before_the_control_zone() -> Non
         pos = _at_entry(cmap, "main", 0.12)
         mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.4, 0.2, t_m=0.0)})
         assert mc.state.mode == "follow", prm.controller
+
+
+def test_that_a_car_held_for_a_car_in_the_zone_stays_held_until_that_car_has_left() -> None:
+    """The hold is decided on predicted times from speeds that change; once held, a car is held until
+    the occupant has left the merging zone (it crept in behind a slow occupant, the plan accelerating
+    between two holds: the onramp sweep's lateral conflicts)."""
+    cmap = load_map("merge")
+    entry = cmap.merging_zones[0].entry_for("secondary").merge_start_m
+    q = QueueSnapshot("merge1", 10.0, 2,
+                      (QueueEntry("m1", 1, 1, "main", 9.0), QueueEntry("s1", 2, 2, "secondary", 9.5)))
+    mc = MergeController("s1", cmap, "secondary", 0, params())
+    pos = zone_pos(cmap, "secondary", entry - 0.08)
+    mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"m1": info("m1", "main", "merge", L + 0.35, 0.0, t_m=8.0)})
+    assert mc.state.mode == "hold_lateral"
+    # next tick the occupant moves at v_srz, 2 cm from its exit: a fresh car would not hold for it
+    pos = zone_pos(cmap, "secondary", entry - 0.075)
+    leaving = info("m1", "main", "merge", L + S - 0.02, V_SRZ, t_m=8.0)
+    out = mc.step(10.02, pos, 0.15, pos.p_m, 0.15, q, {"m1": leaving})
+    assert mc.state.mode == "hold_lateral" and out.u_mps2 <= 0
+    fresh = MergeController("s1", cmap, "secondary", 0, params())
+    fresh.step(10.02, pos, 0.15, pos.p_m, 0.15, q, {"m1": leaving})
+    assert fresh.state.mode != "hold_lateral"
+    # once it has left the zone, the held car goes on
+    gone = info("m1", "main", "exit", L + S + 0.05, V_SRZ, t_m=8.0)
+    mc.step(10.04, pos, 0.15, pos.p_m, 0.15, q, {"m1": gone})
+    assert mc.state.mode != "hold_lateral"

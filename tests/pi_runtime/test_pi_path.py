@@ -116,3 +116,18 @@ def test_that_the_lateral_monitor_waits_for_the_occupant_by_the_length_of_its_ow
                        0.0, 7.0, 9.0, route="west_to_hw", d_m=CITY.zone_passes("west_to_hw")[0].end_m - 0.012)
     mc.step(10.0, place, 0.22, place.p_m, 0.22, None, {"w1": occupant}, d_est_m=d)
     assert mc.state.mode == "hold_lateral"
+
+
+def test_that_a_car_at_rest_just_before_a_diverge_drives_off_a_diverge_asks_no_entry_speed() -> None:
+    """A diverge is car following (no zone of merging or crossing paths): a car standing a hair before
+    its control zone drives off, where the entry-speed rule for a planned zone (v >= v_min at the
+    entry) would keep it standing for ever (the onramp sweep: two highway cars never left)."""
+    cfg = config_from_dict({"id": "h1", "map": {"name": "city", "road": "hw_e", "route": "hw_through"}})
+    route = CITY.route("hw_through")
+    mc = MergeController("h1", CITY, "hw_e", 0, merge_params(cfg), path=Path(CITY, route))
+    d = CITY.zone_passes(route)[0].control_start_m - 3e-4
+    lateral = {"hw_off": False, "hw_on": True}
+    place = active_pass(CITY.route_zones(route, d), lambda z: lateral[z.zone.id])
+    assert place is not None and place.zone.id == "hw_off" and place.region == "approach"
+    out = mc.step(10.0, place, 0.0, place.p_m, 0.0, None, {}, d_est_m=d)
+    assert out.u_mps2 > 0.0
