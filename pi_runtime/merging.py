@@ -31,6 +31,8 @@ from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Any
 
+from mypy_extensions import mypyc_attr
+
 from pi_runtime.config import CarConfig
 from pi_runtime.controllers.api import Decision, Pass, Share, ZoneContext, ZoneController
 from pi_runtime.path import Path
@@ -473,6 +475,7 @@ class MergeParams:
     entry_look_m: float = 0.1  # admission is asked from braking distance + this before the entry
 
 
+@mypyc_attr(native_class=False)  # (compiled by make compile: __getattr__ reads the controller's memo via __dict__)
 @dataclass
 class MergeState:
     """What this car knows about its pass through the current zone (feeds Y_i).

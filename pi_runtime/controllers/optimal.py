@@ -24,6 +24,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from mypy_extensions import mypyc_attr
+
 from pi_runtime.controllers.api import Decision, Share, ZoneContext, ZoneController
 from pi_runtime.merging import (
     Bounds,
@@ -81,6 +83,7 @@ class OptimalMemo:
     planned_pred_car_id: str = ""
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)  # (compiled by make compile: time_optimal and plugins derive from it)
 class OptimalController(ZoneController):
     """Energy-optimal merging of the seed (§III): merge-time recursion, closed-form profile, re-timed within bounds."""
 
