@@ -104,6 +104,10 @@ def test_that_information_sets_received_before_an_interest_change_are_kept() -> 
         io.set_info_interest(frozenset({"a"}))
         pub = router.declare_publisher(z.key_info("a"))
         _until(lambda: pub.matching_status.matching, "the router to have the new subscription")
+        # (a first sample right after a new subscription may still be routed the old way, under load:
+        # measured once in CI; the ring keeps the newest two, so the warm-up sample is pushed out)
+        pub.put(_info("a", 0.98))
+        time.sleep(0.2)
         pub.put(_info("a", 1.0))
         pub.put(_info("a", 1.02))
         time.sleep(0.3)  # delivered to the car's session
