@@ -104,7 +104,3 @@ class Path:
             return None
         offs = self.offsets_m(d_own_m, *at)
         return min(offs, key=abs) if offs else None
-
-    def forget(self, car_ids: set[str]) -> None:
-        for cid in [c for c in self._located if c not in car_ids]:
-            del self._located[cid]
