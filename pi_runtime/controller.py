@@ -85,7 +85,7 @@ class CarInputs:
     digests: Sequence[z.InfoDigest] = ()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class CarOutputs:
     state: str
     command: Command | None  # what to write to the firmware this tick (None: nothing)
@@ -94,6 +94,17 @@ class CarOutputs:
     tracking_error_m: float
     compute_s: float
     estimate: Estimate
+
+    def __init__(self, state: str, command: Command | None, info: z.InfoSet | None, telemetry_due: bool,
+                 tracking_error_m: float, compute_s: float, estimate: Estimate) -> None:
+        # (its own __init__: see udssc/accel.py, "Dataclasses made each tick")
+        object.__setattr__(self, "state", state)
+        object.__setattr__(self, "command", command)
+        object.__setattr__(self, "info", info)
+        object.__setattr__(self, "telemetry_due", telemetry_due)
+        object.__setattr__(self, "tracking_error_m", tracking_error_m)
+        object.__setattr__(self, "compute_s", compute_s)
+        object.__setattr__(self, "estimate", estimate)
 
     @property
     def wheels_mmps(self) -> tuple[int, int] | None:

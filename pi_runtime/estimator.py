@@ -229,7 +229,7 @@ class _Ekf:
         return cov_to_array(self.ps)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Estimate:
     x_m: float
     y_m: float
@@ -240,6 +240,19 @@ class Estimate:
     stale: bool
     pose_age_s: float  # now - capture time of the last accepted pose (inf before the first)
     initialized: bool
+
+    def __init__(self, x_m: float, y_m: float, theta_rad: float, v_mps: float, omega_radps: float, t_s: float,
+                 stale: bool, pose_age_s: float, initialized: bool) -> None:
+        # (its own __init__: see udssc/accel.py, "Dataclasses made each tick")
+        object.__setattr__(self, "x_m", x_m)
+        object.__setattr__(self, "y_m", y_m)
+        object.__setattr__(self, "theta_rad", theta_rad)
+        object.__setattr__(self, "v_mps", v_mps)
+        object.__setattr__(self, "omega_radps", omega_radps)
+        object.__setattr__(self, "t_s", t_s)
+        object.__setattr__(self, "stale", stale)
+        object.__setattr__(self, "pose_age_s", pose_age_s)
+        object.__setattr__(self, "initialized", initialized)
 
 
 class _Event:
@@ -401,7 +414,6 @@ class PoseEstimator:
         x, y, th, v, w = self.ekf.xs
         dt = max(0.0, now_s - self.t_s)
         th_mid = th + 0.5 * w * dt
-        # (its own __init__: compiled by mypyc, Estimate is a native class, which has no __dict__ to fill)
         return Estimate(x + v * dt * math.cos(th_mid), y + v * dt * math.sin(th_mid), _wrap(th + w * dt), v, w,
                         now_s, now_s - self.last_pose_t_s > self.cfg.stale_after_s, now_s - self.last_pose_t_s,
                         self.initialized)

@@ -514,13 +514,19 @@ class MergeState:
         return Share(self.queue_i, self.queue_j, self.t_m_s, self.t_f_s, self.feasible)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Longitudinal:
     """The virtual robot's command: an acceleration, or an exact (p, v) from a profile."""
 
     u_mps2: float
     p_m: float | None = None
     v_mps: float | None = None
+
+    def __init__(self, u_mps2: float, p_m: float | None = None, v_mps: float | None = None) -> None:
+        # (its own __init__: see udssc/accel.py, "Dataclasses made each tick")
+        object.__setattr__(self, "u_mps2", u_mps2)
+        object.__setattr__(self, "p_m", p_m)
+        object.__setattr__(self, "v_mps", v_mps)
 
 
 class MergeController:

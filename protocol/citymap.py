@@ -27,7 +27,6 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Literal, cast
@@ -74,15 +73,22 @@ def wrap_angle(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class LanePoint:
     x_m: float
     y_m: float
     heading_rad: float
     curvature_1pm: float
 
+    def __init__(self, x_m: float, y_m: float, heading_rad: float, curvature_1pm: float) -> None:
+        # (its own __init__: see udssc/accel.py, "Dataclasses made each tick")
+        object.__setattr__(self, "x_m", x_m)
+        object.__setattr__(self, "y_m", y_m)
+        object.__setattr__(self, "heading_rad", heading_rad)
+        object.__setattr__(self, "curvature_1pm", curvature_1pm)
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, init=False)
 class Projection:
     """A pose expressed in lane coordinates."""
 
@@ -90,6 +96,13 @@ class Projection:
     lateral_m: float  # left of the lane centre is positive
     heading_error_rad: float  # pose heading minus lane heading, wrapped
     segment_index: int
+
+    def __init__(self, station_m: float, lateral_m: float, heading_error_rad: float, segment_index: int) -> None:
+        # (its own __init__: see LanePoint)
+        object.__setattr__(self, "station_m", station_m)
+        object.__setattr__(self, "lateral_m", lateral_m)
+        object.__setattr__(self, "heading_error_rad", heading_error_rad)
+        object.__setattr__(self, "segment_index", segment_index)
 
 
 @dataclass(frozen=True)
@@ -102,11 +115,16 @@ class Segment:
     heading0_rad: float
     length_m: float
     curvature_1pm: float
+    # (cos h0, sin h0, centre x, centre y, start angle, |k|, swept angle): constants of the segment
+    _geom: tuple[float, float, float, float, float, float, float] = field(init=False, repr=False, compare=False)
 
-    @cached_property
-    def _geom(self) -> tuple[float, float, float, float, float, float, float]:
-        # (cos h0, sin h0, centre x, centre y, start angle, |k|, swept angle): constants of the
-        # segment, computed once with the same expressions as before (every car projects every tick)
+    def __post_init__(self) -> None:
+        # Derived constants are set once here rather than as cached_property: compiled by mypyc
+        # (make compile) a class has no __dict__, and a cached_property is recomputed at every access
+        # (every car projects every tick). The same below for Road, MergingZone, Route and CityMap.
+        object.__setattr__(self, "_geom", self._compute_geom())
+
+    def _compute_geom(self) -> tuple[float, float, float, float, float, float, float]:
         c, s = math.cos(self.heading0_rad), math.sin(self.heading0_rad)
         k = self.curvature_1pm
         if k == 0.0:
@@ -165,22 +183,25 @@ class Road:
     closed: bool
     segments: tuple[Segment, ...]
     lanes: tuple[float, ...] = (0.0,)  # lateral offsets of lane centres, m
+    # derived once (see Segment.__post_init__): a road is immutable, and every car projects onto it every tick
+    length_m: float = field(init=False, repr=False, compare=False)
+    _segment_starts: list[float] = field(init=False, repr=False, compare=False)
+    _spans: tuple[tuple[Segment, float, float], ...] = field(init=False, repr=False, compare=False)
+    _ends: list[float] = field(init=False, repr=False, compare=False)
 
-    @cached_property
-    def length_m(self) -> float:
-        return sum(seg.length_m for seg in self.segments)
+    def __post_init__(self) -> None:
+        starts, acc = [], 0.0
+        for seg in self.segments:
+            starts.append(acc)
+            acc += seg.length_m
+        spans = tuple((seg, s0, s0 + seg.length_m) for seg, s0 in zip(self.segments, starts, strict=True))
+        object.__setattr__(self, "length_m", sum(seg.length_m for seg in self.segments))
+        object.__setattr__(self, "_segment_starts", starts)
+        object.__setattr__(self, "_spans", spans)
+        object.__setattr__(self, "_ends", [b for _, _, b in spans])
 
     def _starts(self) -> list[float]:
         return self._segment_starts
-
-    @cached_property
-    def _segment_starts(self) -> list[float]:
-        # computed once: a road is immutable, and every car projects onto it at every tick
-        out, acc = [], 0.0
-        for seg in self.segments:
-            out.append(acc)
-            acc += seg.length_m
-        return out
 
     def normalize(self, s: float) -> float:
         """Wrap a station onto [0, length) for a closed road; clamp for an open one."""
@@ -188,14 +209,6 @@ class Road:
         if self.closed:
             return s % length
         return min(max(s, 0.0), length)
-
-    @cached_property
-    def _spans(self) -> tuple[tuple[Segment, float, float], ...]:
-        return tuple((seg, s0, s0 + seg.length_m) for seg, s0 in zip(self.segments, self._starts(), strict=True))
-
-    @cached_property
-    def _ends(self) -> list[float]:
-        return [b for _, _, b in self._spans]
 
     def _near_segments(self, s: float, w: float) -> Sequence[int]:
         """Indices, in order, of every segment that can lie within ``w`` of station s (a superset of
@@ -326,6 +339,13 @@ class MergingZone:
     entries: tuple[ZoneEntry, ...]
     kind: str = "merge"
     conflicts: tuple[Conflict, ...] = ()
+    _relation: dict[tuple[str, str], str] = field(init=False, repr=False, compare=False)  # (Segment.__post_init__)
+
+    def __post_init__(self) -> None:
+        relation: dict[tuple[str, str], str] = {}
+        for c in self.conflicts:
+            relation[(c.a, c.b)] = relation[(c.b, c.a)] = c.kind
+        object.__setattr__(self, "_relation", relation)
 
     @property
     def approaches(self) -> tuple[ZoneEntry, ...]:
@@ -346,13 +366,6 @@ class MergingZone:
         """How far the approach's road runs inside the zone."""
         return self.length_m if entry.length_m is None else entry.length_m
 
-    @cached_property
-    def _relation(self) -> dict[tuple[str, str], str]:
-        out: dict[tuple[str, str], str] = {}
-        for c in self.conflicts:
-            out[(c.a, c.b)] = out[(c.b, c.a)] = c.kind
-        return out
-
     def conflict(self, a: str, b: str) -> ConflictKind | None:
         """How cars of approaches a and b conflict here; None: they do not (their paths stay a car
         width apart inside the zone, e.g. two opposite right turns). An approach with itself is
@@ -366,13 +379,19 @@ Region = Literal["approach", "control", "merge", "exit"]
 EXIT_LENGTH_M = 1.0  # after the merging zone: the "exit" region, then "approach" again on a loop
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class ZonePos:
     """A car's place relative to a merging zone (seed §III.A)."""
 
     zone: MergingZone
     region: Region
     p_m: float  # from the control-zone entry; negative while approaching
+
+    def __init__(self, zone: MergingZone, region: Region, p_m: float) -> None:
+        # (its own __init__: see LanePoint)
+        object.__setattr__(self, "zone", zone)
+        object.__setattr__(self, "region", region)
+        object.__setattr__(self, "p_m", p_m)
 
 
 @dataclass(frozen=True)
@@ -413,18 +432,25 @@ class Route:
     legs: tuple[RouteLeg, ...]
     closed: bool = False
     doc: str = ""
+    # derived once (see Segment.__post_init__)
+    leg_starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    length_m: float = field(init=False, repr=False, compare=False)
+    # every turn from one leg onto the next (and, on a closed route, from the last to the first)
+    connections: tuple[Connection, ...] = field(init=False, repr=False, compare=False)
 
-    @cached_property
-    def leg_starts(self) -> tuple[float, ...]:
-        out, acc = [], 0.0
+    def __post_init__(self) -> None:
+        starts, acc = [], 0.0
         for leg in self.legs:
-            out.append(acc)
+            starts.append(acc)
             acc += leg.length_m
-        return tuple(out)
-
-    @cached_property
-    def length_m(self) -> float:
-        return sum(leg.length_m for leg in self.legs)
+        n = len(self.legs)
+        turns = []
+        for i in range(n - 1 + (1 if self.closed and n else 0)):
+            a, b = self.legs[i], self.legs[(i + 1) % n]
+            turns.append(Connection(starts[i] + a.length_m, a.road, a.to_m, b.road, b.from_m))
+        object.__setattr__(self, "leg_starts", tuple(starts))
+        object.__setattr__(self, "length_m", sum(leg.length_m for leg in self.legs))
+        object.__setattr__(self, "connections", tuple(turns))
 
     def normalize(self, d: float) -> float:
         """Wrap a distance onto [0, length) on a closed route; clamp on an open one."""
@@ -437,16 +463,6 @@ class Route:
         d = self.normalize(d)
         i = max(0, bisect.bisect_right(self.leg_starts, d) - 1)
         return i, min(d - self.leg_starts[i], self.legs[i].length_m)
-
-    @cached_property
-    def connections(self) -> tuple[Connection, ...]:
-        """Every turn from one leg onto the next (and, on a closed route, from the last to the first)."""
-        out = []
-        n = len(self.legs)
-        for i in range(n - 1 + (1 if self.closed else 0)):
-            a, b = self.legs[i], self.legs[(i + 1) % n]
-            out.append(Connection(self.leg_starts[i] + a.length_m, a.road, a.to_m, b.road, b.from_m))
-        return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -494,6 +510,17 @@ class CityMap:
     merging_zones: tuple[MergingZone, ...]
     routes: dict[str, Route] = field(default_factory=dict)
     car_width_m: float = DEFAULT_CAR_WIDTH_M
+    # memos (see Segment.__post_init__ for why they are fields): per road, its zones (built at the
+    # first use); zone passes per route id and per route
+    _zones_of_memo: dict[str, list[tuple[MergingZone, float, float, float]]] | None = field(
+        default=None, init=False, repr=False, compare=False)
+    _passes_by_id: dict[str, tuple[ZonePass, ...]] = field(init=False, repr=False, compare=False)
+    _passes_cache: dict[Route, tuple[ZonePass, ...]] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_zones_of_memo", None)  # (mypyc does not apply an init=False field's default)
+        object.__setattr__(self, "_passes_by_id", {})
+        object.__setattr__(self, "_passes_cache", {})
 
     def road(self, road_id: str) -> Road:
         try:
@@ -528,10 +555,17 @@ class CityMap:
             return _place(road, s_m, *z)
         return None
 
-    @cached_property
+    @property
     def _zones_of(self) -> dict[str, list[tuple[MergingZone, float, float, float]]]:
         # per road, its zones as (zone, control-zone start station (normalized on a loop), L, S):
         # the constant part of zone_pos, which cars, coordinator and report call several times a tick
+        memo = self._zones_of_memo
+        if memo is None:
+            memo = self._compute_zones_of()
+            object.__setattr__(self, "_zones_of_memo", memo)
+        return memo
+
+    def _compute_zones_of(self) -> dict[str, list[tuple[MergingZone, float, float, float]]]:
         out: dict[str, list[tuple[MergingZone, float, float, float]]] = {}
         for zone in self.merging_zones:
             for entry in zone.entries:
@@ -680,13 +714,6 @@ class CityMap:
             cache[r] = self._compute_passes(r)
         return cache[r]
 
-    @cached_property
-    def _passes_by_id(self) -> dict[str, tuple[ZonePass, ...]]:
-        return {}
-
-    @cached_property
-    def _passes_cache(self) -> dict[Route, tuple[ZonePass, ...]]:
-        return {}
 
     def _compute_passes(self, r: Route) -> tuple[ZonePass, ...]:
         pieces: list[tuple[float, float, int, ZoneEntry]] = []

@@ -6,6 +6,7 @@ here instead of passing on pure Python twice.
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import shutil
@@ -40,6 +41,7 @@ json.dump({"mode": accel.mode(), "reports": reports}, sys.stdout)
 
 # what a process sees: the mode, and where its compiled-or-not modules come from
 WHICH = """
+import ast
 import json
 import mainframe.core, pi_runtime.estimator, protocol.citymap, sim_harness.stepper
 from udssc import accel
@@ -175,3 +177,61 @@ def test_that_the_build_refuses_a_module_it_would_compile_wrongly(monkeypatch: p
     monkeypatch.setattr(accel_build, "packages", lambda: ("bench",))
     with pytest.raises(SystemExit, match=r"bench/__init__.py must call udssc.accel.activate"):
         accel_build._check_sources()
+
+
+def _compiled_classes() -> list[tuple[str, ast.ClassDef]]:
+    out = []
+    for rel in accel.MODULES:
+        tree = ast.parse((ROOT / rel).read_text(), rel)
+        out += [(rel, node) for node in ast.walk(tree) if isinstance(node, ast.ClassDef)]
+    return out
+
+
+def _dataclass_call(cls: ast.ClassDef) -> ast.Call | None:
+    for d in cls.decorator_list:
+        if isinstance(d, ast.Call) and isinstance(d.func, ast.Name) and d.func.id == "dataclass":
+            return d
+    return None
+
+
+def _init_fields(cls: ast.ClassDef) -> list[tuple[str, str | None]]:
+    """(name, default source) of each field the dataclass's generated __init__ would take."""
+    out = []
+    for st in cls.body:
+        if not (isinstance(st, ast.AnnAssign) and isinstance(st.target, ast.Name)):
+            continue
+        if "ClassVar" in ast.unparse(st.annotation):
+            continue
+        value = st.value
+        if (isinstance(value, ast.Call) and isinstance(value.func, ast.Name) and value.func.id == "field"
+                and any(k.arg == "init" and ast.unparse(k.value) == "False" for k in value.keywords)):
+            continue
+        out.append((st.target.id, None if value is None else ast.unparse(value)))
+    return out
+
+
+def test_that_each_hand_written_dataclass_init_takes_exactly_the_fields() -> None:
+    """The compiled modules' dataclasses made each tick write their own __init__ (udssc/accel.py):
+    it must take the fields in order, with their defaults, and set each one, or it drifts from the
+    class it stands for."""
+    checked = []
+    for rel, cls in _compiled_classes():
+        call = _dataclass_call(cls)
+        if call is None or not any(k.arg == "init" and ast.unparse(k.value) == "False" for k in call.keywords):
+            continue
+        init = next(st for st in cls.body if isinstance(st, ast.FunctionDef) and st.name == "__init__")
+        args = init.args.args[1:]
+        defaults = [None] * (len(args) - len(init.args.defaults)) + [ast.unparse(d) for d in init.args.defaults]
+        assert [(a.arg, d) for a, d in zip(args, defaults, strict=True)] == _init_fields(cls), f"{rel}: {cls.name}"
+        set_names = [ast.literal_eval(c.args[1]) for c in ast.walk(init) if isinstance(c, ast.Call)
+                     and ast.unparse(c.func) == "object.__setattr__"]
+        assert set_names == [a.arg for a in args], f"{rel}: {cls.name} sets {set_names}"
+        checked.append(cls.name)
+    assert {"Projection", "ZonePos", "Estimate", "CarOutputs", "Longitudinal"} <= set(checked)
+
+
+def test_that_no_compiled_class_has_a_cached_property() -> None:
+    """A compiled class has no __dict__: a cached_property there is recomputed at every access."""
+    found = [f"{rel}: {cls.name}.{st.name}" for rel, cls in _compiled_classes() for st in cls.body
+             if isinstance(st, ast.FunctionDef) and any("cached_property" in ast.unparse(d) for d in st.decorator_list)]
+    assert found == []

@@ -13,6 +13,17 @@ natively, so they are used all together or not at all); :func:`mode` tells which
 
 Standard library only: ``make`` runs this file with the system Python (``python3 udssc/accel.py
 sources``) to learn what the build depends on.
+
+Two rules for the compiled modules' classes, both found by profiling the compiled engine:
+
+- **Dataclasses made each tick** write their own ``__init__`` (``@dataclass(frozen=True,
+  init=False)``, one ``object.__setattr__`` per field). mypyc keeps the ``__init__`` that the
+  ``dataclasses`` module generates, which is interpreted Python: a frozen four-field instance
+  costs ~1 µs to make, against ~0.06 µs with a compiled ``__init__``. A test checks that each such
+  ``__init__`` takes exactly the class's fields, with their defaults.
+- **No cached_property.** A compiled class has no ``__dict__``, so a ``cached_property`` is
+  recomputed at every access (a road rebuilt its segment table at each projection, a map its zone
+  index at each ``zone_pos``). Derived constants are ``field(init=False)`` set in ``__post_init__``.
 """
 
 from __future__ import annotations
