@@ -741,7 +741,8 @@ class MergeController:
         at the entry speed plus GAP_MARGIN_M (or slower than v_min within two deltas), or the entry
         speed would be below v_min and reaching v_min by the entry would need more than u_max, stop before
         the entry (at MergeParams.entry_gap_m, where stopping is allowed); if only the speed is
-        short, speed up to reach the entry at v_min."""
+        short, speed up to reach the entry at v_min. A car already closer to the entry than a start
+        from rest needs to reach v_min goes on once the way is clear (the yield ends: no deadlock)."""
         prm = self.params
         b = prm.bounds
         to_entry = -pos.p_m
@@ -766,6 +767,11 @@ class MergeController:
             need = (b.v_min_mps ** 2 - v * v) / (2.0 * max(to_entry, 1e-3))
             if need <= b.u_max_mps2:
                 return max(u_mps2, need)
+            if to_entry < b.v_min_mps ** 2 / (2.0 * b.u_max_mps2):
+                # closer to the entry than a start from rest needs to reach v_min (it stopped there
+                # behind a slow car, short of its stopping line): waiting gives no more room, so it
+                # enters below v_min (counted as a bound violation) instead of waiting for ever
+                return u_mps2
         return min(u_mps2, stop_accel(v, max(to_entry - prm.entry_gap_m, 0.0), b.u_min_mps2))
 
     # ------------------------------------------------------------------ helpers

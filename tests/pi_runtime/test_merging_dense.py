@@ -195,3 +195,19 @@ def test_that_a_car_enters_the_control_zone_at_v_min_with_room_or_waits_before_i
     mc_u = mc.step(10.0, pos, slow, pos.p_m, slow, None, ahead).u_mps2
     from pi_runtime.merging import follow_accel
     assert mc_u == pytest.approx(follow_accel(base, slow, 0.2, (ahead["a"], DELTA)))
+
+
+def test_that_a_car_at_rest_just_short_of_the_entry_goes_in_once_the_way_is_clear() -> None:
+    # issue 12, city sweep run 59: sx1 stopped 2 mm short of the intersection's control zone behind
+    # a slow car; once that car had gone, no start from rest could reach v_min by the entry, so it
+    # waited there for ever (all cars through: False). Waiting gives no more room: it goes in.
+    cmap = load_map("merge")
+    pos = zone_pos(cmap, "main", ENTRY_MAIN_M - 0.002)
+    assert pos is not None and pos.region == "approach"
+    assert BOUNDS.v_min_mps**2 / (2 * BOUNDS.u_max_mps2) > 0.002  # v_min is out of reach from rest
+    mc = MergeController("b", cmap, "main", 0, params())
+    assert mc.step(10.0, pos, 0.0, pos.p_m, 0.0, None, {}).u_mps2 > 0
+    # while the slow car is still just ahead, it keeps waiting
+    ahead = {"a": info("a", "main", "control", pos.p_m + DELTA, 0.02)}
+    mc = MergeController("b", cmap, "main", 0, params())
+    assert mc.step(10.0, pos, 0.0, pos.p_m, 0.0, None, ahead).u_mps2 <= 0
