@@ -312,7 +312,12 @@ def gap_accepted(p_self_m: float, v_self_mps: float, zone: MergingZone, others: 
                  v_cruise_mps: float = 0.2) -> bool:
     """Baseline yielding: cross only if the merging zone is empty and no priority-road car arrives
     at it before we have cleared it (plus a margin). ``priority_road``: the road (approach) to yield
-    to, or the set of them (an intersection: every conflicting approach of higher priority)."""
+    to, or the set of them (an intersection: every conflicting approach of higher priority).
+
+    A priority car's arrival is the earlier of its current speed held and a start from where it is
+    at ``a_mps2`` up to ``v_cruise_mps``: a car standing at its own line (yielding to a third
+    approach) may go at the same moment we do (city sweep: two yielding cars of two approaches
+    accepted the same gap when the car they both waited for had passed, and collided)."""
     if isinstance(priority_road, str):
         priority_road = frozenset((priority_road,))
     crossing_s = crossing_time(zone.control_length_m + zone.length_m - p_self_m, v_self_mps, a_mps2, v_cruise_mps)
@@ -322,7 +327,8 @@ def gap_accepted(p_self_m: float, v_self_mps: float, zone: MergingZone, others: 
         if o.region == "merge":
             return False
         if o.road in priority_road and o.region in ("approach", "control"):
-            eta = (zone.control_length_m - o.p_m) / max(o.v_mps, 0.05)
+            to_zone = zone.control_length_m - o.p_m
+            eta = min(to_zone / max(o.v_mps, 0.05), crossing_time(to_zone, o.v_mps, a_mps2, v_cruise_mps))
             if eta < crossing_s + margin_s:
                 return False
     return True

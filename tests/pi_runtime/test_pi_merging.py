@@ -494,3 +494,14 @@ def test_that_a_car_held_for_a_car_in_the_zone_stays_held_until_that_car_has_lef
     gone = info("m1", "main", "exit", L + S + 0.05, V_SRZ, t_m=8.0)
     mc.step(10.04, pos, 0.15, pos.p_m, 0.15, q, {"m1": gone})
     assert mc.state.mode != "hold_lateral"
+
+
+def test_that_a_yielding_car_counts_a_slow_priority_car_as_one_that_may_go_now() -> None:
+    # issue 12, city sweep run 56 (baseline): we3 and se1 stood at their lines yielding to a third
+    # approach; when that car had passed, se1 took we3's slow creep (0.044 m/s, 3.7 s away at that
+    # speed) as a gap, both went at once and collided in the intersection
+    cmap = load_map("merge")
+    zone = cmap.merging_zones[0]
+    creeping = info("m1", "main", "control", zone.control_length_m - 0.25, 0.045)
+    assert (zone.control_length_m - creeping.p_m) / creeping.v_mps > 5.0  # far away at the speed it has
+    assert not gap_accepted(zone.control_length_m - 0.15, 0.0, zone, [creeping], "main", 0.5)
