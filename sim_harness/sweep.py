@@ -15,7 +15,9 @@ entrance, all placed before the first zone where paths merge or cross. The same 
 Each (scenario, controller) is one call of :func:`run_task` (``engines.run_scenario``, no
 recording, until every car has merged). Locally a ``ProcessPoolExecutor`` runs them on the
 cores (``--jobs``); a run that raises is a row with an ``error``, and a worker that dies (a
-crash in the C core) costs only the runs it had in flight, which are re-run one by one.
+crash in the C core) costs only the runs it had in flight, which are re-run one by one. An
+interrupted sweep (Ctrl-C) still writes its outputs for the scenarios every controller finished,
+and exits with 130 (3: a run failed; 0: none did).
 
 ``--backend dask`` sends the same function to a Dask cluster (``--scheduler ADDRESS``, or a
 local one). Dask rather than Ray: Dask and ``distributed`` are pure Python wheels (nothing to
@@ -948,9 +950,12 @@ def sweep_main(argv: list[str]) -> int:
     write_toml(args.out / "ranges.toml", ranges.to_toml_dict())  # the sweep, reproducible from its folder
     tasks = [Task(d.run, c, args.engine, d.scenario) for d in draws for c in ranges.controllers]
     failed = 0
+    finished: dict[tuple[int, str], dict[str, Any]] = {}  # every result so far, by (run, controller)
+    interrupted = False
     with tqdm(total=len(tasks), desc="sweep", unit="run", disable=args.no_progress, file=sys.stderr) as bar:
         def on_result(res: dict[str, Any]) -> None:
             nonlocal failed
+            finished[(res["run"], res["controller"])] = res
             failed += bool(res.get("error"))
             bar.update()
             bar.set_postfix(errors=failed, refresh=False)
@@ -964,12 +969,23 @@ def sweep_main(argv: list[str]) -> int:
         except SweepError as exc:
             print(f"udssc sim sweep: {exc}", file=sys.stderr)
             return 2
+        except KeyboardInterrupt:
+            # an hour of runs is not thrown away: the outputs hold every scenario that all
+            # controllers finished (each comparison needs its baseline), re-runnable with --only
+            interrupted = True
+            draws = [d for d in draws if all((d.run, c) in finished for c in ranges.controllers)]
+            results = [finished[(d.run, c)] for d in draws for c in ranges.controllers]
         wall = time.perf_counter() - t0
+    if interrupted:
+        print(f"udssc sim sweep: interrupted after {len(finished)} of {len(tasks)} runs: the outputs hold the "
+              f"{len(draws)} scenario(s) every controller finished", file=sys.stderr)
+        if not draws:
+            return 130
     rows, failures = write_outputs(args.out, draws, results, engine=args.engine)
     print(summary(rows, wall, jobs=args.jobs, engine=args.engine, backend=args.backend))
     if (args.out / "density.txt").exists():
         print((args.out / "density.txt").read_text().rstrip())
     print(f"outputs in {args.out}/: sweep.csv, saving.png, energy.png, throughput.png, density.txt, ranges.toml"
           + (f", {len(failures)} failure(s) in failures/" if failures else ", no failures"))
-    return 3 if failures else 0
+    return 130 if interrupted else 3 if failures else 0
 

@@ -9,6 +9,7 @@ import itertools
 import textwrap
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -28,6 +29,7 @@ from sim_harness.sweep import (
     ranges_from_dict,
     report_metrics,
     run_local,
+    run_task,
     sweep_main,
     write_outputs,
 )
@@ -346,3 +348,24 @@ def test_that_a_loop_carries_only_as_many_cars_as_can_queue_outside_the_zones() 
     assert tight.loop_capacity("main") == 17 and tight.loop_capacity("secondary") == 6
     # the 35-car stress case is over the main loop's capacity: stops in the zones cannot be avoided
     assert load_scenario("merge").with_cars(27, 8).main.cars > sc.loop_capacity("main")
+
+
+def test_that_an_interrupted_sweep_keeps_the_scenarios_every_controller_finished(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    # the 1000-run sweep was stopped after 520 scenarios (an hour of runs) and wrote nothing
+    def run_then_ctrl_c(tasks: list[Task], jobs: int, on_result: Any) -> list[dict]:
+        del jobs
+        for t in tasks[:4]:  # scenario 0 with all three controllers, scenario 1 with the first
+            on_result(run_task(t))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "run_local", run_then_ctrl_c)
+    out = tmp_path / "out"
+    rc = sweep_main(["--ranges", str(_tiny_ranges(tmp_path)), "--runs", "2", "--engine", ENGINE, "--out", str(out),
+                     "--no-progress"])
+    assert rc == 130
+    assert "interrupted after 4 of 6 runs" in capsys.readouterr().err
+    with (out / "sweep.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert sorted((r["run"], r["controller"]) for r in rows) == [("0", c) for c in
+                                                                 sorted(("optimal", "time_optimal", "baseline"))]
