@@ -6,7 +6,11 @@ with 9 other cars, the mainframe and the world)."""
 from __future__ import annotations
 
 import json
+import statistics
 import tempfile
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from bench.core import Result, bench
@@ -85,3 +89,55 @@ def runtime_quota() -> list[Result]:
     out.append(Result("runtime.quota_tick_compute_p99", capped["tick_compute_us_p99"] or 0, "us", TICK_US,
                       QUOTA_CMD, "tick compute time under the quota (wall time, throttling included)"))
     return out
+
+
+WAKE_CMD = "python -m bench.run runtime_wakeups"
+CAR_BUDGET_US = 0.02 * TICK_US  # issue 13.8: 2 % of one core, per 20 ms tick
+
+
+def _cpu_per_call_us(fn: Callable[[], object], n: int, before: Callable[[], object] | None = None) -> float:
+    """Median over 5 rounds of the thread's CPU time per ``fn()``, each after ``before()`` if given
+    (outside the measured time)."""
+    rounds = []
+    for _ in range(5):
+        total = 0
+        for _ in range(n):
+            if before is not None:
+                before()
+            t0 = time.thread_time_ns()
+            fn()
+            total += time.thread_time_ns() - t0
+        rounds.append(total / n / 1000)
+    return statistics.median(rounds)
+
+
+@bench("runtime_wakeups")
+def runtime_wakeups() -> list[Result]:
+    """What waking up every 20 ms costs a car process on this machine, whatever its code does:
+    the CPU time of one 19 ms wait (a threading.Event's, which the car's loop used, and a sleep),
+    and the same work (two pose decodes, a tick's share) run hot, back to back, and cold, right
+    after a 20 ms sleep, when the caches hold other programs' data: the car's tick always runs
+    cold, so every microsecond measured hot costs it several."""
+    ev = threading.Event()
+    pose = z.Pose("m1", 1766592000.123, 1.234567, -0.5, 0.3, True, (), 1766592000.125)
+    payload = z.encode(pose)
+
+    def two_decodes() -> None:
+        z.decode(z.Pose, payload)
+        z.decode(z.Pose, payload)
+
+    event_us = _cpu_per_call_us(lambda: ev.wait(0.019), 40)
+    sleep_us = _cpu_per_call_us(lambda: time.sleep(0.019), 40)
+    hot_us = _cpu_per_call_us(two_decodes, 2000)
+    cold_us = _cpu_per_call_us(two_decodes, 40, before=lambda: time.sleep(0.02))
+    budget = f"limit: the car's budget per tick, 2 % of one core ({CAR_BUDGET_US:.0f} us)"
+    return [
+        Result("runtime.wait_event_cpu", round(event_us, 1), "us", CAR_BUDGET_US, WAKE_CMD,
+               f"CPU of one threading.Event.wait(0.019); {budget}"),
+        Result("runtime.wait_sleep_cpu", round(sleep_us, 1), "us", CAR_BUDGET_US, WAKE_CMD,
+               f"CPU of one time.sleep(0.019), the car's loop's wait; {budget}"),
+        Result("runtime.two_pose_decodes_hot", round(hot_us, 1), "us", CAR_BUDGET_US, WAKE_CMD,
+               f"back to back; {budget}"),
+        Result("runtime.two_pose_decodes_cold", round(cold_us, 1), "us", CAR_BUDGET_US, WAKE_CMD,
+               f"each right after a 20 ms sleep: {cold_us / max(hot_us, 1e-9):.1f}x the hot figure; {budget}"),
+    ]

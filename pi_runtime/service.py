@@ -405,7 +405,10 @@ class Service:
                 self.counters["overruns"] += 1
                 next_t = time.monotonic()
             else:
-                stop.wait(delay)
+                # a sleep, not stop.wait(delay): a car's CPU is mostly wake-ups, and an Event's wait
+                # cost 76 us of CPU a tick against 45 for a sleep (bench: runtime_wakeups); a stop set meanwhile
+                # (a signal, another thread) is seen at most one period later
+                time.sleep(delay)
 
     def run_sim(self, stop: threading.Event, publish_ready: Callable[[z.SimReady], None]) -> None:
         """Lockstep: one tick per SimClock on KEY_SIM_CLOCK_CARS, answered by SimReady."""

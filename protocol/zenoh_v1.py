@@ -376,9 +376,21 @@ def _encoder(cls: type) -> Callable[[Any], dict[str, Any]]:
 
 
 def encode(payload: Any) -> bytes:
-    """JSON bytes with the payload's schema; refuses NaN/inf (a sender bug, caught at the source)."""
+    """JSON bytes with the payload's schema; refuses NaN/inf (a sender bug, caught at the source).
+
+    orjson writes them (a tenth of the json module's time: a car encodes its Y_i at 50 Hz, the
+    mainframe 3500 poses a second at 35 cars). It writes NaN and infinity as ``null`` and refuses
+    what JSON cannot hold (integers past 64 bits, lone surrogates): a text with a ``null`` in it,
+    or one orjson refused, is written by the json module instead, which raises for NaN and
+    infinity, writes None as ``null`` and escapes what orjson refused."""
     data = {"schema": type(payload).SCHEMA, **_encoder(type(payload))(payload)}
-    return json.dumps(data, allow_nan=False, separators=(",", ":")).encode()
+    try:
+        out = orjson.dumps(data)
+    except TypeError:
+        out = b"null"
+    if b"null" in out:
+        out = json.dumps(data, allow_nan=False, separators=(",", ":")).encode()
+    return out
 
 
 def _reject_constant(name: str) -> Any:

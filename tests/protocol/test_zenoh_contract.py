@@ -155,7 +155,30 @@ def test_that_the_compiled_encoder_writes_the_field_order_and_json_of_the_datacl
         return v
 
     expected = json.dumps({"schema": type(payload).SCHEMA, **generic(payload)}, separators=(",", ":")).encode()
-    assert z.encode(payload) == expected
+    # the same JSON, field order included (orjson writes it: its floats may be spelled otherwise, 1e-5)
+    assert json.dumps(json.loads(z.encode(payload)), separators=(",", ":")).encode() == expected
+
+
+def test_that_encode_refuses_infinity_and_writes_none_as_null() -> None:
+    """orjson writes NaN and infinity as null: a null in its text sends the payload through the
+    json module, which refuses them, and writes a None as null."""
+    for bad in (math.inf, -math.inf, math.nan):
+        with pytest.raises(ValueError):
+            z.encode(z.InfoSet("car3", 3.0, "main", 0, "merge1", "control", bad, 0.2, 2, 1, 1.0, 6.0, 8.0, True))
+    event = z.SafetyEvent("near_miss", 1, "a", "b", None)  # type: ignore[arg-type]
+    assert json.loads(z.encode(event))["distance_m"] is None
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
+@given(car=st.text(max_size=8), reason=st.text(max_size=12), t=st.floats(allow_nan=False, allow_infinity=False),
+       count=st.integers(min_value=-(2**80), max_value=2**80))
+def test_that_the_fast_encoder_writes_what_the_json_module_writes(car, reason, t, count) -> None:
+    """Whatever orjson writes or refuses (lone surrogates, integers past 64 bits, any float),
+    the text means what the json module's text means, in the same field order."""
+    for payload in (z.FleetCommand("estop", t, reason, car, count), z.SafetyEvent("near_miss", count, car, reason, t)):
+        data = {"schema": type(payload).SCHEMA, **z._encoder(type(payload))(payload)}
+        got = json.loads(z.encode(payload))
+        assert got == json.loads(json.dumps(data, allow_nan=False)) and list(got) == list(data)
 
 
 def test_that_a_decoded_payload_has_its_defaults_and_stays_frozen() -> None:
