@@ -66,7 +66,7 @@ def bench_pipeline(seconds: float = 10.0) -> dict[str, float]:
             if p.valid:
                 coord.update_pose(p.car_id, p.x_m, p.y_m, p.yaw_rad)
         coord.step(t)
-        safety.step(t, {p.car_id: (p.x_m, p.y_m) for p in out if p.valid})
+        safety.step(t, {p.car_id: (p.x_m, p.y_m, p.yaw_rad) for p in out if p.valid})
         for snap in coord.snapshots(t):
             encode(snap)
         for p in out:

@@ -155,20 +155,30 @@ class CoordinatorConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Distances between car centres that count as a collision or a near miss."""
+    """What counts as a collision or a near miss: the cars' footprints, oriented
+    ``car_length_m`` x ``car_width_m`` rectangles at their poses, overlapping, or closer than
+    ``near_miss_m`` apart (the simulation report's rules, :mod:`sim_harness.report`).
 
-    collision_m: float = 0.10
-    near_miss_m: float = 0.15
-    clear_margin_m: float = 0.02  # an episode ends when the pair is this much farther than near_miss_m
+    Centre distances (0.10 m a collision, 0.15 m a near miss, until 2026-12) counted a car driving
+    1 cm into the one ahead as no collision, and two cars passing on the city's two-way roads
+    (lanes 0.1524 m apart) as near misses. The footprint is the vehicle model's
+    (``sim_harness/vehicle_model.toml``, body_length_m x body_width_m: a test keeps them equal)."""
+
+    near_miss_m: float = 0.02
+    clear_margin_m: float = 0.01  # an episode ends when the footprints are this much farther than near_miss_m
+    car_length_m: float = 0.13
+    car_width_m: float = 0.105
 
     def __post_init__(self) -> None:
-        _finite_positive(self.collision_m, "safety.collision_m")
         _finite_positive(self.near_miss_m, "safety.near_miss_m")
-        _require(self.near_miss_m < 5, "safety.near_miss_m", f"{self.near_miss_m} m: centimetres instead of metres?")
-        _require(self.collision_m < self.near_miss_m, "safety.collision_m",
-                 f"must be below safety.near_miss_m ({self.collision_m} >= {self.near_miss_m})")
+        _require(self.near_miss_m < 1, "safety.near_miss_m",
+                 f"{self.near_miss_m} m between footprints: centimetres instead of metres?")
         _require(math.isfinite(self.clear_margin_m) and self.clear_margin_m >= 0, "safety.clear_margin_m",
                  f"must be >= 0 m, got {self.clear_margin_m}")
+        for name in ("car_length_m", "car_width_m"):
+            value = getattr(self, name)
+            _finite_positive(value, f"safety.{name}")
+            _require(value < 1, f"safety.{name}", f"{value} m: centimetres instead of metres?")
 
 
 @dataclass(frozen=True)

@@ -115,7 +115,7 @@ class MainframeCore:
         self._changed.update(self.coordinator.step(now_s))
         self.step_count += 1
         gate = self.gates.gate
-        fresh = {c: (p.x_m, p.y_m) for c, p in self._latest.items() if not gate(c).stale(now_s)}
+        fresh = {c: (p.x_m, p.y_m, p.yaw_rad) for c, p in self._latest.items() if not gate(c).stale(now_s)}
         out.extend(self.safety.step(now_s, fresh))
         snapshots = 0
         if self._changed:

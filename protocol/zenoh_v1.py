@@ -264,6 +264,9 @@ class FleetStatus:
 
 @dataclass(frozen=True)
 class SafetyEvent:
+    """A collision (the two cars' footprints overlap) or a near miss (closer than the mainframe's
+    ``safety.near_miss_m``); ``distance_m``: the footprints' separation, 0 when they overlap."""
+
     SCHEMA: ClassVar[str] = "udssc.safety_event/1"
     kind: Literal["collision", "near_miss"]
     t_s: float = field(metadata=_rng(0.0))

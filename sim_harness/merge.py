@@ -39,7 +39,7 @@ from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from sim_harness.faults import Fault, FaultOutcome, NoisyLine, check_faults
 from sim_harness.proxy import LinkProxy
-from sim_harness.report import CarTrace, build_report, zones_goal_m
+from sim_harness.report import NEAR_MISS_M, CarTrace, build_report, zones_goal_m
 from sim_harness.scenario import Placement, Scenario, deep_merge
 from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
@@ -288,12 +288,15 @@ def _car_config(sc: Scenario, car: SimCar, controller: str, endpoint: str, pki: 
 
 
 def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str], pki: Path | None = None) -> dict:
+    model = load_vehicle_model()
     cfg: dict[str, Any] = {
         "map": sc.map_name,
         "clock": "sim",
         "router": {"listen": [endpoint]},
         "poses": {"source": "sim"},
         "coordinator": {"seed": sc.seed, "roads": dict(car_roads)},
+        # the live monitor with the report's footprints and threshold (the same episodes in both)
+        "safety": {"car_length_m": model.body_length_m, "car_width_m": model.body_width_m, "near_miss_m": NEAR_MISS_M},
     }
     f = _tls_of(pki, "mainframe")
     if f is not None:  # mTLS, and the access control of mainframe/acl.py with this process as "sim"

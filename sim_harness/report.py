@@ -67,7 +67,7 @@ import numpy as np
 
 from pi_runtime.merging import unconstrained_profile
 from protocol.citymap import CityMap, Route, ZonePass
-from sim_harness.footprint import separations_m
+from protocol.footprint import separations_m
 from sim_harness.vehicle_model import load_vehicle_model
 
 REPORT_SCHEMA = "udssc.merge.report/1"

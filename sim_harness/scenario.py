@@ -337,7 +337,7 @@ class Scenario:
                                     f"car.limits.delta_m = {delta_m} m")
 
     def _check_no_overlap(self, city: CityMap) -> None:
-        from sim_harness.footprint import overlapping_pairs
+        from protocol.footprint import overlapping_pairs
 
         poses = {}
         for p in self.car_placements(city):

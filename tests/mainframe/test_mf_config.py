@@ -46,8 +46,8 @@ def test_that_command_line_overrides_win() -> None:
     (lambda: PosesConfig(jump_margin_m=50.0), "poses.jump_margin_m"),
     (lambda: PosesConfig(source="kinect"), "poses.source"),
     (lambda: CoordinatorConfig(queue_rate_hz=5.0), "coordinator.queue_rate_hz"),
-    (lambda: SafetyConfig(collision_m=0.2, near_miss_m=0.15), "safety.collision_m"),
-    (lambda: SafetyConfig(near_miss_m=15.0, collision_m=10.0), "safety.near_miss_m"),
+    (lambda: SafetyConfig(near_miss_m=1.5), "safety.near_miss_m"),
+    (lambda: SafetyConfig(car_width_m=-0.1), "safety.car_width_m"),
     (lambda: MainframeConfig(clock="fast"), "clock"),
 ])
 def test_that_a_bad_value_names_its_key(make, key: str) -> None:

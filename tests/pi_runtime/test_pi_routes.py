@@ -191,7 +191,7 @@ def test_that_a_car_follows_another_across_a_turn_at_the_rear_end_gap() -> None:
 
 def overlapping_pairs(trace: list, ids: list[str]) -> set[tuple[str, str]]:
     """Pairs of cars whose footprints (0.13 x 0.105 m oriented rectangles) overlapped at some tick."""
-    from sim_harness.footprint import separations_m
+    from protocol.footprint import separations_m
 
     out = set()
     for _, poses, _ in trace:

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.citymap import load_map
-from sim_harness.footprint import separation_m, separations_m
+from protocol.footprint import separation_m, separations_m
 from sim_harness.vehicle_model import load_vehicle_model
 
 MODEL = load_vehicle_model()
