@@ -1,8 +1,8 @@
 """Safety monitor: the cars' footprints at their poses → collision and near-miss events, once per episode.
 
 Two footprints (oriented rectangles, :class:`mainframe.config.SafetyConfig`) that overlap are a
-collision; closer than ``near_miss_m`` apart, a near miss: the rules of the simulation report, so
-the live events and a run's report count the same episodes. An episode of a pair starts when its
+collision; closer than ``near_miss_m`` apart, a near miss: the rules of the simulation report
+(which applies them to the true poses, this monitor to the motion capture's). An episode of a pair starts when its
 footprints come closer than ``near_miss_m`` and ends when they are farther than ``near_miss_m +
 clear_margin_m`` (the margin keeps noise at the threshold from producing a stream of events).
 Inside one episode a pair reports at most one near miss and one collision. Pure: poses and time

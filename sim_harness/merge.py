@@ -295,7 +295,7 @@ def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str], pk
         "router": {"listen": [endpoint]},
         "poses": {"source": "sim"},
         "coordinator": {"seed": sc.seed, "roads": dict(car_roads)},
-        # the live monitor with the report's footprints and threshold (the same episodes in both)
+        # the live monitor with the report's footprints and threshold (the same rules in both)
         "safety": {"car_length_m": model.body_length_m, "car_width_m": model.body_width_m, "near_miss_m": NEAR_MISS_M},
     }
     f = _tls_of(pki, "mainframe")
