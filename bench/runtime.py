@@ -54,6 +54,7 @@ def runtime() -> list[Result]:
     ]
 
 
+CAR_BUDGET_US = 0.02 * TICK_US  # issue 13.8: 2 % of one core, per 20 ms tick
 QUOTA_CMD = ("python -m sim_harness.car_in_loop --cars-main 27 --cars-secondary 8 --spacing 0.3 --duration 30 "
              "--cpu-quota 0.1")
 
@@ -83,6 +84,11 @@ def runtime_quota() -> list[Result]:
                        ("other", "the serial reader and other threads")):
         out.append(Result(f"runtime.car_cpu_35_cars_{kind}", free["car_cpu_per_wall_s_by_thread"][kind], "core",
                           0.02, free_cmd, f"{what} (limit: the whole car's budget)"))
+    # the loop thread's CPU by part of the tick (service.profile_cpu: TickCpu), against the whole car's budget
+    for part, us in free["tick_cpu_us"].items():
+        out.append(Result(f"runtime.car_tick_cpu_{part}", us, "us", CAR_BUDGET_US, free_cmd,
+                          "the loop thread's CPU per tick in this part (pi_runtime.service.TickCpu); "
+                          "limit: the whole car's budget per tick, 2 % of one core"))
     out.append(Result("runtime.quota_missed_ticks", capped["missed_ticks"], "ticks", 0.0, QUOTA_CMD,
                       f"of {capped['expected_ticks']} ticks, quota 10 % of a core: throttled in "
                       f"{capped['throttled_periods']} of {capped['periods']} periods; {lag}"))
@@ -92,7 +98,6 @@ def runtime_quota() -> list[Result]:
 
 
 WAKE_CMD = "python -m bench.run runtime_wakeups"
-CAR_BUDGET_US = 0.02 * TICK_US  # issue 13.8: 2 % of one core, per 20 ms tick
 
 
 def _cpu_per_call_us(fn: Callable[[], object], n: int, before: Callable[[], object] | None = None) -> float:

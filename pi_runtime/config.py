@@ -268,6 +268,9 @@ class ServiceConfig:
     # errors loses frames; then a short grace lets the car go on with older telemetry (see run_sim).
     sim_telemetry_grace_s: float = 0.0
     ping_period_s: float = 1.0
+    # the loop thread's CPU time per part of the tick, in telemetry (counters cpu_us_<part>: totals
+    # since start, and cpu_ticks): where a car's CPU goes, for a Pi 3's budget (issue 13.8)
+    profile_cpu: bool = False
 
     def __post_init__(self) -> None:
         _pos(self.rate_hz, "service.rate_hz")

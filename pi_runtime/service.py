@@ -107,6 +107,43 @@ class FirmwareLinkLike(Protocol):
     def stats(self) -> dict[str, int]: ...
 
 
+class TickCpu:
+    """The loop thread's CPU time in each part of the tick (``service.profile_cpu``), summed since the
+    start: ``wait`` is the time between two ticks (the wake-up: the loop sleeps there), ``poll``
+    taking the samples received since the last tick, ``decode`` the information sets the controller
+    wants, ``controller`` its tick (and the subscriptions it asks for), ``link`` the serial writes,
+    ``publish`` the car's Y_i, ``telemetry`` its telemetry. A car's tick runs cold (bench:
+    runtime_wakeups), so only the car's own loop can say what each part costs it; a profiler's
+    samples are too few at 2 % of a core."""
+
+    PARTS = ("wait", "poll", "decode", "controller", "link", "publish", "telemetry")
+
+    def __init__(self, clock_ns: Callable[[], int] = time.thread_time_ns) -> None:
+        self._clock_ns = clock_ns
+        self._ns = dict.fromkeys(self.PARTS, 0)
+        self.ticks = 0
+        self._t = 0
+        self._end: int | None = None
+
+    def start(self) -> None:
+        self._t = self._clock_ns()
+        if self._end is not None:
+            self._ns["wait"] += self._t - self._end
+
+    def mark(self, part: str) -> None:
+        """The time since the last mark (or the start) was spent in ``part``."""
+        t = self._clock_ns()
+        self._ns[part] += t - self._t
+        self._t = t
+
+    def end(self) -> None:
+        self.ticks += 1
+        self._end = self._t
+
+    def counters(self) -> dict[str, int]:
+        return {"cpu_ticks": self.ticks, **{f"cpu_us_{k}": v // 1000 for k, v in self._ns.items()}}
+
+
 class Service:
     """One car's I/O around its :class:`CarController`: Zenoh inputs decoded into small buffers,
     the firmware link, publishing. Construct with a config, a link (or None) and a publish function."""
@@ -148,6 +185,7 @@ class Service:
         self._sim_link_fresh = True
         self._one_way = False  # commands unanswered although telemetry arrives (logged once)
         self.counters: Counter[str] = Counter()  # the I/O's own (publish and serial write failures)
+        self.tick_cpu = TickCpu() if cfg.service.profile_cpu else None
 
     # the controller's state, for tests and tools
     @property
@@ -269,6 +307,9 @@ class Service:
 
     def tick(self, now_s: float) -> TickResult:
         """One control step at time ``now_s`` (wall or simulated): inputs -> controller -> outputs."""
+        cpu = self.tick_cpu
+        if cpu is not None:
+            cpu.start()
         if self.poll is not None:
             try:
                 self.poll()
@@ -282,7 +323,11 @@ class Service:
             infos, self._infos = self._infos, []
             digests, self._digests = self._digests, []
             wanted = self._take_raw_infos(self.controller.info_interest)
+        if cpu is not None:
+            cpu.mark("poll")
         infos.extend(self._decode_infos(wanted))
+        if cpu is not None:
+            cpu.mark("decode")
         before = self.controller.state
         out = self.controller.tick(CarInputs(now_s, self.firmware_status(), poses, infos, queues, fleet, digests))
         interest = self.controller.info_interest
@@ -296,6 +341,8 @@ class Service:
         if out.state != before:
             log.log(logging.INFO if out.state == "running" else logging.WARNING, "%s -> %s%s", before, out.state,
                     f": {self.controller.stop_reason}" if self.controller.stop_reason else "")
+        if cpu is not None:
+            cpu.mark("controller")
         if self.link is not None and self.link.connected:
             try:
                 if out.command is not None:
@@ -305,10 +352,17 @@ class Service:
                     self.link.send_ping()
             except LinkError:
                 self.counters["tx_failed"] += 1
+        if cpu is not None:
+            cpu.mark("link")
         if out.info is not None:
             self._put(z.key_info(self.cfg.id), out.info)
+        if cpu is not None:
+            cpu.mark("publish")
         if out.telemetry_due:
             self.publish_telemetry(now_s)
+        if cpu is not None:
+            cpu.mark("telemetry")
+            cpu.end()
         return TickResult(out.state, out.wheels_mmps, out.compute_s, out.tracking_error_m)
 
     def _take_raw_infos(self, interest: frozenset[str] | None) -> list[tuple[str, Any]]:
@@ -369,6 +423,8 @@ class Service:
                 counters[f"zenoh_{name}_rejected_{kind}"] = int(n)
         if self.link is not None:
             counters.update(self.link.stats())
+        if self.tick_cpu is not None:
+            counters.update(self.tick_cpu.counters())
         tel = self.controller.telemetry(now_s, counters, SW_VERSION)
         if self.expected_build_id is None:
             return tel

@@ -207,7 +207,8 @@ def _car_toml(sc: Scenario, car: ExternalCar, controller: str, endpoint: str) ->
         "serial": {"port": car.firmware.port},
         "zenoh": {"connect": [endpoint]},
         "map": {"name": sc.map_name, "road": car.road, "lane": 0, "start_station_m": float(car.start_station_m)},
-        "service": {"clock": "wall", "controller": controller, "rate_hz": sc.control_hz},
+        # profile_cpu: the loop thread's CPU by part of the tick, in its telemetry (car_in_loop's tick_cpu_us)
+        "service": {"clock": "wall", "controller": controller, "rate_hz": sc.control_hz, "profile_cpu": True},
     }
     sc.car_config(car.car_id, **own)  # refuse a bad configuration here, not in the car process
     return deep_merge(copy.deepcopy(sc.car), {"id": car.car_id, **own})
@@ -436,8 +437,20 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
         "engine_lag_p50_ms": round(1e3 * _pct(lags, 0.5), 2), "engine_lag_p99_ms": round(1e3 * _pct(lags, 0.99), 2),
         "engine_lag_max_ms": round(1e3 * max(lags, default=0.0), 2),
         "decode_rejected": inbox.stats.rejected_total,
+        # the loop thread's CPU per tick by part of the tick (pi_runtime.service.TickCpu), over the window
+        "tick_cpu_us": _tick_cpu_us(base, counters),
     }
     return {"t_end": t, "steps": step, "loop_wall_s": time.time() - wall0, "car_in_loop": info}
+
+
+def _tick_cpu_us(base: dict[str, int], last: dict[str, int]) -> dict[str, float]:
+    """Mean CPU microseconds per tick of each part between two telemetry counters (and their sum)."""
+    ticks = last.get("cpu_ticks", 0) - base.get("cpu_ticks", 0)
+    if ticks <= 0:
+        return {}
+    parts = {k.removeprefix("cpu_us_"): round((v - base.get(k, 0)) / ticks, 1)
+             for k, v in last.items() if k.startswith("cpu_us_")}
+    return {**parts, "total": round(sum(parts.values()), 1)}
 
 
 def _pct(xs: list[float], q: float) -> float:

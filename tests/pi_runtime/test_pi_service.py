@@ -285,3 +285,34 @@ def test_that_a_failed_subscription_change_is_counted_and_tried_again_next_tick(
     assert calls == [None, None] and w.svc.counters["interest_update_failed"] == 1
     w.step()
     assert len(calls) == 2  # told once it worked: not again while the interest is unchanged
+
+
+def test_that_tick_cpu_gives_each_part_the_time_since_the_previous_mark() -> None:
+    from pi_runtime.service import TickCpu
+
+    now = [0]
+    cpu = TickCpu(clock_ns=lambda: now[0])
+    parts = TickCpu.PARTS[1:]  # all but "wait"
+    for start_us in (0, 1000):  # two ticks, starting 1 ms apart: part k of the tick takes k us
+        now[0] = start_us * 1000
+        cpu.start()
+        for k, part in enumerate(parts, start=1):
+            now[0] += k * 1000
+            cpu.mark(part)
+        cpu.end()
+    c = cpu.counters()
+    assert c["cpu_ticks"] == 2
+    assert [c[f"cpu_us_{p}"] for p in parts] == [2 * k for k in range(1, len(parts) + 1)]
+    assert c["cpu_us_wait"] == 1000 - sum(range(1, len(parts) + 1))  # from the first tick's end to the second's start
+
+
+def test_that_a_car_reports_its_ticks_cpu_only_when_asked() -> None:
+    w = started_world()
+    assert not any(k.startswith("cpu_") for k in w.svc.telemetry(w.t).counters)
+    cfg = config_from_dict({"id": "c1", "map": {"road": "main"}, "service": {"profile_cpu": True}})
+    w.svc = Service(cfg, w.link, publish=lambda k, b: w.out.append((k, b)))  # type: ignore[arg-type]
+    for _ in range(20):
+        w.step()
+    counters = w.svc.telemetry(w.t).counters
+    assert counters["cpu_ticks"] == 20
+    assert counters["cpu_us_controller"] > 0 and all(counters[f"cpu_us_{p}"] >= 0 for p in ("poll", "link"))

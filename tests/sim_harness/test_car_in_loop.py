@@ -49,6 +49,12 @@ def test_that_the_real_car_drives_among_the_engines_cars_under_a_cpu_quota(tmp_p
     assert info["car_state"] == "running", info["car_stop_reason"]
     assert info["ticks"] > 0 and info["car_cpu_s"] > 0
     assert info["periods"] > 0  # the process ran inside the quota's cgroup
+    # where the loop thread's CPU went, by part of the tick: every part, and no more than the process used
+    from pi_runtime.service import TickCpu
+
+    parts = info["tick_cpu_us"]
+    assert set(parts) == {*TickCpu.PARTS, "total"} and parts["controller"] > 0
+    assert 0 < parts["total"] * info["ticks"] / 1e6 <= info["car_cpu_s"]
     m1 = next(v for v in rep["vehicles"] if v["id"] == "m1")
     assert m1["t0"] is not None  # it entered the control zone (it starts 0.35 m before it) ...
     assert m1["queue_index"] == 1  # ... got its identity from the mainframe core: its InfoSets crossed
