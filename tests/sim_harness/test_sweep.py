@@ -373,9 +373,10 @@ def test_that_an_interrupted_sweep_keeps_the_scenarios_every_controller_finished
 
 @pytest.mark.slow
 def test_that_the_default_time_cap_lets_a_long_slow_queue_finish() -> None:
-    """Run 427 of the default sweep (22 main-road cars behind a slow entry) merged every car at
-    ~109.1 s, after its former cap of 109.4 s had ended it as "not all merged" with 0 stalls: the
-    cap must leave room for the seed's slow queue, or a sweep reports a working run as failing."""
+    """Run 427 of the default sweep (22 main-road cars behind a slow entry): its former cap of
+    109.4 s ended it as "not all merged" with 0 stalls, the queue still moving (its last car merges
+    at 109.1 s and the run's goal comes after that). The cap must leave room for the seed's slow
+    queue, or a sweep reports a working run as failing."""
     draw = generate(load_ranges(), 427)
     assert draw.scenario.main.cars == 22
     res = sweep.run_task(Task(427, "optimal", ENGINE, draw.scenario))
