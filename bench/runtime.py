@@ -79,11 +79,17 @@ def runtime_quota() -> list[Result]:
     out.append(Result("runtime.car_cpu_35_cars", free["car_cpu_per_wall_s"], "core", 0.02, free_cmd,
                       f"one car process, 35 cars, {free['measured_wall_s']} s wall; {lag}"))
     # where it goes: the loop's thread (the tick, the Zenoh samples it takes, publishing, serial writes),
-    # Zenoh's own threads (receive, transmit, application pools), the rest (the serial reader thread)
-    for kind, what in (("main", "the car's loop thread"), ("zenoh", "Zenoh's runtime threads"),
-                       ("other", "the serial reader and other threads")):
+    # Zenoh's runtime (its pools handed over to one thread), the rest (the serial reader thread, which
+    # steps back while the loop reads the port; Zenoh's lease watchdog)
+    for kind, what in (("main", "the car's loop thread (it reads the serial port too)"),
+                       ("zenoh", "Zenoh's runtime thread"), ("other", "the serial reader and other threads")):
         out.append(Result(f"runtime.car_cpu_35_cars_{kind}", free["car_cpu_per_wall_s_by_thread"][kind], "core",
                           0.02, free_cmd, f"{what} (limit: the whole car's budget)"))
+    # how often each kind of thread was woken: each wake-up costs CPU here whatever the thread does
+    for kind, per_s in free["car_wakeups_per_s_by_thread"].items():
+        out.append(Result(f"runtime.car_wakeups_per_s_{kind}", per_s, "1/s", 0.0, free_cmd,
+                          "voluntary context switches a second of these threads (no limit: the 50 Hz loop "
+                          "wakes at least 50 times)"))
     # the loop thread's CPU by part of the tick (service.profile_cpu: TickCpu), against the whole car's budget
     for part, us in free["tick_cpu_us"].items():
         out.append(Result(f"runtime.car_tick_cpu_{part}", us, "us", CAR_BUDGET_US, free_cmd,

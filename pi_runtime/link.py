@@ -9,6 +9,16 @@ it reappears, then handshakes again. Commands carry a sequence number; ``command
 ack/nack with a timeout, ``send()`` fires and tracks the outcome in counters. ``ping()`` measures
 the round trip. The port is behind the :class:`SerialTransport` protocol so tests use a pty.
 
+A car's loop reads the port itself once connected: :meth:`FirmwareLink.pump` at the start of each
+tick takes what has arrived without blocking, and the reader thread steps back while the pumps
+keep coming (about 100 frames a second woke that thread on its own: a fifth of a car's CPU on a
+VM, where each wake-up costs more than the frame's decoding). The reader thread takes the port
+over again for the handshake, for a blocking wait (``command()``, ``ping()``: they wake it) and
+when the pumps stop for :data:`PUMP_HANDOVER_S`. A frame is stamped when it is read, so while the
+loop pumps, the round trip of the tick's pings (``link_rtt_us``), ``ack_latency_ms_last`` and the
+telemetry's age include the wait for the next tick (up to one period); ``ping()`` measures the
+line itself.
+
 Wheel calibration (``[calibration]``, ``udssc calibrate``) goes to the firmware in ``configure_wheels``
 (0x07): :func:`handshake_messages` is the handshake's sequence for a car config (also for the
 in-process engine's link). A firmware that predates 0x07 answers nack ``unknown_type``: the link is
@@ -26,7 +36,7 @@ import select
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -90,8 +100,9 @@ def handshake_messages(cfg: CarConfig) -> list[Configure | ConfigureWheels]:
 class SerialTransport(Protocol):
     """What the link needs from a port: blocking read with a short timeout, write, close."""
 
-    def read(self, max_bytes: int) -> bytes:
-        """Up to max_bytes; b"" on timeout; raises OSError when the device is gone."""
+    def read(self, max_bytes: int, timeout_s: float | None = None) -> bytes:
+        """Up to max_bytes, waiting at most ``timeout_s`` (None: the port's own timeout; 0: what has
+        arrived already); b"" on timeout; raises OSError when the device is gone."""
         ...
 
     def write(self, data: bytes) -> int: ...
@@ -109,14 +120,14 @@ class PySerialTransport:
         self._ser = serial.Serial(port, baud, timeout=timeout_s, write_timeout=0.2, exclusive=True)
         self._timeout_s = timeout_s
 
-    def read(self, max_bytes: int) -> bytes:
+    def read(self, max_bytes: int, timeout_s: float | None = None) -> bytes:
         """What has arrived, up to max_bytes, in one select and one read of the descriptor (pyserial's
         read of one byte, then of ``in_waiting``, took two of each and its own Python per frame: a
         fifth of the car's CPU at 100 frames a second). Readable but empty is a device gone, as in
         pyserial."""
         try:
             fd = self._ser.fileno()
-            if not select.select([fd], [], [], self._timeout_s)[0]:
+            if not select.select([fd], [], [], self._timeout_s if timeout_s is None else timeout_s)[0]:
                 return b""
             data = os.read(fd, max(1, max_bytes))
         except (InterruptedError, BlockingIOError):  # a signal, or a byte another reader took: nothing yet
@@ -183,11 +194,19 @@ class LinkParams:
     wheels: ConfigureWheels | None = None  # sent after Configure in every handshake (None: not sent)
 
 
+# the loop's pumps (FirmwareLink.pump) keep the reader thread off the port; it takes the port over
+# again when none came for this long (the loop stalled or ended)
+PUMP_HANDOVER_S = 0.1
+PUMP_READ_BYTES = 256
+
+
 @dataclass
 class _Pending:
+    """An acked command awaiting its reply (set under the link's condition, which waiters wait on:
+    no Event per command, 50 a second)."""
+
     type_id: int
     sent_s: float
-    event: threading.Event
     result: Ack | Nack | None = None
 
 
@@ -228,6 +247,10 @@ class FirmwareLink:
         # the Pi corrects); None: none sent on this connection
         self.wheels_in_firmware: bool | None = None
         self._unanswered_since_s: float | None = None  # first acked command/ping sent since the last reply
+        self._rx_lock = threading.Lock()  # one reader of the port at a time: the reader thread or pump()
+        self._pumped_s = -float("inf")  # time.monotonic() of the last pump()
+        self._waiters = 0  # blocking waits for a reply: they need the reader thread on the port
+        self._reader_wake = threading.Event()  # the reader thread must look again (state, waiters, stop)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -242,6 +265,7 @@ class FirmwareLink:
 
     def close(self) -> None:
         self._stop.set()
+        self._reader_wake.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self._drop_transport()
@@ -365,7 +389,7 @@ class FirmwareLink:
                         old = self._pending.pop(seq, None)
                         if old is not None and old.result is None:
                             self.counters["ack_lost"] += 1
-                        pending = self._pending[seq] = _Pending(msg.ID, self._clock(), threading.Event())
+                        pending = self._pending[seq] = _Pending(msg.ID, self._clock())
                 frames += encode_frame(msg, seq)
                 out.append((seq, pending))
             try:
@@ -399,11 +423,28 @@ class FirmwareLink:
     def _await(self, msg: Any, seq: int, pending: _Pending | None, timeout_s: float | None) -> Ack | Nack:
         if pending is None:
             raise LinkError(f"{msg.NAME} is not acknowledged by the protocol")
-        if not pending.event.wait(self.params.ack_timeout_s if timeout_s is None else timeout_s):
-            self.counters["ack_timeout"] += 1
-            raise LinkTimeout(f"no ack for {msg.NAME} seq {seq}")
-        assert pending.result is not None
-        return pending.result
+        deadline = time.monotonic() + (self.params.ack_timeout_s if timeout_s is None else timeout_s)
+        with self._reader_needed(), self._cond:
+            while pending.result is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.counters["ack_timeout"] += 1
+                    raise LinkTimeout(f"no ack for {msg.NAME} seq {seq}")
+                self._cond.wait(left)
+            return pending.result
+
+    @contextlib.contextmanager
+    def _reader_needed(self) -> Iterator[None]:
+        """While a blocking wait runs, the reader thread reads the port (the loop's pumps may be too
+        slow for it, or may have stopped: the shutdown's stop_motors is sent after the loop ends)."""
+        with self._lock:
+            self._waiters += 1
+        self._reader_wake.set()
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._waiters -= 1
 
     def set_wheels(self, msg: ConfigureWheels, timeout_s: float | None = None) -> bool | None:
         """Make ``msg`` the wheel calibration of every handshake from now on and, when the link is
@@ -452,7 +493,7 @@ class FirmwareLink:
         """Round-trip time of a ping/pong in seconds; raises LinkTimeout."""
         token = self.send_ping()
         deadline = time.monotonic() + timeout_s
-        with self._cond:
+        with self._reader_needed(), self._cond:
             while token in self._pings:
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -516,15 +557,51 @@ class FirmwareLink:
         handshake = threading.Thread(target=self._handshake, name="firmware-handshake", daemon=True)
         handshake.start()
         while not self._stop.is_set() and self.state in ("handshake", "connected"):
-            data = transport.read(256)
-            if not data:
+            self._reader_wake.clear()  # (before the test: a wake-up set after it ends the wait at once)
+            if self._pumped():
+                self._reader_wake.wait(PUMP_HANDOVER_S)
                 continue
-            for dec in self.decoder.feed(data):
-                self._dispatch(dec.msg)
-            err = self.decoder.last_error
-            if isinstance(err, UnsupportedVersion) and self.state == "handshake":
-                self._incompatible(err.got, None)
+            with self._rx_lock:
+                data = transport.read(PUMP_READ_BYTES)
+                if data:
+                    self._feed(data)
         handshake.join(timeout=0.1)
+
+    def _pumped(self) -> bool:
+        """The loop reads the port: connected, pumped within PUMP_HANDOVER_S, no blocking wait."""
+        return (self.state == "connected" and self._waiters == 0
+                and time.monotonic() - self._pumped_s < PUMP_HANDOVER_S)
+
+    def _feed(self, data: bytes) -> None:
+        """Decode and dispatch bytes read from the port (under _rx_lock: frames stay in order)."""
+        for dec in self.decoder.feed(data):
+            self._dispatch(dec.msg)
+        err = self.decoder.last_error
+        if isinstance(err, UnsupportedVersion) and self.state == "handshake":
+            self._incompatible(err.got, None)
+
+    def pump(self) -> None:
+        """Read and dispatch, on the caller's thread and without blocking, what the firmware sent
+        since the last call (a car's loop, at the start of each tick: telemetry and replies are then
+        as fresh as the reader thread would have made them, and that thread is not woken for each
+        frame). Only while connected; a port that fails here is lost as in the reader thread."""
+        self._pumped_s = time.monotonic()
+        transport = self._transport
+        if transport is None or self.state != "connected" or not self._rx_lock.acquire(blocking=False):
+            return  # (the reader thread holds the port: it reads meanwhile)
+        try:
+            while True:
+                data = transport.read(PUMP_READ_BYTES, 0.0)
+                if not data:
+                    break
+                self._feed(data)
+                if len(data) < PUMP_READ_BYTES:
+                    break
+        except (OSError, ValueError, TypeError) as exc:
+            self.counters["pump_failed"] += 1
+            self._lost(f"port gone: {exc}", transport)
+        finally:
+            self._rx_lock.release()
 
     def _handshake(self) -> None:
         attempt = 0
@@ -645,8 +722,7 @@ class FirmwareLink:
                 if pending is None:
                     self.counters["unexpected_ack"] += 1
                 else:
-                    pending.result = msg
-                    pending.event.set()
+                    pending.result = msg  # (its waiter wakes on the notify_all below)
                     self.counters["ack_latency_ms_last"] = round((now - pending.sent_s) * 1000)
             elif isinstance(msg, Pong):
                 sent = self._pings.pop(msg.token, None)
@@ -670,6 +746,7 @@ class FirmwareLink:
             if state != "connected":
                 self.connected_event.clear()
             self._cond.notify_all()
+        self._reader_wake.set()
 
     def _drop_transport(self, only: SerialTransport | None = None) -> None:
         """Close the transport (``only``: if it is still that one, so a late writer whose port
@@ -689,6 +766,7 @@ class FirmwareLink:
                 self.state = "connecting"
                 self.connected_event.clear()
                 self._cond.notify_all()
+        self._reader_wake.set()
         if was_up:
             log.warning("firmware link lost: %s", why)
         self._drop_transport(transport)

@@ -110,8 +110,9 @@ class FirmwareLinkLike(Protocol):
 class TickCpu:
     """The loop thread's CPU time in each part of the tick (``service.profile_cpu``), summed since the
     start: ``wait`` is the time between two ticks (the wake-up: the loop sleeps there), ``poll``
-    taking the samples received since the last tick, ``decode`` the information sets the controller
-    wants, ``controller`` its tick (and the subscriptions it asks for), ``link`` the serial writes,
+    taking the samples received since the last tick (and on the wall clock the firmware's frames),
+    ``decode`` the information sets the controller wants, ``controller`` its tick (and the
+    subscriptions it asks for), ``link`` the serial writes,
     ``publish`` the car's Y_i, ``telemetry`` its telemetry. A car's tick runs cold (bench:
     runtime_wakeups), so only the car's own loop can say what each part costs it; a profiler's
     samples are too few at 2 % of a core."""
@@ -180,6 +181,9 @@ class Service:
         # called at the start of every tick, on the tick's thread, before the buffers are taken (ZenohIO,
         # wall clock: hands over the samples received since the last tick; None: inputs come by callbacks)
         self.poll: Callable[[], None] | None = None
+        # the link's pump (FirmwareLink.pump): on the wall clock the tick reads the serial port itself
+        # (run_wall sets it when the link has one; in lockstep the link's reader thread reads it)
+        self.pump_link: Callable[[], None] | None = None
         self.sim_clocks: queue.Queue[z.SimClock] = queue.Queue()
         self._last_ping_t = -math.inf
         self._sim_link_fresh = True
@@ -310,6 +314,8 @@ class Service:
         cpu = self.tick_cpu
         if cpu is not None:
             cpu.start()
+        if self.pump_link is not None:
+            self.pump_link()
         if self.poll is not None:
             try:
                 self.poll()
@@ -448,6 +454,8 @@ class Service:
         wd = watchdog_period_s()
         last_wd = -math.inf
         next_t = time.monotonic()
+        # the tick reads the firmware's frames itself (a link without a pump reads on its own thread)
+        self.pump_link = getattr(self.link, "pump", None)
         notify("READY=1\nSTATUS=running")
         while not stop.is_set():
             self.tick(self.clock())
@@ -465,6 +473,7 @@ class Service:
                 # cost 76 us of CPU a tick against 45 for a sleep (bench: runtime_wakeups); a stop set meanwhile
                 # (a signal, another thread) is seen at most one period later
                 time.sleep(delay)
+        self.pump_link = None  # (the shutdown's stop_motors waits on the link's own reader)
 
     def run_sim(self, stop: threading.Event, publish_ready: Callable[[z.SimReady], None]) -> None:
         """Lockstep: one tick per SimClock on KEY_SIM_CLOCK_CARS, answered by SimReady."""
@@ -545,11 +554,14 @@ class Service:
 
 
 # Zenoh's runtimes in a car process (the ZENOH_RUNTIME environment variable, read when the first session
-# opens: for `udssc car` to set, unless it is set, before it opens one): one worker thread in each pool. A
-# car's session carries a few hundred small samples a second; with the default pools every sample
-# woke threads of two pools on two cores, which cost more than receiving it (a subscriber of 286
-# samples a second: 0.032 of a core with the default pools, 0.020 with these, on this machine)
-CAR_ZENOH_RUNTIME = "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1))"
+# opens: for `udssc car` to set, unless it is set, before it opens one): every pool handed over to the
+# application pool, of one worker thread. A car's session carries a few hundred small samples a second,
+# and every thread woken costs CPU on its own: with the default pools every sample woke threads of two
+# pools on two cores (a subscriber of 286 samples a second: 0.032 of a core, 0.020 with one worker per
+# pool); with one thread for all, the car's Zenoh threads used 0.015-0.016 of a core against 0.017-0.020
+# with one worker per pool, among 35 cars (sim_harness.car_in_loop)
+CAR_ZENOH_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app), "
+                     "app: (worker_threads: 1))")
 
 # what a polled subscription (wall clock) keeps between two ticks: what the Service's buffers keep
 # (poses 64, fleet commands 16, the newest two information sets of one car); every car's information

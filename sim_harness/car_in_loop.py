@@ -146,18 +146,41 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
     """CPU seconds so far of a process's threads by kind: ``main`` (the car's loop), ``zenoh`` (the
     Rust runtime's pools: receive, transmit, application, network, acceptor) and ``other`` (the
     serial reader thread, the handshake, Zenoh's watchdog): where a car's CPU goes."""
-    out = {"main": 0.0, "zenoh": 0.0, "other": 0.0}
+    return by_kind(threads_now(pid))[0]
+
+
+def threads_now(pid: int) -> dict[int, tuple[str, float, int]]:
+    """Each live thread of a process: (kind, CPU seconds so far, voluntary context switches so far).
+    A voluntary switch is a sleep the thread was woken from: on a VM every wake-up costs tens of
+    microseconds of CPU whatever the thread then does (bench: runtime_wakeups)."""
+    out: dict[int, tuple[str, float, int]] = {}
     tick = os.sysconf("SC_CLK_TCK")
     with contextlib.suppress(OSError):
         for tid in os.listdir(f"/proc/{pid}/task"):
             try:
                 fields = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
                 comm = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+                status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
             except OSError:  # the thread ended meanwhile
                 continue
             kind = "main" if int(tid) == pid else "zenoh" if _ZENOH_THREAD.fullmatch(comm) else "other"
-            out[kind] += (int(fields[11]) + int(fields[12])) / tick
+            switches = next((int(line.split()[1]) for line in status.splitlines()
+                             if line.startswith("voluntary_ctxt_switches:")), 0)
+            out[int(tid)] = (kind, (int(fields[11]) + int(fields[12])) / tick, switches)
     return out
+
+
+def by_kind(after: dict[int, tuple[str, float, int]], before: dict[int, tuple[str, float, int]] | None = None
+            ) -> tuple[dict[str, float], dict[str, int]]:
+    """CPU seconds and wake-ups by thread kind from :func:`threads_now` (since ``before``: a thread
+    started in between counts whole, one that ended is missing, a few clock ticks at most)."""
+    cpu = {"main": 0.0, "zenoh": 0.0, "other": 0.0}
+    wakeups = dict.fromkeys(cpu, 0)
+    for tid, (kind, cpu_s, switches) in after.items():
+        _, cpu0, switches0 = (before or {}).get(tid, (kind, 0.0, 0))
+        cpu[kind] += cpu_s - cpu0
+        wakeups[kind] += switches - switches0
+    return cpu, wakeups
 
 
 # ---------------------------------------------------------------------- the bridge to the real car
@@ -335,7 +358,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
     start_step: int | None = None
     lags: list[float] = []
     cpu0 = tel0 = None
-    threads0: dict[str, float] = {}
+    threads0: dict[int, tuple[str, float, int]] = {}
     cpu_t0 = 0.0
     quota0: dict[str, int] = {}
     step = 0
@@ -386,7 +409,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
             fleet = (z.FleetCommand("start", t, "scenario start", sc.name),)
             put(z.key_fleet_cmd(None), shift_times(fleet[0], offset))
             cpu0, cpu_t0, quota0 = process_cpu_s(proc.pid), time.time(), quota.stat() if quota else {}
-            threads0 = thread_cpu_s(proc.pid)
+            threads0 = threads_now(proc.pid)
             tel0 = tel
         if start_step is None and t > start_timeout_s:
             raise CarInLoopError(f"car {ext.car_id} not ready after {start_timeout_s:.0f} s (telemetry: "
@@ -413,7 +436,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
             time.sleep(-lag)
     wall_s = time.time() - cpu_t0
     cpu_s = process_cpu_s(proc.pid) - (cpu0 or 0.0)
-    threads1 = thread_cpu_s(proc.pid)
+    thread_cpu, thread_wakeups = by_kind(threads_now(proc.pid), threads0)
     tel = inbox.last_telemetry
     counters = dict(tel.counters) if tel is not None else {}
     base = dict(tel0.counters) if tel0 is not None else {}
@@ -424,8 +447,8 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
         "measured_wall_s": round(wall_s, 3), "car_cpu_s": round(cpu_s, 3),
         "car_cpu_per_wall_s": round(cpu_s / max(wall_s, 1e-9), 4),
         # by thread (threads that ended during the run are missing: a few clock ticks at most)
-        "car_cpu_per_wall_s_by_thread": {k: round((threads1[k] - threads0.get(k, 0.0)) / max(wall_s, 1e-9), 4)
-                                         for k in threads1},
+        "car_cpu_per_wall_s_by_thread": {k: round(v / max(wall_s, 1e-9), 4) for k, v in thread_cpu.items()},
+        "car_wakeups_per_s_by_thread": {k: round(v / max(wall_s, 1e-9), 1) for k, v in thread_wakeups.items()},
         "ticks": ticks, "expected_ticks": round(wall_s * sc.control_hz),
         "missed_ticks": counters.get("overruns", 0) - base.get("overruns", 0),
         "tick_compute_us_p50": counters.get("tick_compute_us_p50"),

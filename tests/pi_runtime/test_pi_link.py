@@ -7,6 +7,7 @@ import errno
 import os
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -139,8 +140,8 @@ class _WriteFails:
         self.inner = PySerialTransport(port)
         self.broken = broken
 
-    def read(self, max_bytes: int) -> bytes:
-        return self.inner.read(max_bytes)
+    def read(self, max_bytes: int, timeout_s: float | None = None) -> bytes:
+        return self.inner.read(max_bytes, timeout_s)
 
     def write(self, data: bytes) -> int:
         if self.broken.is_set():
@@ -238,6 +239,96 @@ def test_that_the_service_stops_a_car_whose_commands_go_unanswered(fake: FakeFir
             time.sleep(0.02)
         assert not svc.link_ok() and link.telemetry_age_s() < cfg.serial.link_timeout_s
         assert svc.counters["link_one_way"] == 1
+
+
+class _CountingReads:
+    """A real pty transport counting, by thread, the reads that returned bytes."""
+
+    def __init__(self, port: str) -> None:
+        self.inner = PySerialTransport(port)
+        self.reads: Counter[str] = Counter()
+
+    def read(self, max_bytes: int, timeout_s: float | None = None) -> bytes:
+        data = self.inner.read(max_bytes, timeout_s)
+        if data:
+            self.reads[threading.current_thread().name] += 1
+        return data
+
+    def write(self, data: bytes) -> int:
+        return self.inner.write(data)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def test_that_while_the_loop_pumps_the_reader_thread_stays_off_the_port(fake: FakeFirmware) -> None:
+    """The car's loop reads the port at each tick (pump): no frame wakes the reader thread, each
+    frame is there at the next tick, and a blocking command or the end of the pumps hands the port
+    back to the reader thread."""
+    made: list[_CountingReads] = []
+
+    def opener() -> _CountingReads:
+        made.append(_CountingReads(fake.port))
+        return made[-1]
+
+    link = FirmwareLink(opener, PARAMS)
+    link.start()
+    try:
+        assert link.wait_connected(5.0)
+        for _ in range(10):  # the reader thread's current read ends; it sees the pumps and steps back
+            link.pump()
+            time.sleep(0.02)
+        reads = made[-1].reads
+        thread_before, loop_before = reads["firmware-link"], reads["MainThread"]
+        at_next_tick = 0
+        for k in range(25):
+            fake.send_telemetry(1000 + 20 * k, 10, 20)
+            time.sleep(0.02)
+            link.pump()
+            tel = link.telemetry
+            at_next_tick += tel is not None and tel.fw_time_ms == 1000 + 20 * k
+        assert reads["firmware-link"] == thread_before
+        assert reads["MainThread"] - loop_before >= 20 and at_next_tick >= 20
+        assert link.connected and link.counters["rx_telemetry"] >= 25
+        # a blocking command between two pumps: the reader thread takes the port for its reply
+        link.pump()
+        assert isinstance(link.command(SetWheelSpeeds(30, 30), timeout_s=1.0), Ack)
+        # the pumps stop (the loop ended): the reader thread reads again
+        time.sleep(0.2)
+        fake.send_telemetry(5000)
+        assert link.wait_fw_time(5000, 1.0) is not None
+        assert reads["firmware-link"] > thread_before
+    finally:
+        link.close()
+
+
+def test_that_a_port_failing_under_the_pump_is_lost_and_reconnects(fake: FakeFirmware) -> None:
+    broken = threading.Event()
+
+    class _ReadFails(_CountingReads):
+        def read(self, max_bytes: int, timeout_s: float | None = None) -> bytes:
+            if broken.is_set() and threading.current_thread().name == "MainThread":
+                broken.clear()
+                raise OSError(errno.EIO, "Input/output error")
+            return super().read(max_bytes, timeout_s)
+
+    link = FirmwareLink(lambda: _ReadFails(fake.port), PARAMS)
+    link.start()
+    try:
+        assert link.wait_connected(5.0)
+        for _ in range(5):
+            link.pump()
+            time.sleep(0.02)
+        broken.set()
+        fake.send_telemetry(100)
+        time.sleep(0.02)
+        link.pump()
+        assert link.counters["pump_failed"] == 1 and link.counters["disconnects"] == 1
+        assert not link.connected
+        assert link.wait_connected(5.0)  # re-opened by the reader thread, handshake again
+        assert link.counters["handshakes"] == 2
+    finally:
+        assert _returns_within(link.close, 5.0), "close() hung"
 
 
 def test_that_in_lockstep_a_hello_retry_the_simulator_has_not_delivered_does_not_stall_the_step() -> None:

@@ -1,4 +1,4 @@
-"""thread_cpu_s: a car's CPU split by thread kind (main loop, Zenoh's pools, the rest)."""
+"""thread_cpu_s, thread_wakeups: a car's CPU and wake-ups split by thread kind (main loop, Zenoh's pools, the rest)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import time
 import zenoh
 
 from protocol import zenoh_v1 as z
-from sim_harness.car_in_loop import process_cpu_s, thread_cpu_s
+from sim_harness.car_in_loop import by_kind, process_cpu_s, thread_cpu_s, threads_now
 
 
 def _spin(seconds: float, done: threading.Event | None = None, release: threading.Event | None = None) -> None:
@@ -39,3 +39,24 @@ def test_that_a_threads_cpu_is_counted_under_its_kind() -> None:
     # no CPU is counted twice: the kinds never add up to more than the process used (less is possible: a
     # thread of an earlier test that ended in between leaves /proc, and its CPU leaves the sum)
     assert sum(counted.values()) - sum(before.values()) <= process_after - process_before + 0.05
+
+
+def test_that_a_threads_wakeups_are_counted_under_its_kind() -> None:
+    pid = os.getpid()
+    before = threads_now(pid)
+    stop = threading.Event()
+
+    def sleeper() -> None:  # woken 20 times: each sleep is a voluntary context switch
+        for _ in range(20):
+            time.sleep(0.002)
+        stop.wait(10.0)  # alive until counted
+
+    worker = threading.Thread(target=sleeper)
+    worker.start()
+    for _ in range(30):
+        time.sleep(0.002)
+    time.sleep(0.1)
+    _, wakeups = by_kind(threads_now(pid), before)
+    stop.set()
+    worker.join()
+    assert wakeups["main"] >= 30 and wakeups["other"] >= 20
