@@ -63,7 +63,9 @@ QUOTA_CMD = ("python -m sim_harness.car_in_loop --cars-main 27 --cars-secondary 
 def runtime_quota() -> list[Result]:
     """Issue 13.8: one real car process on the wall clock inside a 35-car simulation, once without
     and once under a CPU quota of 10 % of one core (a Pi 3 core's budget, roughly): its CPU per
-    second (target 2 % of one core here), and the 20 ms ticks it missed under the quota (floor 0)."""
+    second (target 2 % of one core here), and the 20 ms ticks it missed under the quota (floor 0).
+    A third, shorter run with ``service.profile_cpu`` splits the loop thread's tick into its parts
+    (the profiling's own clock readings cost about 4 % of the tick: not in the first two)."""
     from sim_harness.car_in_loop import run_car_in_loop
     from sim_harness.scenario import load_scenario
 
@@ -74,6 +76,8 @@ def runtime_quota() -> list[Result]:
                                duration_s=30.0)["car_in_loop"]
         capped = run_car_in_loop(sc, car_id="m1", controller="optimal", out_dir=Path(tmp) / "quota",
                                  duration_s=30.0, cpu_quota=0.1)["car_in_loop"]
+        profiled = run_car_in_loop(sc, car_id="m1", controller="optimal", out_dir=Path(tmp) / "profiled",
+                                   duration_s=15.0, profile_cpu=True)["car_in_loop"]
     lag = f"engine lag p99 {free['engine_lag_p99_ms']} / {capped['engine_lag_p99_ms']} ms"
     free_cmd = QUOTA_CMD.replace(" --cpu-quota 0.1", "")
     out.append(Result("runtime.car_cpu_35_cars", free["car_cpu_per_wall_s"], "core", 0.02, free_cmd,
@@ -91,8 +95,9 @@ def runtime_quota() -> list[Result]:
                           "voluntary context switches a second of these threads (no limit: the 50 Hz loop "
                           "wakes at least 50 times)"))
     # the loop thread's CPU by part of the tick (service.profile_cpu: TickCpu), against the whole car's budget
-    for part, us in free["tick_cpu_us"].items():
-        out.append(Result(f"runtime.car_tick_cpu_{part}", us, "us", CAR_BUDGET_US, free_cmd,
+    profile_cmd = free_cmd.replace("--duration 30", "--duration 15 --profile-cpu")
+    for part, us in profiled["tick_cpu_us"].items():
+        out.append(Result(f"runtime.car_tick_cpu_{part}", us, "us", CAR_BUDGET_US, profile_cmd,
                           "the loop thread's CPU per tick in this part (pi_runtime.service.TickCpu); "
                           "limit: the whole car's budget per tick, 2 % of one core"))
     out.append(Result("runtime.quota_missed_ticks", capped["missed_ticks"], "ticks", 0.0, QUOTA_CMD,

@@ -124,7 +124,8 @@ class PySerialTransport:
         """What has arrived, up to max_bytes, in one select and one read of the descriptor (pyserial's
         read of one byte, then of ``in_waiting``, took two of each and its own Python per frame: a
         fifth of the car's CPU at 100 frames a second). Readable but empty is a device gone, as in
-        pyserial."""
+        pyserial (the select stays when ``timeout_s`` is 0: pyserial sets VMIN = VTIME = 0, so a
+        read of nothing returns b"" as a vanished device does)."""
         try:
             fd = self._ser.fileno()
             if not select.select([fd], [], [], self._timeout_s if timeout_s is None else timeout_s)[0]:

@@ -745,6 +745,10 @@ def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # no shared memory: the testbed's sessions cross machines (every car is its own Pi), where it cannot
+    # work, and it costs each process a watchdog thread woken 20 times a second (a car: 30 wake-ups a
+    # second of its threads outside the loop and Zenoh's runtime without it, 10 with it off)
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:

@@ -225,13 +225,14 @@ class ExternalCar:
     published: list[z.InfoSet] = field(default_factory=list)
 
 
-def _car_toml(sc: Scenario, car: ExternalCar, controller: str, endpoint: str) -> dict:
+def _car_toml(sc: Scenario, car: ExternalCar, controller: str, endpoint: str, profile_cpu: bool) -> dict:
     own: dict[str, Any] = {
         "serial": {"port": car.firmware.port},
         "zenoh": {"connect": [endpoint]},
         "map": {"name": sc.map_name, "road": car.road, "lane": 0, "start_station_m": float(car.start_station_m)},
-        # profile_cpu: the loop thread's CPU by part of the tick, in its telemetry (car_in_loop's tick_cpu_us)
-        "service": {"clock": "wall", "controller": controller, "rate_hz": sc.control_hz, "profile_cpu": True},
+        # profile_cpu: the loop thread's CPU by part of the tick, in its telemetry (car_in_loop's tick_cpu_us);
+        # its clock readings are system calls, about 4 % of the tick: off unless asked for
+        "service": {"clock": "wall", "controller": controller, "rate_hz": sc.control_hz, "profile_cpu": profile_cpu},
     }
     sc.car_config(car.car_id, **own)  # refuse a bad configuration here, not in the car process
     return deep_merge(copy.deepcopy(sc.car), {"id": car.car_id, **own})
@@ -239,10 +240,11 @@ def _car_toml(sc: Scenario, car: ExternalCar, controller: str, endpoint: str) ->
 
 def run_car_in_loop(sc: Scenario, *, car_id: str, controller: str, out_dir: Path, duration_s: float,
                     cpu_quota: float | None = None, start_timeout_s: float = 30.0,
-                    progress: bool = False) -> dict:
+                    progress: bool = False, profile_cpu: bool = False) -> dict:
     """Run ``sc`` on the wall clock with ``car_id`` as a real car process; returns the report
-    (the engines' schema) with a ``car_in_loop`` section: the car's missed ticks, CPU use,
-    throttling under the quota, and the engine's lag behind the wall clock."""
+    (the engines' schema) with a ``car_in_loop`` section: the car's missed ticks, CPU use and
+    wake-ups, throttling under the quota, the engine's lag behind the wall clock, and with
+    ``profile_cpu`` the loop thread's CPU by part of the tick (``tick_cpu_us``, else empty)."""
     import zenoh
 
     city: CityMap = sc.city()
@@ -302,7 +304,7 @@ def run_car_in_loop(sc: Scenario, *, car_id: str, controller: str, out_dir: Path
                 pub.put(z.encode(msg))
 
             cfg_path = out_dir / f"{car_id}.toml"
-            write_toml(cfg_path, _car_toml(sc, ext, controller, endpoint))
+            write_toml(cfg_path, _car_toml(sc, ext, controller, endpoint, profile_cpu))
             proc = subprocess.Popen([sys.executable, "-m", "udssc.cli", "car", "--config", str(cfg_path)],
                                     stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -493,6 +495,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spacing", type=float)
     p.add_argument("--duration", type=float, default=30.0, help="wall seconds after the start (default 30)")
     p.add_argument("--cpu-quota", type=float, metavar="F", help="limit the car process to F of one core")
+    p.add_argument("--profile-cpu", action="store_true",
+                   help="the loop thread's CPU by part of the tick (service.profile_cpu: costs about 4 %% of it)")
     p.add_argument("--out", type=Path, default=Path("out/car-in-loop"))
     args = p.parse_args(argv)
     sc = load_scenario(args.scenario).with_cars(args.cars_main, args.cars_secondary)
@@ -500,7 +504,8 @@ def main(argv: list[str] | None = None) -> int:
         sc = sc.with_spacing(args.spacing)
     try:
         rep = run_car_in_loop(sc, car_id=args.car, controller=args.controller, out_dir=args.out,
-                              duration_s=args.duration, cpu_quota=args.cpu_quota, progress=True)
+                              duration_s=args.duration, cpu_quota=args.cpu_quota, progress=True,
+                              profile_cpu=args.profile_cpu)
     except (CarInLoopError, SimError) as exc:
         print(f"car-in-loop: {exc}", file=sys.stderr)
         return 1

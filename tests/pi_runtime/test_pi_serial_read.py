@@ -54,6 +54,27 @@ def test_that_nothing_within_the_timeout_is_an_empty_read(pty_pair: tuple[int, P
     assert transport.read(256) == b""
 
 
+def test_that_a_read_without_waiting_returns_what_has_arrived_or_nothing_at_once(
+        pty_pair: tuple[int, PySerialTransport]) -> None:
+    """timeout_s 0 (the loop's pump): no wait, even though the port's own timeout is 0.5 s."""
+    master, transport = pty_pair
+    t0 = time.monotonic()
+    assert transport.read(256, 0.0) == b""
+    assert time.monotonic() - t0 < 0.1
+    os.write(master, b"frame")
+    time.sleep(0.05)
+    assert transport.read(256, 0.0) == b"frame"
+    assert transport.read(256, 0.0) == b""
+
+
+def test_that_a_vanished_other_end_is_an_os_error_without_waiting_too(
+        pty_pair: tuple[int, PySerialTransport]) -> None:
+    master, transport = pty_pair
+    os.close(master)
+    with pytest.raises(OSError):
+        transport.read(256, 0.0)
+
+
 def test_that_a_vanished_other_end_is_an_os_error(pty_pair: tuple[int, PySerialTransport]) -> None:
     master, transport = pty_pair
     os.close(master)

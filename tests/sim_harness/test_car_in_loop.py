@@ -44,7 +44,8 @@ def test_that_an_unset_plan_time_stays_unset_across_the_bridge() -> None:
 @pytest.mark.slow
 def test_that_the_real_car_drives_among_the_engines_cars_under_a_cpu_quota(tmp_path: Path) -> None:
     sc = load_scenario("merge").with_cars(2, 2)
-    rep = run_car_in_loop(sc, car_id="m1", controller="optimal", out_dir=tmp_path, duration_s=6.0, cpu_quota=0.5)
+    rep = run_car_in_loop(sc, car_id="m1", controller="optimal", out_dir=tmp_path, duration_s=6.0, cpu_quota=0.5,
+                          profile_cpu=True)
     info = rep["car_in_loop"]
     assert info["car_state"] == "running", info["car_stop_reason"]
     assert info["ticks"] > 0 and info["car_cpu_s"] > 0
@@ -55,6 +56,8 @@ def test_that_the_real_car_drives_among_the_engines_cars_under_a_cpu_quota(tmp_p
     parts = info["tick_cpu_us"]
     assert set(parts) == {*TickCpu.PARTS, "total"} and parts["controller"] > 0
     assert 0 < parts["total"] * info["ticks"] / 1e6 <= info["car_cpu_s"]
+    wakeups = info["car_wakeups_per_s_by_thread"]
+    assert wakeups["main"] > 0 and wakeups["zenoh"] > 0  # the loop sleeps between ticks; Zenoh receives
     m1 = next(v for v in rep["vehicles"] if v["id"] == "m1")
     assert m1["t0"] is not None  # it entered the control zone (it starts 0.35 m before it) ...
     assert m1["queue_index"] == 1  # ... got its identity from the mainframe core: its InfoSets crossed
