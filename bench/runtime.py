@@ -157,3 +157,26 @@ def runtime_wakeups() -> list[Result]:
         Result("runtime.two_pose_decodes_cold", round(cold_us, 1), "us", CAR_BUDGET_US, WAKE_CMD,
                f"each right after a 20 ms sleep: {cold_us / max(hot_us, 1e-9):.1f}x the hot figure; {budget}"),
     ]
+
+
+FLOOR_CMD = "python -m bench.run runtime_floor"
+
+
+@bench("runtime_floor")
+def runtime_floor() -> list[Result]:
+    """What a car process costs here before any work of its own (issue 13.8): the null car
+    (:mod:`bench.null_car`) sleeps to each 20 ms tick, takes the ~400 Zenoh samples a second a car
+    among 35 receives (poses at 100 Hz, its queue, five cars' information sets, the digest), reads
+    and writes its serial port, and publishes its information set, without decoding or deciding
+    anything: the part of the 2 % budget that the contract's message rates, this machine's
+    wake-ups and its system calls take whatever the car's code does."""
+    from bench.null_car import run_floor
+
+    r = run_floor(20.0)
+    note = (f"{r['samples_per_s']} samples/s taken, {r['serial_bytes_per_s']} serial bytes/s read; "
+            "limit: the whole car's budget, 2 % of one core")
+    out = [Result("runtime.null_car_cpu", r["cpu_per_wall_s"], "core", 0.02, FLOOR_CMD, note)]
+    for kind, v in r["cpu_per_wall_s_by_thread"].items():
+        out.append(Result(f"runtime.null_car_cpu_{kind}", v, "core", 0.02, FLOOR_CMD,
+                          f"its {kind} threads ({r['wakeups_per_s_by_thread'][kind]} wake-ups/s)"))
+    return out
