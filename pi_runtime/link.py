@@ -198,7 +198,7 @@ class LinkParams:
 # the loop's pumps (FirmwareLink.pump) keep the reader thread off the port; it takes the port over
 # again when none came for this long (the loop stalled or ended)
 PUMP_HANDOVER_S = 0.1
-PUMP_READ_BYTES = 256
+READ_CHUNK_BYTES = 256
 
 
 @dataclass
@@ -563,7 +563,7 @@ class FirmwareLink:
                 self._reader_wake.wait(PUMP_HANDOVER_S)
                 continue
             with self._rx_lock:
-                data = transport.read(PUMP_READ_BYTES)
+                data = transport.read(READ_CHUNK_BYTES)
                 if data:
                     self._feed(data)
         handshake.join(timeout=0.1)
@@ -592,11 +592,11 @@ class FirmwareLink:
             return  # (the reader thread holds the port: it reads meanwhile)
         try:
             while True:
-                data = transport.read(PUMP_READ_BYTES, 0.0)
+                data = transport.read(READ_CHUNK_BYTES, 0.0)
                 if not data:
                     break
                 self._feed(data)
-                if len(data) < PUMP_READ_BYTES:
+                if len(data) < READ_CHUNK_BYTES:
                     break
         except (OSError, ValueError, TypeError) as exc:
             self.counters["pump_failed"] += 1

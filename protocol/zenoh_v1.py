@@ -390,8 +390,8 @@ def encode(payload: Any) -> bytes:
     try:
         out = orjson.dumps(data)
     except TypeError:
-        out = b"null"
-    if b"null" in out:
+        out = None
+    if out is None or b"null" in out:
         out = json.dumps(data, allow_nan=False, separators=(",", ":")).encode()
     return out
 

@@ -142,16 +142,11 @@ def process_cpu_s(pid: int) -> float:
 _ZENOH_THREAD = re.compile(r"(rx|tx|app|net|acc)-\d+")
 
 
-def thread_cpu_s(pid: int) -> dict[str, float]:
-    """CPU seconds so far of a process's threads by kind: ``main`` (the car's loop), ``zenoh`` (the
-    Rust runtime's pools: receive, transmit, application, network, acceptor) and ``other`` (the
-    serial reader thread, the handshake, Zenoh's watchdog): where a car's CPU goes."""
-    return by_kind(threads_now(pid))[0]
-
-
 def threads_now(pid: int) -> dict[int, tuple[str, float, int]]:
     """Each live thread of a process: (kind, CPU seconds so far, voluntary context switches so far).
-    A voluntary switch is a sleep the thread was woken from: on a VM every wake-up costs tens of
+    Kinds: ``main`` (the car's loop), ``zenoh`` (the Rust runtime's pools: receive, transmit,
+    application, network, acceptor) and ``other`` (the serial reader thread, the handshake): where
+    a car's CPU goes. A voluntary switch is a sleep the thread was woken from: on a VM every wake-up costs tens of
     microseconds of CPU whatever the thread then does (bench: runtime_wakeups)."""
     out: dict[int, tuple[str, float, int]] = {}
     tick = os.sysconf("SC_CLK_TCK")

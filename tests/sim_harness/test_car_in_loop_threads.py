@@ -1,4 +1,4 @@
-"""thread_cpu_s, thread_wakeups: a car's CPU and wake-ups split by thread kind (main loop, Zenoh's pools, the rest)."""
+"""threads_now, by_kind: a car's CPU and wake-ups split by thread kind (main loop, Zenoh's pools, the rest)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import time
 import zenoh
 
 from protocol import zenoh_v1 as z
-from sim_harness.car_in_loop import by_kind, process_cpu_s, thread_cpu_s, threads_now
+from sim_harness.car_in_loop import by_kind, process_cpu_s, threads_now
 
 
 def _spin(seconds: float, done: threading.Event | None = None, release: threading.Event | None = None) -> None:
@@ -24,13 +24,13 @@ def _spin(seconds: float, done: threading.Event | None = None, release: threadin
 def test_that_a_threads_cpu_is_counted_under_its_kind() -> None:
     pid = os.getpid()
     with zenoh.open(z.make_config("peer")):  # Zenoh's pools: their threads are "zenoh", not "other"
-        before, process_before = thread_cpu_s(pid), process_cpu_s(pid)
+        before, process_before = by_kind(threads_now(pid))[0], process_cpu_s(pid)
         done, release = threading.Event(), threading.Event()
         worker = threading.Thread(target=_spin, args=(0.3, done, release))
         worker.start()
         _spin(0.3)  # this thread is the process's main thread
         assert done.wait(10.0)
-        counted, process_after = thread_cpu_s(pid), process_cpu_s(pid)
+        counted, process_after = by_kind(threads_now(pid))[0], process_cpu_s(pid)
         release.set()
         worker.join()
     assert counted["main"] - before["main"] >= 0.25
