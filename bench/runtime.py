@@ -5,7 +5,9 @@ with 9 other cars, the mainframe and the world)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import statistics
 import tempfile
 import threading
@@ -39,18 +41,58 @@ def run_sim(out: Path, *extra: str) -> dict:
     return json.loads((out / "report.json").read_text())
 
 
+def _is_car_process(pid: str) -> bool:
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return b"car" in cmd and any(c == b"udssc.cli" or c.endswith(b"/udssc") for c in cmd)
+
+
+class CarCpuSampler:
+    """The newest CPU seconds of every ``udssc car`` process, sampled from /proc every ``period_s``
+    while it runs (a car process is gone at the end of a run, and its last sample with it)."""
+
+    def __init__(self, period_s: float = 0.2) -> None:
+        self.cpu_s: dict[int, float] = {}
+        self._period_s = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="car-cpu-sampler", daemon=True)
+
+    def __enter__(self) -> CarCpuSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        from sim_harness.car_in_loop import process_cpu_s
+
+        while not self._stop.wait(self._period_s):
+            for pid in [p for p in os.listdir("/proc") if p.isdigit() and _is_car_process(p)]:
+                with contextlib.suppress(OSError, IndexError, ValueError):
+                    self.cpu_s[int(pid)] = process_cpu_s(int(pid))
+
+
 @bench("runtime")
 def runtime() -> list[Result]:
-    with tempfile.TemporaryDirectory() as tmp:
-        run_sim(Path(tmp), "--duration", "20")
+    with tempfile.TemporaryDirectory() as tmp, CarCpuSampler() as sampler:
+        rep = run_sim(Path(tmp), "--duration", "20")
         tels = last_telemetry(Path(tmp) / "run.mcap")
     p50 = sorted(t.counters.get("tick_compute_us_p50", 0) for t in tels.values())
     p99 = sorted(t.counters.get("tick_compute_us_p99", 0) for t in tels.values())
     note = f"{len(tels)} cars; median over cars (worst car: p50 {p50[-1]} us, p99 {p99[-1]} us)"
+    # issue 13.8's filing measure: each car process's CPU seconds per simulated second, start-up included
+    per_sim_s = sorted(v / rep["sim_time_s"] for v in sampler.cpu_s.values())
     return [
         Result("runtime.tick_compute_p50", p50[len(p50) // 2], "us", TICK_US, CMD, note),
         Result("runtime.tick_compute_p99", p99[len(p99) // 2], "us", TICK_US, CMD, note),
         Result("runtime.tick_compute_p99_worst_car", p99[-1], "us", TICK_US, CMD, "the slowest car's p99"),
+        Result("runtime.lockstep_car_cpu_per_sim_s", round(per_sim_s[len(per_sim_s) // 2], 4), "CPU s per simulated s",
+               0.02, CMD, f"median of {len(per_sim_s)} `udssc car` processes sampled from /proc, start-up included "
+               f"(worst {per_sim_s[-1]:.4f}); 0.16 when issue 13 was filed; limit: the car's budget, 2 % of one core"),
     ]
 
 
