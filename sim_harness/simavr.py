@@ -175,6 +175,10 @@ class SimavrTarget:
     def set_battery_mv(self, mv: float) -> None:
         self._call(f"battery {mv}")
 
+    def poke(self, addr: int, data: bytes) -> None:
+        """Write data-space bytes behind the firmware's back (no peripheral hook runs): a fault."""
+        self._call(f"poke {addr} {data.hex()}")
+
     # -------------------------------------------------------------- usb
     def usb_state(self) -> dict[str, Any]:
         """The simulated host's record: state, descriptors (hex) as enumeration read them, address,

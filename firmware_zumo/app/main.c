@@ -1,11 +1,11 @@
 /*
  * The application: boots the HAL, then feeds HAL samples into the pure core in one loop.
  *
- *   every pass:  pet the watchdog; received bytes -> core (after each whole frame: the core's
- *                duty to Timer1 and its reply to the transmit ring at once, so a new wheel target
- *                drives the motors within the pass that read it); then either one 2 kHz tick
- *                counted by the Timer3 ISR (encoder totals + battery -> zumo_core_tick()) and
- *                back to the top, or: poll the ADC; one chunk of core transmit bytes -> the
+ *   every pass:  received bytes -> core (after each whole frame: the core's duty to Timer1 and its
+ *                reply to the transmit ring at once, so a new wheel target drives the motors
+ *                within the pass that read it); then either one 2 kHz tick counted by the Timer3
+ *                ISR (pet the watchdog; encoder totals + battery -> zumo_core_tick()) and back to
+ *                the top, or: poll the ADC; one chunk of core transmit bytes -> the
  *                transport's ring (USB: and into a packet); core duty -> Timer1; once the
  *                bootloader was requested (enter_bootloader, whose ack must have left, or the
  *                USB 1200-baud touch): reset into it.
@@ -13,6 +13,9 @@
  * waits at most for one tick (the longest: one with telemetry to encode) or one chunk. A pass is
  * far shorter than a tick; if ticks are ever missed they run back to back (the first with the
  * whole encoder delta), so time and the encoder sums stay right.
+ * The watchdog is petted only for a tick the loop has run: it resets a firmware whose main loop
+ * hangs and one whose tick has died (the loop would otherwise spin on with the motors at their
+ * last duty and the command watchdog, which counts ticks, never tripping).
  */
 #include <avr/interrupt.h>
 #include <stdint.h>
@@ -90,11 +93,11 @@ int main(void)
     sei();
 
     for (;;) {
-        hal_wdt_pet();
         serve_rx(); /* first in every pass, and again between ticks */
 
         hal_tick_sample(&s);
         if (ticks_done != s.count) {
+            hal_wdt_pet(); /* the tick advanced and the loop runs it: both are alive */
             /* int16 ISR counts -> int32 totals; uint16 difference handles the wrap */
             total_left += (int16_t)(uint16_t)(s.left - last_left);
             total_right += (int16_t)(uint16_t)(s.right - last_right);

@@ -1,17 +1,11 @@
 #include "cmd_wdt.h"
 
-void cmd_wdt_init(cmd_wdt_t *w, uint16_t timeout_ticks)
+void cmd_wdt_init(cmd_wdt_t *w)
 {
-    w->timeout_ticks = timeout_ticks;
     w->elapsed = 0;
     w->armed = 0;
     w->tripped = 1;
     w->trips = 0;
-}
-
-void cmd_wdt_set_timeout(cmd_wdt_t *w, uint16_t timeout_ticks)
-{
-    w->timeout_ticks = timeout_ticks;
 }
 
 void cmd_wdt_feed(cmd_wdt_t *w)
@@ -26,13 +20,13 @@ void cmd_wdt_disarm(cmd_wdt_t *w)
     w->armed = 0;
 }
 
-uint8_t cmd_wdt_step(cmd_wdt_t *w)
+uint8_t cmd_wdt_step(cmd_wdt_t *w, uint16_t timeout_ticks)
 {
     if (!w->armed) {
         return 0;
     }
     w->elapsed++;
-    if (w->elapsed < w->timeout_ticks) {
+    if (w->elapsed < timeout_ticks) {
         return 0;
     }
     w->armed = 0;

@@ -9,13 +9,12 @@ void vel_avg_init(vel_avg_t *v)
     v->primed = 0;
     v->sum = 0;
     v->last_total = 0;
-    v->mmps_per_sum_q11 = (uint16_t)(VEL_AVG_MMPS_PER_SUM_Q12 / 2);
 }
 
-void vel_avg_set_scale(vel_avg_t *v, uint16_t scale_e4)
+uint16_t vel_avg_factor_q11(uint16_t scale_e4)
 {
     /* 18106 * 20000 < 2^29; 10000 -> 18106 exactly, 20000 -> 36212 */
-    v->mmps_per_sum_q11 = (uint16_t)(((uint32_t)(VEL_AVG_MMPS_PER_SUM_Q12 / 2) * scale_e4 + 5000u) / 10000u);
+    return (uint16_t)(((uint32_t)VEL_AVG_MMPS_PER_SUM_Q11 * scale_e4 + 5000u) / 10000u);
 }
 
 void vel_avg_step(vel_avg_t *v, int32_t total)
@@ -42,10 +41,10 @@ int16_t vel_avg_counts(const vel_avg_t *v)
     return v->sum;
 }
 
-int16_t vel_avg_mmps(const vel_avg_t *v)
+int16_t vel_avg_mmps(const vel_avg_t *v, uint16_t mmps_per_sum_q11)
 {
     /* |sum| <= 25 * 127, times at most 36212 (Q11) fits in int32; >> is arithmetic for signed on gcc.
-     * Nominal: sum * 18106 + 1024 >> 11 == sum * 36212 + 2048 >> 12, the estimate before 0x07 */
-    int32_t mmps = ((int32_t)v->sum * (int32_t)v->mmps_per_sum_q11 + 1024) >> 11;
+     * Nominal: sum * 18106 + 1024 >> 11 == sum * 36212 + 2048 >> 12 (the Q12 form, bit for bit) */
+    int32_t mmps = ((int32_t)v->sum * (int32_t)mmps_per_sum_q11 + 1024) >> 11;
     return (int16_t)(mmps > 32767 ? 32767 : (mmps < -32768 ? -32768 : mmps));
 }

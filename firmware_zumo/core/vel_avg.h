@@ -8,8 +8,8 @@
  * wheel loop's integrator averages it out in steady state).
  *
  * configure_wheels gives each wheel its ground distance per count relative to the nominal one
- * (scale, 1/10000): the factor becomes 36212 * scale / 10000 and the speed is in ground mm/s
- * (kept in Q11: 18106 nominal, the same product as before bit for bit).
+ * (scale, 1/10000): the factor becomes 18106 * scale / 10000 (Q11) and the speed is in ground mm/s.
+ * The factor is the wheel's tuning, kept by the caller apart from this run-time state.
  */
 #ifndef VEL_AVG_H
 #define VEL_AVG_H
@@ -17,8 +17,9 @@
 #include <stdint.h>
 
 #define VEL_AVG_SAMPLES 25u
-/* 8.8408 mm/s per count per window in Q12: 8.8408 * 4096 = 36212 */
-#define VEL_AVG_MMPS_PER_SUM_Q12 36212L
+/* 8.8408 mm/s per count per window in Q11 (8.8408 * 2048 = 18106): the nominal wheel's factor. Q11
+ * keeps a factor up to scale 2 in 16 bits, so the speed is a 16 x 16 bit product */
+#define VEL_AVG_MMPS_PER_SUM_Q11 18106u
 
 typedef struct {
     int8_t delta[VEL_AVG_SAMPLES]; /* <= 4 counts per tick at 0.8 m/s; int8 saves 25 bytes */
@@ -26,8 +27,6 @@ typedef struct {
     uint8_t primed;                /* 0 until the first total is seen (no bogus first delta) */
     int16_t sum;
     int32_t last_total;
-    uint16_t mmps_per_sum_q11;     /* VEL_AVG_MMPS_PER_SUM_Q12 / 2 * scale (nominal after init; Q11
-                                      keeps it in 16 bits up to scale 2: a 16 x 16 bit product) */
 } vel_avg_t;
 
 void vel_avg_init(vel_avg_t *v);
@@ -38,10 +37,11 @@ void vel_avg_step(vel_avg_t *v, int32_t total);
 /* counts in the window (the raw estimate) */
 int16_t vel_avg_counts(const vel_avg_t *v);
 
-/* speed in mm/s, rounded (saturated to the int16 range) */
-int16_t vel_avg_mmps(const vel_avg_t *v);
+/* speed in mm/s, rounded (saturated to the int16 range), with the wheel's factor */
+int16_t vel_avg_mmps(const vel_avg_t *v, uint16_t mmps_per_sum_q11);
 
-/* the wheel's ground distance per count over the nominal, 1/10000 (5000..20000; 10000 = nominal) */
-void vel_avg_set_scale(vel_avg_t *v, uint16_t scale_e4);
+/* the factor of a wheel whose ground distance per count over the nominal is scale_e4 / 10000
+ * (5000..20000; 10000 gives VEL_AVG_MMPS_PER_SUM_Q11) */
+uint16_t vel_avg_factor_q11(uint16_t scale_e4);
 
 #endif /* VEL_AVG_H */

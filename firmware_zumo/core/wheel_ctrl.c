@@ -77,7 +77,7 @@ static int32_t ff_duty(const wheel_ctrl_params_t *p, int16_t target_mmps)
 
 static int16_t set_duty(wheel_ctrl_t *c, int32_t u)
 {
-    c->duty = (int16_t)clamp32(u, -WHEEL_CTRL_DUTY_MAX, WHEEL_CTRL_DUTY_MAX);
+    c->duty = (int16_t)clamp32(u, -ZUMO_DUTY_MAX, ZUMO_DUTY_MAX);
     return c->duty;
 }
 
@@ -98,7 +98,7 @@ int16_t wheel_ctrl_step(wheel_ctrl_t *c, const wheel_ctrl_params_t *p, int16_t t
     int32_t pi = (p_q10 + i_new) >> 10;                  /* < 2^15: 2^25 >> 10 + 200 */
     /* conditional integration: when the output saturates in the direction the error pushes,
      * keep the old integrator, so a long saturated period leaves nothing to unwind */
-    if ((ff + pi > WHEEL_CTRL_DUTY_MAX && e > 0) || (ff + pi < -WHEEL_CTRL_DUTY_MAX && e < 0)) {
+    if ((ff + pi > ZUMO_DUTY_MAX && e > 0) || (ff + pi < -ZUMO_DUTY_MAX && e < 0)) {
         pi = (p_q10 + c->integ_q10) >> 10;
     } else {
         c->integ_q10 = i_new;

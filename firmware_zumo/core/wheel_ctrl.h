@@ -28,15 +28,20 @@
 
 #include <stdint.h>
 
+#include "zumo_hw.h" /* ZUMO_TICK_HZ, ZUMO_DUTY_MAX */
+
 #define WHEEL_CTRL_HZ 500u
-#define WHEEL_CTRL_TICKS (2000u / WHEEL_CTRL_HZ)
-#define WHEEL_CTRL_DUTY_MAX 400
+#define WHEEL_CTRL_TICKS (ZUMO_TICK_HZ / WHEEL_CTRL_HZ)
 #define WHEEL_CTRL_REF_GAIN_Q8 13        /* dt / tau_ref = 2 ms / 39 ms = 13 / 256 */
 #define WHEEL_CTRL_TI_SHIFT 4            /* dt / Ti = 2 ms / 32 ms = 1 / 2^4 */
 #define WHEEL_CTRL_I_MAX_Q10 (200L * 1024L)
 #define WHEEL_CTRL_NOMINAL_MV 7400u
-/* feed-forward duty per mm/s in Q16 at battery_mv: (400 / 720) * 7400 * 65536 / battery_mv */
-#define WHEEL_CTRL_FF_NUM 269425778UL
+#define WHEEL_CTRL_FULL_DUTY_MMPS 720u   /* free speed at full duty and the nominal battery */
+/* feed-forward duty per mm/s in Q16 at battery_mv: FF_NUM / battery_mv, with
+ * FF_NUM = (400 / 720) * 7400 * 65536, rounded = 269425778 (a 32-bit constant: one 32 / 16 division) */
+#define WHEEL_CTRL_FF_NUM                                                                                  \
+    ((uint32_t)(((uint64_t)ZUMO_DUTY_MAX * WHEEL_CTRL_NOMINAL_MV * 65536u + WHEEL_CTRL_FULL_DUTY_MMPS / 2u) / \
+                WHEEL_CTRL_FULL_DUTY_MMPS))
 
 /* configure_wheels: speeds in ground mm/s. A wheel whose ground distance per count is `scale`
  * times the nominal one (1 / inv) needs 1/scale of the duty per ground mm/s, and its error in ground

@@ -81,8 +81,8 @@ static void send_hello(zumo_core_t *z, uint8_t seq)
         .fw_major = ZUMO_FW_MAJOR,
         .fw_minor = ZUMO_FW_MINOR,
         .fw_patch = ZUMO_FW_PATCH,
-        .build_id = z->build_id,
-        .reset_cause = z->reset_cause,
+        .build_id = z->config.build_id,
+        .reset_cause = z->config.reset_cause,
     };
     uint8_t p[UDSSC_LEN_HELLO];
     send(z, UDSSC_MSG_HELLO, seq, p, udssc_hello_encode(&m, p));
@@ -115,10 +115,12 @@ static uint16_t status_flags(const zumo_core_t *z)
     if (z->wdt.armed) {
         f |= UDSSC_STATUS_MOTORS_ENABLED;
     }
-    if (z->ctrl_left.duty >= WHEEL_CTRL_DUTY_MAX || z->ctrl_left.duty <= -WHEEL_CTRL_DUTY_MAX) {
+    int16_t left = z->wheels[ZUMO_LEFT].ctrl.duty;
+    int16_t right = z->wheels[ZUMO_RIGHT].ctrl.duty;
+    if (left >= ZUMO_DUTY_MAX || left <= -ZUMO_DUTY_MAX) {
         f |= UDSSC_STATUS_SATURATED_LEFT;
     }
-    if (z->ctrl_right.duty >= WHEEL_CTRL_DUTY_MAX || z->ctrl_right.duty <= -WHEEL_CTRL_DUTY_MAX) {
+    if (right >= ZUMO_DUTY_MAX || right <= -ZUMO_DUTY_MAX) {
         f |= UDSSC_STATUS_SATURATED_RIGHT;
     }
     if (z->battery_mv < ZUMO_LOW_BATTERY_MV) {
@@ -130,11 +132,15 @@ static uint16_t status_flags(const zumo_core_t *z)
     if (z->time_ms < ZUMO_BOOTED_MS) {
         f |= UDSSC_STATUS_BOOTED;
     }
-    if (z->wheels_calibrated) {
+    if (z->config.wheels_calibrated) {
         f |= UDSSC_STATUS_WHEELS_CALIBRATED;
     }
     return f;
 }
+
+_Static_assert(ZUMO_DUTY_MAX == UDSSC_TELEMETRY_PWM_LEFT_MAX && -ZUMO_DUTY_MAX == UDSSC_TELEMETRY_PWM_LEFT_MIN &&
+                   ZUMO_DUTY_MAX == UDSSC_TELEMETRY_PWM_RIGHT_MAX && -ZUMO_DUTY_MAX == UDSSC_TELEMETRY_PWM_RIGHT_MIN,
+               "telemetry reports the duty in the protocol's pwm range");
 
 /* capture the payload now, encode it in flush_pending (speeds: the estimate of this tick) */
 static void record_telemetry(zumo_core_t *z, int16_t speed_left, int16_t speed_right)
@@ -144,14 +150,14 @@ static void record_telemetry(zumo_core_t *z, int16_t speed_left, int16_t speed_r
     }
     udssc_telemetry_t m = {
         .fw_time_ms = z->time_ms,
-        .enc_left = z->enc_left,
-        .enc_right = z->enc_right,
+        .enc_left = z->wheels[ZUMO_LEFT].enc,
+        .enc_right = z->wheels[ZUMO_RIGHT].enc,
         .speed_left_mmps = speed_left,
         .speed_right_mmps = speed_right,
-        .target_left_mmps = z->target_left_mmps,
-        .target_right_mmps = z->target_right_mmps,
-        .pwm_left = z->ctrl_left.duty,
-        .pwm_right = z->ctrl_right.duty,
+        .target_left_mmps = z->wheels[ZUMO_LEFT].target_mmps,
+        .target_right_mmps = z->wheels[ZUMO_RIGHT].target_mmps,
+        .pwm_left = z->wheels[ZUMO_LEFT].ctrl.duty,
+        .pwm_right = z->wheels[ZUMO_RIGHT].ctrl.duty,
         .battery_mv = z->battery_mv,
         .status_flags = status_flags(z),
         .last_cmd_seq = z->last_cmd_seq,
@@ -174,12 +180,12 @@ static void record_telemetry(zumo_core_t *z, int16_t speed_left, int16_t speed_r
 
 static void stop_motors(zumo_core_t *z)
 {
-    z->target_left_mmps = 0;
-    z->target_right_mmps = 0;
-    z->loop_left_mmps = 0;
-    z->loop_right_mmps = 0;
-    wheel_ctrl_init(&z->ctrl_left);
-    wheel_ctrl_init(&z->ctrl_right);
+    for (uint8_t i = 0; i < ZUMO_WHEELS; i++) {
+        wheel_t *w = &z->wheels[i];
+        w->target_mmps = 0;
+        w->loop_mmps = 0;
+        wheel_ctrl_init(&w->ctrl);
+    }
 }
 
 /* the loop's target for a command: cmd * gain, rounded half away from zero (Q15 gain 32768: the
@@ -188,7 +194,7 @@ static void stop_motors(zumo_core_t *z)
  * set_wheel_speeds to the PWM (firmware README, "Command latency") */
 static int16_t loop_target(int16_t cmd, uint16_t gain_q15)
 {
-    if (gain_q15 == 32768u) {
+    if (gain_q15 == ZUMO_CMD_GAIN_ONE_Q15) {
         return cmd; /* nominal */
     }
     uint16_t mag = (uint16_t)(cmd < 0 ? -cmd : cmd);     /* <= 800 */
@@ -201,22 +207,21 @@ static int16_t loop_target(int16_t cmd, uint16_t gain_q15)
  * period: wheel_ctrl_retarget only recomputes the output) */
 static void update_loop_targets(zumo_core_t *z)
 {
-    int16_t left = loop_target(z->target_left_mmps, z->cmd_gain_left_q15);
-    int16_t right = loop_target(z->target_right_mmps, z->cmd_gain_right_q15);
-    if (left != z->loop_left_mmps) {
-        z->loop_left_mmps = left;
-        wheel_ctrl_retarget(&z->ctrl_left, &z->ctrl_params_left, left);
-    }
-    if (right != z->loop_right_mmps) {
-        z->loop_right_mmps = right;
-        wheel_ctrl_retarget(&z->ctrl_right, &z->ctrl_params_right, right);
+    for (uint8_t i = 0; i < ZUMO_WHEELS; i++) {
+        wheel_t *w = &z->wheels[i];
+        const wheel_config_t *c = &z->config.wheels[i];
+        int16_t loop = loop_target(w->target_mmps, c->cmd_gain_q15);
+        if (loop != w->loop_mmps) {
+            w->loop_mmps = loop;
+            wheel_ctrl_retarget(&w->ctrl, &c->ctrl, loop);
+        }
     }
 }
 
 static void set_targets(zumo_core_t *z, int16_t left, int16_t right)
 {
-    z->target_left_mmps = left;
-    z->target_right_mmps = right;
+    z->wheels[ZUMO_LEFT].target_mmps = left;
+    z->wheels[ZUMO_RIGHT].target_mmps = right;
     update_loop_targets(z);
 }
 
@@ -227,15 +232,18 @@ static uint16_t e4_to_q15(uint16_t e4)
     return (uint16_t)(q > 65535u ? 65535u : q);
 }
 
+static void set_wheel_config(wheel_config_t *c, uint16_t scale_e4, uint16_t cmd_gain_e4)
+{
+    c->mmps_per_sum_q11 = vel_avg_factor_q11(scale_e4);
+    wheel_ctrl_params_set_scale(&c->ctrl, scale_e4);
+    c->cmd_gain_q15 = e4_to_q15(cmd_gain_e4);
+}
+
 static void set_wheels(zumo_core_t *z, const udssc_configure_wheels_t *m)
 {
-    vel_avg_set_scale(&z->vel_left, m->left_wheel_scale);
-    vel_avg_set_scale(&z->vel_right, m->right_wheel_scale);
-    wheel_ctrl_params_set_scale(&z->ctrl_params_left, m->left_wheel_scale);
-    wheel_ctrl_params_set_scale(&z->ctrl_params_right, m->right_wheel_scale);
-    z->cmd_gain_left_q15 = e4_to_q15(m->left_cmd_gain);
-    z->cmd_gain_right_q15 = e4_to_q15(m->right_cmd_gain);
-    z->wheels_calibrated = (uint8_t)(m->left_wheel_scale != UDSSC_DEFAULT_WHEEL_SCALE ||
+    set_wheel_config(&z->config.wheels[ZUMO_LEFT], m->left_wheel_scale, m->left_cmd_gain);
+    set_wheel_config(&z->config.wheels[ZUMO_RIGHT], m->right_wheel_scale, m->right_cmd_gain);
+    z->config.wheels_calibrated = (uint8_t)(m->left_wheel_scale != UDSSC_DEFAULT_WHEEL_SCALE ||
                                      m->right_wheel_scale != UDSSC_DEFAULT_WHEEL_SCALE ||
                                      m->left_cmd_gain != UDSSC_DEFAULT_CMD_GAIN ||
                                      m->right_cmd_gain != UDSSC_DEFAULT_CMD_GAIN);
@@ -284,12 +292,13 @@ static uint8_t apply_command(zumo_core_t *z, uint8_t type, uint8_t seq, const ui
         if ((bad = udssc_configure_check_range(&m)) != 0) {
             return bad;
         }
-        z->kp_milli = m.kp_milli;
-        z->watchdog_ms = m.watchdog_ms;
-        wheel_ctrl_params_set_kp(&z->ctrl_params_left, m.kp_milli);
-        wheel_ctrl_params_set_kp(&z->ctrl_params_right, m.kp_milli);
-        cmd_wdt_set_timeout(&z->wdt, (uint16_t)(m.watchdog_ms * (ZUMO_TICK_HZ / 1000u)));
-        telem_sched_set_hz(&z->telem, m.telemetry_hz);
+        wheel_ctrl_params_set_kp(&z->config.wheels[ZUMO_LEFT].ctrl, m.kp_milli);
+        wheel_ctrl_params_set_kp(&z->config.wheels[ZUMO_RIGHT].ctrl, m.kp_milli);
+        z->config.watchdog_ticks = (uint16_t)(m.watchdog_ms * ZUMO_TICKS_PER_MS);
+        if (m.telemetry_hz != z->config.telemetry_hz) {
+            z->config.telemetry_hz = m.telemetry_hz;
+            telem_sched_init(&z->telem); /* a new rate restarts the phase; a repeated configure keeps it */
+        }
         break;
     }
     case UDSSC_MSG_PING: {
@@ -306,7 +315,7 @@ static uint8_t apply_command(zumo_core_t *z, uint8_t type, uint8_t seq, const ui
         if ((bad = udssc_enter_bootloader_check_range(&m)) != 0) {
             return bad;
         }
-        if (z->target_left_mmps != 0 || z->target_right_mmps != 0) {
+        if (z->wheels[ZUMO_LEFT].target_mmps != 0 || z->wheels[ZUMO_RIGHT].target_mmps != 0) {
             send_nack(z, seq, type, UDSSC_NACK_INVALID_STATE, 0);
             return 0xFFu;
         }
@@ -374,41 +383,44 @@ static void handle_frame(zumo_core_t *z)
 
 /* ------------------------------------------------------------------ API */
 
-void zumo_core_init(zumo_core_t *z, uint8_t reset_cause, uint32_t build_id)
+/* the boot tuning: nominal wheels, the protocol's defaults */
+static void config_init(zumo_config_t *c, uint8_t reset_cause, uint32_t build_id)
 {
-    frame_rx_init(&z->rx);
-    z->tx_head = 0;
-    z->tx_tail = 0;
-    vel_avg_init(&z->vel_left);
-    vel_avg_init(&z->vel_right);
-    wheel_ctrl_init(&z->ctrl_left);
-    wheel_ctrl_init(&z->ctrl_right);
-    wheel_ctrl_params_init(&z->ctrl_params_left, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
-    wheel_ctrl_params_init(&z->ctrl_params_right, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
-    cmd_wdt_init(&z->wdt, (uint16_t)(UDSSC_DEFAULT_WATCHDOG_MS * (ZUMO_TICK_HZ / 1000u)));
-    telem_sched_init(&z->telem, UDSSC_DEFAULT_TELEMETRY_HZ);
+    for (uint8_t i = 0; i < ZUMO_WHEELS; i++) {
+        wheel_config_t *w = &c->wheels[i];
+        wheel_ctrl_params_init(&w->ctrl, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
+        w->mmps_per_sum_q11 = VEL_AVG_MMPS_PER_SUM_Q11;
+        w->cmd_gain_q15 = e4_to_q15(UDSSC_DEFAULT_CMD_GAIN);
+    }
+    c->watchdog_ticks = (uint16_t)(UDSSC_DEFAULT_WATCHDOG_MS * ZUMO_TICKS_PER_MS);
+    c->telemetry_hz = UDSSC_DEFAULT_TELEMETRY_HZ;
+    c->wheels_calibrated = 0;
+    c->build_id = build_id;
+    c->reset_cause = reset_cause;
+}
+
+/* the run-time state of a fresh boot: nothing received, nothing moving, nothing counted */
+static void state_init(zumo_core_t *z)
+{
+    for (uint8_t i = 0; i < ZUMO_WHEELS; i++) {
+        wheel_t *w = &z->wheels[i];
+        vel_avg_init(&w->vel);
+        wheel_ctrl_init(&w->ctrl);
+        w->enc = 0;
+        w->target_mmps = 0;
+        w->loop_mmps = 0;
+    }
+    cmd_wdt_init(&z->wdt);
+    telem_sched_init(&z->telem);
     z->ticks = 0;
     z->time_ms = 0;
-    z->build_id = build_id;
-    z->enc_left = 0;
-    z->enc_right = 0;
-    z->target_left_mmps = 0;
-    z->target_right_mmps = 0;
-    z->loop_left_mmps = 0;
-    z->loop_right_mmps = 0;
-    z->cmd_gain_left_q15 = e4_to_q15(UDSSC_DEFAULT_CMD_GAIN);
-    z->cmd_gain_right_q15 = e4_to_q15(UDSSC_DEFAULT_CMD_GAIN);
-    z->wheels_calibrated = 0;
     z->battery_mv = 0;
-    z->kp_milli = UDSSC_DEFAULT_KP_MILLI;
-    z->watchdog_ms = UDSSC_DEFAULT_WATCHDOG_MS;
     z->err_length = 0;
     z->err_unknown_type = 0;
     z->err_range = 0;
     z->err_encoder = 0;
     z->last_cmd_seq = 0;
     z->telem_seq = 0;
-    z->reset_cause = reset_cause;
     z->rx_overflow = 0;
     z->bootloader = 0;
     z->ack_pending = 0;
@@ -417,6 +429,15 @@ void zumo_core_init(zumo_core_t *z, uint8_t reset_cause, uint32_t build_id)
     z->telem_pending = 0;
     z->telem_pending_seq = 0;
     z->telem_held = 0;
+    frame_rx_init(&z->rx);
+    z->tx_head = 0;
+    z->tx_tail = 0;
+}
+
+void zumo_core_init(zumo_core_t *z, uint8_t reset_cause, uint32_t build_id)
+{
+    config_init(&z->config, reset_cause, build_id);
+    state_init(z);
     send_hello(z, 0);
 }
 
@@ -436,41 +457,46 @@ void zumo_core_note_rx_overflow(zumo_core_t *z)
 __attribute__((noinline)) static void update_battery(zumo_core_t *z, uint16_t battery_mv)
 {
     uint16_t ff = wheel_ctrl_ff_base(battery_mv); /* one division for both wheels */
-    wheel_ctrl_params_set_ff_base(&z->ctrl_params_left, ff);
-    wheel_ctrl_params_set_ff_base(&z->ctrl_params_right, ff);
+    wheel_ctrl_params_set_ff_base(&z->config.wheels[ZUMO_LEFT].ctrl, ff);
+    wheel_ctrl_params_set_ff_base(&z->config.wheels[ZUMO_RIGHT].ctrl, ff);
 }
+
+_Static_assert(ZUMO_TICKS_PER_MS == 2u, "zumo_core_tick counts a millisecond every second tick");
 
 void zumo_core_tick(zumo_core_t *z, int32_t enc_left_total, int32_t enc_right_total, uint16_t battery_mv,
                     uint16_t encoder_errors)
 {
+    const zumo_config_t *cfg = &z->config;
+    wheel_t *left = &z->wheels[ZUMO_LEFT];
+    wheel_t *right = &z->wheels[ZUMO_RIGHT];
     z->ticks++;
     if ((z->ticks & 1u) == 0) {
         z->time_ms++;
     }
-    z->enc_left = enc_left_total;
-    z->enc_right = enc_right_total;
-    vel_avg_step(&z->vel_left, enc_left_total);
-    vel_avg_step(&z->vel_right, enc_right_total);
+    left->enc = enc_left_total;
+    right->enc = enc_right_total;
+    vel_avg_step(&left->vel, enc_left_total);
+    vel_avg_step(&right->vel, enc_right_total);
     z->battery_mv = battery_mv;
     z->err_encoder = encoder_errors;
     if ((z->ticks & ZUMO_BATTERY_UPDATE_MASK) == 0) {
         update_battery(z, battery_mv);
     }
 
-    if (cmd_wdt_step(&z->wdt)) {
+    if (cmd_wdt_step(&z->wdt, cfg->watchdog_ticks)) {
         stop_motors(z);
     }
     if (z->telem_pending && z->telem_held < ZUMO_TELEM_HOLD_TICKS) {
         z->telem_held++;
     }
     uint8_t control = (z->ticks % WHEEL_CTRL_TICKS) == ZUMO_CTRL_PHASE;
-    uint8_t telemetry = telem_sched_step(&z->telem);
+    uint8_t telemetry = telem_sched_step(&z->telem, cfg->telemetry_hz);
     if (control || telemetry) {
-        int16_t speed_left = vel_avg_mmps(&z->vel_left);
-        int16_t speed_right = vel_avg_mmps(&z->vel_right);
+        int16_t speed_left = vel_avg_mmps(&left->vel, cfg->wheels[ZUMO_LEFT].mmps_per_sum_q11);
+        int16_t speed_right = vel_avg_mmps(&right->vel, cfg->wheels[ZUMO_RIGHT].mmps_per_sum_q11);
         if (control) {
-            wheel_ctrl_step(&z->ctrl_left, &z->ctrl_params_left, z->loop_left_mmps, speed_left);
-            wheel_ctrl_step(&z->ctrl_right, &z->ctrl_params_right, z->loop_right_mmps, speed_right);
+            wheel_ctrl_step(&left->ctrl, &cfg->wheels[ZUMO_LEFT].ctrl, left->loop_mmps, speed_left);
+            wheel_ctrl_step(&right->ctrl, &cfg->wheels[ZUMO_RIGHT].ctrl, right->loop_mmps, speed_right);
         }
         if (telemetry) {
             record_telemetry(z, speed_left, speed_right);
@@ -486,8 +512,8 @@ uint16_t zumo_core_tx_pending(const zumo_core_t *z)
 
 void zumo_core_pwm(const zumo_core_t *z, int16_t *left, int16_t *right)
 {
-    *left = z->ctrl_left.duty;
-    *right = z->ctrl_right.duty;
+    *left = z->wheels[ZUMO_LEFT].ctrl.duty;
+    *right = z->wheels[ZUMO_RIGHT].ctrl.duty;
 }
 
 void zumo_core_enter_bootloader(zumo_core_t *z)

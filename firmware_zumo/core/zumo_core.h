@@ -20,8 +20,7 @@
 #include <stdint.h>
 
 #include "udssc_proto.h"
-
-#define ZUMO_TICK_HZ 2000u
+#include "zumo_hw.h" /* ZUMO_TICK_HZ */
 
 typedef struct zumo_core zumo_core_t; /* full definition in zumo_core_state.h */
 

@@ -33,30 +33,50 @@
 #define ZUMO_BOOTED_MS 1000u
 /* recompute the battery feed-forward every 64 ticks (32 ms): one division, not 2000 per s */
 #define ZUMO_BATTERY_UPDATE_MASK 63u
+/* a command gain of 1 in Q15 (configure_wheels' 10000 in 1/10000) */
+#define ZUMO_CMD_GAIN_ONE_Q15 32768u
 
+enum { ZUMO_LEFT = 0, ZUMO_RIGHT = 1, ZUMO_WHEELS = 2 };
+
+/* one wheel's tuning: kp from configure, scale and command gain from configure_wheels, the
+ * feed-forward from the battery (every ZUMO_BATTERY_UPDATE_MASK + 1 ticks) */
+typedef struct {
+    wheel_ctrl_params_t ctrl;
+    uint16_t mmps_per_sum_q11;  /* the speed estimate's factor for the wheel's scale (vel_avg) */
+    uint16_t cmd_gain_q15;      /* configure_wheels' cmd gain, Q15 (32768 = 1: nominal) */
+} wheel_config_t;
+
+/* the tuning: boot defaults until configure / configure_wheels, then what they set (the battery
+ * feed-forward aside, no tick changes it); every step reads it through a const pointer */
+typedef struct {
+    wheel_config_t wheels[ZUMO_WHEELS];
+    uint16_t watchdog_ticks;    /* configure's watchdog_ms in ticks */
+    uint8_t telemetry_hz;
+    uint8_t wheels_calibrated;  /* a configure_wheels other than nominal is in force */
+    uint32_t build_id;          /* the build's and the boot's identity, for hello */
+    uint8_t reset_cause;
+} zumo_config_t;
+
+/* one wheel's run-time state */
+typedef struct {
+    vel_avg_t vel;
+    wheel_ctrl_t ctrl;
+    int32_t enc;                /* encoder total at the last tick */
+    int16_t target_mmps;        /* the command as sent (ground mm/s; telemetry reports it) */
+    int16_t loop_mmps;          /* the wheel loop's target: the command times its cmd gain */
+} wheel_t;
+
+/* the configuration apart from the run-time state, which zumo_core_init resets (and stop, the
+ * watchdog and the bootloader stop the wheels of) */
 struct zumo_core {
-    frame_rx_t rx;
-    uint8_t tx[ZUMO_TX_RING];
-    uint8_t tx_head;  /* next byte to write */
-    uint8_t tx_tail;  /* next byte to pop */
+    zumo_config_t config;
 
-    vel_avg_t vel_left;
-    vel_avg_t vel_right;
-    wheel_ctrl_t ctrl_left;
-    wheel_ctrl_t ctrl_right;
+    wheel_t wheels[ZUMO_WHEELS];
     cmd_wdt_t wdt;
     telem_sched_t telem;
-
     uint32_t ticks;
     uint32_t time_ms;
-    uint32_t build_id;
-    int32_t enc_left;
-    int32_t enc_right;
-    int16_t target_left_mmps;   /* the command as sent (ground mm/s; telemetry reports it) */
-    int16_t target_right_mmps;
     uint16_t battery_mv;
-    uint16_t kp_milli;
-    uint16_t watchdog_ms;
 
     uint16_t err_length;
     uint16_t err_unknown_type;
@@ -65,7 +85,6 @@ struct zumo_core {
 
     uint8_t last_cmd_seq;
     uint8_t telem_seq;  /* telemetry frames carry their own sequence: gaps show lost frames */
-    uint8_t reset_cause;
     uint8_t rx_overflow;
     uint8_t bootloader;
     /* frames recorded but not yet encoded (zumo_core.c, "deferred frames") */
@@ -77,15 +96,10 @@ struct zumo_core {
     uint8_t telem_held;   /* ticks it has waited */
     uint8_t telem_payload[UDSSC_LEN_TELEMETRY];
 
-    /* per wheel since configure_wheels (0x07), which scales kp and ff (kept last: the fields above
-     * keep their offsets, and so the AVR code its short addressing) */
-    wheel_ctrl_params_t ctrl_params_left;
-    wheel_ctrl_params_t ctrl_params_right;
-    int16_t loop_left_mmps;     /* the wheel loop's target: the command times its cmd gain */
-    int16_t loop_right_mmps;
-    uint16_t cmd_gain_left_q15; /* configure_wheels' cmd gain, Q15 (32768 = 1: nominal) */
-    uint16_t cmd_gain_right_q15;
-    uint8_t wheels_calibrated;  /* a configure_wheels other than nominal is in force */
+    frame_rx_t rx;
+    uint8_t tx[ZUMO_TX_RING];
+    uint8_t tx_head;  /* next byte to write */
+    uint8_t tx_tail;  /* next byte to pop */
 };
 
 #endif /* ZUMO_CORE_STATE_H */

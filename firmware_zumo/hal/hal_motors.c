@@ -14,7 +14,7 @@ void hal_motors_init(void)
 static uint16_t magnitude(int16_t duty)
 {
     uint16_t m = (uint16_t)(duty < 0 ? -duty : duty);
-    return m > MOTOR_PWM_TOP ? MOTOR_PWM_TOP : m;
+    return m > ZUMO_DUTY_MAX ? ZUMO_DUTY_MAX : m;
 }
 
 void hal_motors_set(int16_t left, int16_t right)

@@ -1,6 +1,7 @@
 /*
  * hal_wdt: the AVR hardware watchdog (reset mode, no interrupt) and the reset into the
- * Caterina bootloader. The main loop pets it every pass; a hung firmware resets after 250 ms.
+ * Caterina bootloader. The main loop pets it for every 2 kHz tick it runs, so a hung loop or a
+ * dead tick resets the firmware after 250 ms.
  * MCUSR is saved and cleared in .init3 (before main), as a watchdog reset leaves the watchdog
  * running at its shortest timeout.
  */

@@ -15,6 +15,8 @@
 
 #include <avr/io.h>
 
+#include "zumo_hw.h" /* ZUMO_TICK_HZ (Timer3's rate), ZUMO_DUTY_MAX (Timer1's TOP) */
+
 #define PIN_MOTOR_R_DIR PB1
 #define PIN_MOTOR_L_DIR PB2
 #define PIN_ENC_L_XOR PB4
@@ -24,9 +26,7 @@
 #define PIN_ENC_R_XOR PE6
 #define PIN_ENC_R_B PF0
 
-#define MOTOR_PWM_TOP 400u
 #define UART_BAUD 250000UL
-#define TICK_HZ 2000UL
 
 static inline void pins_motors_init(void)
 {
@@ -36,7 +36,7 @@ static inline void pins_motors_init(void)
     /* ^ PB1, PB2, PB5, PB6 outputs */
     OCR1A = 0;                                    /* right duty 0 of 400 */
     OCR1B = 0;                                    /* left duty 0 of 400 */
-    ICR1 = MOTOR_PWM_TOP;                         /* TOP = 400 -> duty 0..400 */
+    ICR1 = ZUMO_DUTY_MAX;                         /* TOP = 400 -> duty 0..400 */
     TCCR1A = (1 << COM1A1) | (1 << COM1B1);       /* OC1A/OC1B clear on up-count match */
     TCCR1B = (1 << WGM13) | (1 << CS10);          /* mode 8, phase+freq correct, TOP = ICR1;
                                                    * 16 MHz / 1 / 2 / 400 = 20 kHz */
@@ -62,7 +62,7 @@ static inline void pins_encoders_init(void)
 static inline void pins_tick_init(void)
 {
     TCCR3A = 0;                                   /* no output compare pins, WGM31:30 = 0 */
-    OCR3A = (uint16_t)(F_CPU / 8 / TICK_HZ - 1);  /* 16 MHz / 8 / 2000 Hz - 1 = 999 */
+    OCR3A = (uint16_t)(F_CPU / 8 / ZUMO_TICK_HZ - 1); /* 16 MHz / 8 / 2000 Hz - 1 = 999 */
     TCNT3 = 0;                                    /* start the first period from 0 */
     TIFR3 = (1 << OCF3A);                         /* drop a stale compare flag */
     TIMSK3 = (1 << OCIE3A);                       /* TIMER3_COMPA_vect every 1000 clocks = 0.5 ms */

@@ -15,6 +15,8 @@
  *                 it wrote; pty transfer is asynchronous), run US microseconds, reply ground truth
  *   gt            ground truth now;        isr / isr_reset   ISR cycle statistics and CPU load
  *   peek ADDR LEN data-space bytes in hex (diagnostics)
+ *   poke ADDR HEX write data-space bytes behind the firmware's back, no peripheral write hook run
+ *                 (a fault: e.g. TIMSK3 = 0 stops the tick interrupt while Timer3 keeps counting)
  *   battery MV    set the battery voltage; quit
  *   usb           (usb) enumeration record: descriptors, address, state, line requests, bulk counts
  *   usbctl SETUP [DATA]  (usb) queue a control transfer (hex); reply: its id
@@ -581,6 +583,17 @@ static void command(char *line) {
         for (unsigned i = 0; i < len; i++) snprintf(out + 2 * i, 3, "%02x", S.avr->data[addr + i]);
         out[2 * len] = 0;
         reply("{\"ok\":true,\"data\":\"%s\"}", out);
+    } else if (!strcmp(cmd, "poke")) {
+        unsigned addr = (unsigned)a;
+        char hexdata[2 * 256 + 1] = {0};
+        int k = sscanf(line, "%*s %*s %512s", hexdata);
+        size_t len = k == 1 ? strlen(hexdata) / 2 : 0;
+        if (len == 0 || strlen(hexdata) % 2 || addr + len > (unsigned)S.avr->ramend + 1) {
+            reply("{\"ok\":false,\"error\":\"poke ADDR HEX (1..256 bytes, inside the data space)\"}");
+            return;
+        }
+        for (size_t i = 0; i < len; i++) sscanf(hexdata + 2 * i, "%2hhx", &S.avr->data[addr + i]);
+        reply("{\"ok\":true}");
     } else if (!strcmp(cmd, "usb") && S.usb) {
         static char buf[8192];
         usb_host_report(S.host, buf, sizeof buf);

@@ -21,7 +21,7 @@ static zumo_core_t *new_core(void)
 static void tick_n(zumo_core_t *z, int n)
 {
     for (int i = 0; i < n; i++) {
-        zumo_core_tick(z, z->enc_left, z->enc_right, 7400, 0);
+        zumo_core_tick(z, z->wheels[ZUMO_LEFT].enc, z->wheels[ZUMO_RIGHT].enc, 7400, 0);
         core_drain(z);
     }
 }
@@ -60,8 +60,8 @@ TEST(test_that_set_wheel_speeds_is_acked_and_sets_the_targets)
     CHECK_EQ(f[0].type, UDSSC_MSG_ACK);
     CHECK_EQ(f[0].payload[0], 17);
     CHECK_EQ(f[0].payload[1], UDSSC_MSG_SET_WHEEL_SPEEDS);
-    CHECK_EQ(z->target_left_mmps, 300);
-    CHECK_EQ(z->target_right_mmps, -250);
+    CHECK_EQ(z->wheels[ZUMO_LEFT].target_mmps, 300);
+    CHECK_EQ(z->wheels[ZUMO_RIGHT].target_mmps, -250);
     CHECK_EQ(z->last_cmd_seq, 17);
 }
 
@@ -85,7 +85,7 @@ TEST(test_that_watchdog_trips_at_exactly_the_timeout_in_ticks_and_not_before)
     CHECK_EQ(z->wdt.trips, 1);
     CHECK_EQ(l_after, 0);
     CHECK_EQ(r_after, 0);
-    CHECK_EQ(z->target_left_mmps, 0);
+    CHECK_EQ(z->wheels[ZUMO_LEFT].target_mmps, 0);
 }
 
 TEST(test_that_telemetry_flags_the_trip_and_counts_it)
@@ -116,7 +116,7 @@ TEST(test_that_the_next_set_wheel_speeds_resumes_after_a_trip)
     zumo_core_pwm(z, &l, &r);
 
     CHECK_EQ(z->wdt.tripped, 0);
-    CHECK_EQ(z->target_left_mmps, 150);
+    CHECK_EQ(z->wheels[ZUMO_LEFT].target_mmps, 150);
     CHECK(l > 0 && r > 0);
     CHECK_EQ(z->wdt.trips, 1);
 }
@@ -228,11 +228,11 @@ TEST(test_that_telemetry_frames_are_2000_over_hz_ticks_apart)
 TEST(test_that_rates_that_do_not_divide_2000_average_to_the_rate)
 {
     telem_sched_t t;
-    telem_sched_init(&t, 3);
+    telem_sched_init(&t);
     int frames = 0;
 
     for (int i = 0; i < 20000; i++) {
-        frames += telem_sched_step(&t);
+        frames += telem_sched_step(&t, 3);
     }
 
     CHECK_EQ(frames, 30);
@@ -254,8 +254,8 @@ TEST(test_that_out_of_range_commands_change_nothing)
     CHECK_EQ(f[0].payload[2], UDSSC_NACK_OUT_OF_RANGE);
     CHECK_EQ(f[0].payload[3], 0);
     CHECK_EQ(f[1].payload[3], 1);
-    CHECK_EQ(z->target_left_mmps, 100);
-    CHECK_EQ(z->wdt.timeout_ticks, 400);
+    CHECK_EQ(z->wheels[ZUMO_LEFT].target_mmps, 100);
+    CHECK_EQ(z->config.watchdog_ticks, 400);
     CHECK_EQ(z->last_cmd_seq, 1);
     CHECK_EQ(z->err_range, 2);
 }
@@ -436,7 +436,7 @@ TEST(test_that_a_repeated_target_leaves_the_duty_to_the_control_period)
     CHECK(l0 > nominal_ff(300));
     CHECK_EQ(l1, l0);
     CHECK_EQ(r1, r0);
-    CHECK_EQ(l2, nominal_ff(200) + z->ctrl_left.pi); /* the new feed-forward, the PI part kept */
+    CHECK_EQ(l2, nominal_ff(200) + z->wheels[ZUMO_LEFT].ctrl.pi); /* the new feed-forward, the PI part kept */
     CHECK_EQ(r2, r0);
 }
 
@@ -559,12 +559,12 @@ TEST(test_that_configure_wheels_out_of_range_names_the_field_and_changes_nothing
         CHECK_EQ(f[0].payload[3], index[k]);
         CHECK_EQ(z->err_range, 1);
         CHECK_EQ(z->last_cmd_seq, 1);
-        CHECK_EQ(z->wheels_calibrated, 0);
-        CHECK_EQ(z->vel_left.mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q12 / 2);
-        CHECK_EQ(z->vel_right.mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q12 / 2);
-        CHECK_EQ(z->ctrl_params_left.inv_scale_q14, WHEEL_CTRL_INV_SCALE_ONE);
-        CHECK_EQ(z->loop_left_mmps, 300);
-        CHECK_EQ(z->loop_right_mmps, 300);
+        CHECK_EQ(z->config.wheels_calibrated, 0);
+        CHECK_EQ(z->config.wheels[ZUMO_LEFT].mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q11);
+        CHECK_EQ(z->config.wheels[ZUMO_RIGHT].mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q11);
+        CHECK_EQ(z->config.wheels[ZUMO_LEFT].ctrl.inv_scale_q14, WHEEL_CTRL_INV_SCALE_ONE);
+        CHECK_EQ(z->wheels[ZUMO_LEFT].loop_mmps, 300);
+        CHECK_EQ(z->wheels[ZUMO_RIGHT].loop_mmps, 300);
     }
 }
 
@@ -618,8 +618,8 @@ TEST(test_that_the_cmd_gain_sets_the_loop_target_and_telemetry_keeps_the_command
     core_drain(z);
     udssc_telemetry_t t;
 
-    CHECK_EQ(z->loop_left_mmps, 360);
-    CHECK_EQ(z->loop_right_mmps, -241); /* -240.8, rounded half away from zero */
+    CHECK_EQ(z->wheels[ZUMO_LEFT].loop_mmps, 360);
+    CHECK_EQ(z->wheels[ZUMO_RIGHT].loop_mmps, -241); /* -240.8, rounded half away from zero */
     wheel_ctrl_params_t right;
     wheel_ctrl_params_init(&right, UDSSC_DEFAULT_KP_MILLI, WHEEL_CTRL_NOMINAL_MV);
     wheel_ctrl_params_set_scale(&right, 12500);
@@ -639,7 +639,7 @@ TEST(test_that_configure_wheels_while_moving_retargets_at_once_and_stop_still_st
 
     core_send_wheels(z, 2, 10000, 10000, 15000, 10000);
     zumo_core_pwm(z, &l, &r);
-    CHECK_EQ(z->loop_left_mmps, 300);
+    CHECK_EQ(z->wheels[ZUMO_LEFT].loop_mmps, 300);
     CHECK_EQ(l, nominal_ff(300));
     CHECK_EQ(r, nominal_ff(200));
     uint8_t none[1] = {0};
@@ -647,10 +647,10 @@ TEST(test_that_configure_wheels_while_moving_retargets_at_once_and_stop_still_st
     zumo_core_pwm(z, &l, &r);
     CHECK_EQ(l, 0);
     CHECK_EQ(r, 0);
-    CHECK_EQ(z->loop_left_mmps, 0);
+    CHECK_EQ(z->wheels[ZUMO_LEFT].loop_mmps, 0);
     core_send_speeds(z, 4, 1, -1); /* the smallest command never rounds to "stop" */
-    CHECK_EQ(z->loop_left_mmps, 2);
-    CHECK_EQ(z->loop_right_mmps, -1);
+    CHECK_EQ(z->wheels[ZUMO_LEFT].loop_mmps, 2);
+    CHECK_EQ(z->wheels[ZUMO_RIGHT].loop_mmps, -1);
 }
 
 /* a core that got the nominal configure_wheels behaves bit for bit like one that never did */

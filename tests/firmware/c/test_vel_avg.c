@@ -39,7 +39,7 @@ TEST(test_that_the_estimate_converts_counts_per_window_to_mmps)
     for (int tick = 0; tick < 4000; tick++) {
         vel_avg_step(&v, total_at(rate, tick));
         if (tick > 100) {
-            sum += vel_avg_mmps(&v);
+            sum += vel_avg_mmps(&v, VEL_AVG_MMPS_PER_SUM_Q11);
             n++;
         }
     }
@@ -102,12 +102,13 @@ TEST(test_that_the_nominal_wheel_scale_leaves_every_estimate_bit_identical)
 {
     vel_avg_t v;
     vel_avg_init(&v);
-    vel_avg_set_scale(&v, 10000);
+    uint16_t q11 = vel_avg_factor_q11(10000);
 
-    CHECK_EQ(v.mmps_per_sum_q11, VEL_AVG_MMPS_PER_SUM_Q12 / 2);
+    CHECK_EQ(q11, VEL_AVG_MMPS_PER_SUM_Q11);
     for (int32_t sum = -25 * 127; sum <= 25 * 127; sum++) {
         v.sum = (int16_t)sum;
-        CHECK_EQ(vel_avg_mmps(&v), (int16_t)(((int32_t)sum * VEL_AVG_MMPS_PER_SUM_Q12 + 2048) >> 12));
+        /* the estimate in Q12 (8.8408 * 4096 = 36212), as it was computed before wheel scales */
+        CHECK_EQ(vel_avg_mmps(&v, q11), (int16_t)(((int32_t)sum * 36212 + 2048) >> 12));
     }
 }
 
@@ -117,12 +118,12 @@ TEST(test_that_a_wheel_scale_turns_the_estimate_into_ground_speed)
     for (unsigned k = 0; k < sizeof scales / sizeof scales[0]; k++) {
         vel_avg_t v;
         vel_avg_init(&v);
-        vel_avg_set_scale(&v, scales[k]);
+        uint16_t q11 = vel_avg_factor_q11(scales[k]);
         for (int32_t sum = -200; sum <= 200; sum++) {
             v.sum = (int16_t)sum;
             double want = sum * (2.0 * M_PI * 16.0 / 909.7) / 0.0125 * scales[k] / 10000.0;
 
-            CHECK_NEAR(vel_avg_mmps(&v), want, 0.5 + fabs(want) * 1e-4);
+            CHECK_NEAR(vel_avg_mmps(&v, q11), want, 0.5 + fabs(want) * 1e-4);
         }
     }
 }
@@ -131,10 +132,10 @@ TEST(test_that_an_absurd_sum_at_the_largest_scale_saturates_instead_of_wrapping)
 {
     vel_avg_t v;
     vel_avg_init(&v);
-    vel_avg_set_scale(&v, 20000);
+    uint16_t q11 = vel_avg_factor_q11(20000);
 
     v.sum = 25 * 127;
-    CHECK_EQ(vel_avg_mmps(&v), 32767);
+    CHECK_EQ(vel_avg_mmps(&v, q11), 32767);
     v.sum = -25 * 127;
-    CHECK_EQ(vel_avg_mmps(&v), -32768);
+    CHECK_EQ(vel_avg_mmps(&v, q11), -32768);
 }

@@ -9,6 +9,7 @@
 typedef struct {
     motor_model_t motor;
     vel_avg_t est;
+    uint16_t est_q11; /* the estimate's factor */
     wheel_ctrl_t ctrl;
     wheel_ctrl_params_t params;
     int16_t duty;
@@ -19,6 +20,7 @@ static void loop_init(loop_t *l, double gain, double battery_mv)
 {
     motor_model_init(&l->motor, gain, battery_mv);
     vel_avg_init(&l->est);
+    l->est_q11 = VEL_AVG_MMPS_PER_SUM_Q11;
     wheel_ctrl_init(&l->ctrl);
     wheel_ctrl_params_init(&l->params, 600, (uint16_t)battery_mv);
     l->duty = 0;
@@ -31,7 +33,7 @@ static void loop_tick(loop_t *l, int16_t target)
     vel_avg_step(&l->est, motor_model_step(&l->motor, l->duty));
     l->tick++;
     if (l->tick % WHEEL_CTRL_TICKS == 0) {
-        l->duty = wheel_ctrl_step(&l->ctrl, &l->params, target, vel_avg_mmps(&l->est));
+        l->duty = wheel_ctrl_step(&l->ctrl, &l->params, target, vel_avg_mmps(&l->est, l->est_q11));
     }
 }
 
@@ -300,7 +302,7 @@ static step_t run_ground_step(double gain, double scale, int16_t ground_target)
     loop_t l;
     loop_init(&l, gain, 7400);
     uint16_t s_e4 = (uint16_t)lround(scale * 10000);
-    vel_avg_set_scale(&l.est, s_e4);
+    l.est_q11 = vel_avg_factor_q11(s_e4);
     wheel_ctrl_params_set_scale(&l.params, s_e4);
     step_t s = {-1e9, 1e9, -1e9, 0};
     int n = 0;
