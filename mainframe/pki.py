@@ -11,9 +11,16 @@ common name (``mainframe/acl.py``). This module makes those certificates with th
 The name sets the role: ``mainframe`` (the router: server and client certificate, with
 subjectAltName ``DNS:localhost`` and ``IP:127.0.0.1`` plus ``--san``), ``operator`` or
 ``operator-<who>`` (tools: estop, start/stop, record), ``sim`` (the lockstep world simulator) and
-anything else that is a valid car id (``car01``, ``m1``). Keys are ECDSA P-256, written 0600;
-only the mainframe's certificate may act as a server, so a car's stolen key cannot pose as the
-router.
+anything else that is a valid car id (``car01``, ``m1``). Keys are ECDSA P-256; only the
+mainframe's certificate may act as a server, so a car's stolen key cannot pose as the router.
+
+Files: the directory is the fleet's secret, so it is made 0700, and an existing one that others
+may enter is tightened to 0700 (it must belong to the user running this; a symlink is refused).
+Every file is written to a new temporary file opened ``O_CREAT | O_EXCL | O_NOFOLLOW`` with its
+final mode (0600 for keys) and renamed over the target, so a symlink or file planted at any name
+in the directory never receives a key. Validity is capped: a CA at most ``MAX_CA_DAYS`` (10
+years), a leaf at most ``MAX_LEAF_DAYS`` (825, the longest the CA/Browser Forum ever allowed) and
+never beyond its CA.
 """
 
 from __future__ import annotations
@@ -22,6 +29,8 @@ import argparse
 import datetime as dt
 import ipaddress
 import os
+import secrets
+import stat
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -43,6 +52,8 @@ SIM_CN = "sim"
 CA_NAME = "ca"
 CA_DAYS = 3650
 LEAF_DAYS = 825
+MAX_CA_DAYS = 3650
+MAX_LEAF_DAYS = 825
 # a Pi has no real-time clock: until chrony syncs it may run behind, so leaves are valid from a day ago
 _BACKDATE = dt.timedelta(days=1)
 _ROUTER_SANS = ("DNS:localhost", "IP:127.0.0.1")
@@ -96,18 +107,55 @@ def files_for(directory: str | Path, name: str) -> TlsFiles:
     return TlsFiles(ca=str(d / f"{CA_NAME}.pem"), cert=str(d / f"{name}.pem"), key=str(d / f"{name}.key"))
 
 
-def _write(path: Path, data: bytes, mode: int, force: bool) -> None:
-    """Write ``data`` with ``mode`` from the first byte (a key is never briefly world-readable)."""
-    if path.exists() and not force:
-        raise AlreadyExistsError(f"{path} exists (pass --force to replace it)")
-    tmp = path.with_name(f".{path.name}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+def secure_dir(directory: str | Path) -> int | None:
+    """Make ``directory`` (0700) or tighten an existing one to 0700; returns the looser mode it had, else None.
+
+    Refused (PkiError): a symlink, something that is not a directory, a directory of another user."""
+    d = Path(directory)
+    if not os.path.lexists(d):
+        d.mkdir(mode=0o700, parents=True)
+        os.chmod(d, 0o700)  # mkdir's mode is masked by the umask
+        return None
     try:
-        os.fchmod(fd, mode)  # O_CREAT's mode is masked by the umask; keys must be exactly 0600
-        os.write(fd, data)
+        fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+    except OSError as exc:
+        raise PkiError(f"{d}: {exc.strerror} (the PKI directory must be a real directory, not a symlink)") from None
+    try:
+        st = os.fstat(fd)
+        if st.st_uid != os.geteuid():
+            raise PkiError(f"{d} belongs to uid {st.st_uid}, not to this user: refusing to keep keys there")
+        mode = stat.S_IMODE(st.st_mode)
+        if mode & 0o077:
+            os.fchmod(fd, 0o700)
+            return mode
+        return None
     finally:
         os.close(fd)
-    os.replace(tmp, path)
+
+
+def _write(path: Path, data: bytes, mode: int, force: bool) -> None:
+    """Write ``data`` to a fresh temporary file created with ``mode`` (never through a symlink, never
+    into an existing file), then rename it to ``path``: a key is never readable by others, not even briefly."""
+    if os.path.lexists(path) and not force:
+        raise AlreadyExistsError(f"{path} exists (pass --force to replace it)")
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(8)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, mode)
+    try:
+        try:
+            os.fchmod(fd, mode)  # O_CREAT's mode is masked by the umask; keys must be exactly 0600
+            os.write(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)  # replaces a symlink at path itself, never its target
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _check_days(days: int, limit: int, what: str) -> None:
+    if not 1 <= days <= limit:
+        raise PkiError(f"--days must be 1..{limit} for {what}, got {days} (a stolen key stays valid that long)")
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
@@ -151,12 +199,13 @@ def init_ca(directory: str | Path, *, force: bool = False, days: int = CA_DAYS) 
     files = files_for(d, CA_NAME)
     if not force:
         for p in (files.ca, files.key):
-            if Path(p).exists():
+            if os.path.lexists(p):
                 raise AlreadyExistsError(f"{p} exists: the fleet CA is already made (--force replaces it and "
                                          "invalidates every certificate it issued)")
-    if days < 1:
-        raise PkiError(f"--days must be >= 1, got {days}")
-    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    _check_days(days, MAX_CA_DAYS, "the fleet CA")
+    loosened = secure_dir(d)
+    if loosened is not None:
+        print(f"udssc pki: {d} was mode {loosened:04o}: tightened to 0700", file=sys.stderr)
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.UTC)
     name = _name("udssc fleet CA")
@@ -203,17 +252,22 @@ def issue(directory: str | Path, names: Iterable[str], *, sans: Sequence[str] = 
         raise InvalidNameError("name at least one certificate to issue")
     if len(set(names)) != len(names):
         raise InvalidNameError(f"a name is given twice: {names}")
-    if days < 1:
-        raise PkiError(f"--days must be >= 1, got {days}")
+    _check_days(days, MAX_LEAF_DAYS, "a certificate")
     roles = {n: role_of(n) for n in names}
     extra = [_parse_san(s) for s in sans]
     ca_cert, ca_key = _load_ca(d)
     if not force:
         for n in names:
             for p in (d / f"{n}.pem", d / f"{n}.key"):
-                if p.exists():
+                if os.path.lexists(p):
                     raise AlreadyExistsError(f"{p} exists (pass --force to replace it)")
     now = dt.datetime.now(dt.UTC)
+    if now + dt.timedelta(days=days) > ca_cert.not_valid_after_utc:
+        raise PkiError(f"--days {days}: a certificate cannot outlive the fleet CA, which expires on "
+                       f"{ca_cert.not_valid_after_utc:%Y-%m-%d}")
+    loosened = secure_dir(d)
+    if loosened is not None:
+        print(f"udssc pki: {d} was mode {loosened:04o}: tightened to 0700", file=sys.stderr)
     ca_ski = ca_cert.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
     out = []
     for n in names:
@@ -250,7 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="action", required=True)
     p_init = sub.add_parser("init", help="make the fleet CA (ca.pem, ca.key) in --dir")
     p_init.add_argument("--dir", required=True, help="the fleet's PKI directory (created 0700)")
-    p_init.add_argument("--days", type=int, default=CA_DAYS, help=f"validity in days (default {CA_DAYS})")
+    p_init.add_argument("--days", type=int, default=CA_DAYS,
+                        help=f"validity in days (default {CA_DAYS}, at most {MAX_CA_DAYS})")
     p_init.add_argument("--force", action="store_true", help="replace an existing CA (invalidates its certificates)")
     p_issue = sub.add_parser("issue", help="issue NAME.pem + NAME.key signed by the fleet CA")
     p_issue.add_argument("--dir", required=True, help="the fleet's PKI directory (holds ca.pem, ca.key)")
@@ -258,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
                          help="mainframe | operator[-who] | sim | a car id (car01, m1); the certificate's CN")
     p_issue.add_argument("--san", action="append", default=[], metavar="DNS:host|IP:addr",
                          help="extra subjectAltName, e.g. the router's LAN address IP:192.168.1.10 (repeatable)")
-    p_issue.add_argument("--days", type=int, default=LEAF_DAYS, help=f"validity in days (default {LEAF_DAYS})")
+    p_issue.add_argument("--days", type=int, default=LEAF_DAYS,
+                         help=f"validity in days (default {LEAF_DAYS}, at most {MAX_LEAF_DAYS})")
     p_issue.add_argument("--force", action="store_true", help="replace existing certificates of these names")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     try:

@@ -9,12 +9,19 @@ then the state over ``/ws`` (the JSON of :meth:`mainframe.scene.CityState.to_jso
 ``/api/command``, which publishes a ``FleetCommand`` with :func:`mainframe.fleet.send_command`
 (REAL_TIME priority, three repeats with one seq).
 
-Access: bound to 127.0.0.1 by default. On any other address a bearer token is required (refused
-at construction without one); with a token every ``/api`` call needs ``Authorization: Bearer
-TOKEN`` and ``/ws`` the ``token`` query parameter (browsers cannot set WebSocket headers; the
-access log is off so it is not written anywhere). Whatever the host, a request whose ``Origin``
-is not the page's own is refused and commands must be ``application/json``: another web site
-open in the operator's browser cannot press the buttons (no CSRF, no cross-site WebSocket).
+Access (:mod:`mainframe.web.access`): every ``/api`` call and ``/ws`` need the page's secret token,
+on loopback too (a fresh one per run unless given; :attr:`OperatorPage.url` carries it in the
+fragment, ``#token=…``, which the browser never sends to a server and the page keeps for its tab).
+Calls send it as ``Authorization: Bearer TOKEN``; the WebSocket, which a browser cannot give
+headers, offers it as the subprotocol ``bearer.TOKEN`` next to ``udssc.v1`` (not in the URL, so
+no log or history holds it). Every request, the static page included, must name in its Host
+header an address the page listens on (a DNS-rebinding page's ``Host: evil.example:PORT`` is
+refused), and an Origin header must be the page's own ``scheme://host:port``; commands must be
+``application/json``. Another web site open in the operator's browser cannot read the fleet or
+press the buttons. Off loopback the page is served only over TLS (``tls_cert``/``tls_key``: the
+mainframe's certificate of the fleet PKI), so the token never crosses the Wi-Fi in clear. Each
+refusal is a JSON ``{"error": …}`` with 401/403/415/400, counted in :attr:`OperatorPage.refusals`
+and shown on the page.
 
 Cost is bounded by the number of cars, not by the traffic: the Zenoh callback keeps only the
 newest sample of each key (and every safety event and fleet command), decoded when the state is
@@ -24,8 +31,6 @@ next pushed.
 from __future__ import annotations
 
 import asyncio
-import hmac
-import ipaddress
 import json
 import logging
 import socket
@@ -34,10 +39,20 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
 
 from mainframe.fleet import make_command, send_command
 from mainframe.scene import MODE_COLORS, CityState, SampleBuffer, decode_sample, map_json
+from mainframe.web.access import (
+    AccessError,
+    Gate,
+    allowed_hosts,
+    bearer,
+    check_token_text,
+    is_loopback,
+    load_tls,
+    new_token,
+    require_tls_off_loopback,
+)
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 
@@ -48,20 +63,14 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8080
 COMMANDS = ("start", "stop", "estop")
 HEARTBEAT_S = 2.0
+WS_SUBPROTOCOL = "udssc.v1"
+WS_TOKEN_PREFIX = "bearer."
+
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "OperatorPage", "PageError", "is_loopback"]
 
 
-class PageError(ValueError):
-    """The page cannot be served as asked (a LAN address without a token, a port in use)."""
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` is reachable only from this machine (127.0.0.0/8, ::1, localhost)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False  # a host name: it may resolve to the LAN
+class PageError(AccessError):
+    """The page cannot be served as asked (a LAN address without TLS, a bad token, a port in use)."""
 
 
 def _hex(rgb: tuple[float, float, float]) -> str:
@@ -69,30 +78,36 @@ def _hex(rgb: tuple[float, float, float]) -> str:
 
 
 class OperatorPage:
-    """The operator page of one city on ``http://HOST:PORT/``, fed from a Zenoh session.
+    """The operator page of one city on ``http://HOST:PORT/`` (``https`` with TLS), fed from a Zenoh session.
 
     ::
 
-        with OperatorPage(session, city, port=8080) as page:      # loopback: no token needed
-            print(page.url)
-        OperatorPage(session, city, host="0.0.0.0", token=secret)  # the LAN: a token or nothing
+        with OperatorPage(session, city, port=8080) as page:      # loopback: a fresh token
+            print(page.url)                                       # http://127.0.0.1:8080/#token=...
+        OperatorPage(session, city, host="192.168.1.10", token=secret,
+                     tls_cert="pki/mainframe.pem", tls_key="pki/mainframe.key")  # the LAN: TLS or nothing
     """
 
     def __init__(self, session: Any, city: CityMap, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-                 token: str | None = None, *, push_hz: float = 10.0, key_expr: str = z.KEY_ALL,
+                 token: str | None = None, *, tls_cert: str | Path | None = None, tls_key: str | Path | None = None,
+                 extra_hosts: tuple[str, ...] = (), push_hz: float = 10.0, key_expr: str = z.KEY_ALL,
                  send: Callable[..., str] = send_command, clock_ns: Callable[[], int] = time.time_ns) -> None:
-        if token is not None and (len(token) < 16 or not token.isascii() or not token.isprintable()):
-            raise PageError("the operator token must be at least 16 printable ASCII characters")
-        if not is_loopback(host) and not token:
-            raise PageError(f"refusing to serve the operator page on {host!r} without a token: anyone on the "
-                            f"network could stop or start the cars (give a token, or bind 127.0.0.1)")
+        try:
+            self.token = check_token_text(token) if token is not None else new_token()
+            self._tls = load_tls(tls_cert, tls_key, "the operator page")
+            require_tls_off_loopback(host, self._tls, "the operator page", "--web-cert FILE --web-key FILE")
+        except AccessError as exc:
+            raise PageError(str(exc)) from None
         if not push_hz > 0:
             raise PageError(f"push_hz must be > 0, got {push_hz}")
         self.session = session
         self.city = city
         self.host = host
         self._port = port
-        self.token = token
+        self._tls_files = (str(tls_cert), str(tls_key)) if self._tls is not None else None
+        self.scheme = "https" if self._tls is not None else "http"
+        self._hosts = allowed_hosts(host, self._tls[0] if self._tls else None, extra_hosts)
+        self.gate = Gate("operator page", scheme=self.scheme, hosts=self._hosts, port=port, token=self.token)
         self.push_hz = push_hz
         self.key_expr = key_expr
         self._send = send
@@ -101,7 +116,9 @@ class OperatorPage:
         self.stats = z.DecodeStats()
         self._buffer = SampleBuffer(clock_ns, keep_events=200)
         self._snap_version = -1
+        self._snap_refused = -1
         self._snap_text = ""
+        self._link_base: dict[str, tuple[int, int]] = {}  # car -> (link errors when its link came up, handshakes)
         self._map_text = json.dumps({**map_json(city), "modes": {k: _hex(v) for k, v in MODE_COLORS.items()}})
         self._sub: Any = None
         self._server: Any = None
@@ -117,9 +134,29 @@ class OperatorPage:
         return self._sock.getsockname()[1] if self._sock is not None else self._port
 
     @property
+    def refusals(self) -> dict[str, int]:
+        """Requests refused so far, by reason (host, origin, token, content_type, bad_command)."""
+        return dict(self.gate.refusals)
+
+    @property
+    def public_host(self) -> str:
+        """The host name a browser should use: the bound address, or for a wildcard bind a name of the certificate."""
+        if self.host not in ("0.0.0.0", "::", ""):
+            return self.host
+        named = sorted(h for h in self._hosts if not is_loopback(h))
+        return named[0] if named else "localhost"
+
+    @property
+    def base_url(self) -> str:
+        """``scheme://host:port/`` without the token (for API calls that send the token themselves)."""
+        host = self.public_host
+        host = f"[{host}]" if ":" in host else host
+        return f"{self.scheme}://{host}:{self.port}/"
+
+    @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}/"
+        """The address a person opens: the page with the token in the fragment (never sent to a server)."""
+        return f"{self.base_url}#token={self.token}"
 
     def start(self, timeout_s: float = 10.0) -> OperatorPage:
         """Bind the port (PageError if taken), subscribe, and serve until :meth:`stop`."""
@@ -136,10 +173,15 @@ class OperatorPage:
         sock.listen(64)
         sock.setblocking(False)
         self._sock = sock
+        self.gate.port = self.port
         self._stopping = False
         self._sub = self.session.declare_subscriber(self.key_expr, self._buffer.on_sample)
+        tls: dict[str, Any] = {}
+        if self._tls_files is not None:
+            tls = {"ssl_certfile": self._tls_files[0], "ssl_keyfile": self._tls_files[1]}
         config = uvicorn.Config(self.app(), log_level="warning", access_log=False, lifespan="off",
-                                timeout_graceful_shutdown=1, ws_ping_interval=5.0, ws_ping_timeout=5.0)
+                                proxy_headers=False, server_header=False, timeout_graceful_shutdown=1,
+                                ws_ping_interval=5.0, ws_ping_timeout=5.0, **tls)
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]}, name="operator-page",
                                         daemon=True)
@@ -150,7 +192,7 @@ class OperatorPage:
                 self.stop()
                 raise PageError(f"the operator page did not start on {self.host}:{self._port}")
             time.sleep(0.01)
-        log.info("operator page on %s%s", self.url, " (token required)" if self.token else "")
+        log.info("operator page on %s", self.base_url)
         return self
 
     def stop(self) -> None:
@@ -188,31 +230,87 @@ class OperatorPage:
             msg = decode_sample(key, data, self.stats)
             if msg is not None:
                 self.state.apply(msg, t_ns, key)
-        if version != self._snap_version:
+        refused = sum(self.gate.refusals.values())
+        if version != self._snap_version or refused != self._snap_refused:
             body = self.state.to_json()
+            for car in body["cars"]:
+                self._split_link_errors(car)
             body["t_ns"] = self._clock_ns()
             body["decode"] = {"ok": self.stats.ok, "rejected": dict(self.stats.rejected)}
-            self._snap_version, self._snap_text = version, json.dumps(body, separators=(",", ":"))
-        return self._snap_version, self._snap_text
+            body["refused"] = dict(self.gate.refusals)
+            self._snap_version, self._snap_refused = version, refused
+            self._snap_text = json.dumps(body, separators=(",", ":"))
+        return self._snap_version + self._snap_refused, self._snap_text
+
+    def _split_link_errors(self, car: dict[str, Any]) -> None:
+        """Split a car's link errors into those counted before its link first came up (``link_errors_startup``:
+        the handshake's retries while the firmware boots, or errors from before this page saw the car) and
+        those after (``link_errors``, the faults an operator must see). A car whose counters went back
+        (its process restarted) starts over."""
+        view = self.state.cars.get(car["id"])
+        tel = view.telemetry if view is not None else None
+        total = int(car.get("link_errors") or 0)
+        handshakes = int(tel.counters.get("link_handshakes", 0)) if tel is not None else 0
+        base = self._link_base.get(car["id"])
+        if base is not None and (total < base[0] or handshakes < base[1]):
+            base = None  # counters restarted
+            del self._link_base[car["id"]]
+        if base is None and tel is not None and tel.link_ok and handshakes >= 1:
+            base = self._link_base[car["id"]] = (total, handshakes)
+        startup = total if base is None else base[0]
+        car["link_errors_startup"] = startup
+        car["link_errors"] = total - startup
 
     # ------------------------------------------------------------------ HTTP
 
-    def _authorized(self, headers: Any, query: Any = None) -> bool:
-        if not self.token:
-            return True
-        auth = headers.get("authorization", "")
-        given = auth[7:] if auth[:7].lower() == "bearer " else (query.get("token", "") if query is not None else "")
-        return hmac.compare_digest(given.encode(), self.token.encode())
+    def _refusal(self, scope: dict[str, Any], headers: Any) -> tuple[int, str, str] | None:
+        """(status, reason, message) if this request or WebSocket handshake is refused, else None."""
+        err = self.gate.host_error(headers.get("host"))
+        if err is not None:
+            return 403, "host", err
+        err = self.gate.origin_error(headers.get("origin"))
+        if err is not None:
+            return 403, "origin", err
+        path = scope.get("path", "")
+        if path.startswith("/api/") or path == "/ws":
+            given = bearer(headers.get("authorization"))
+            if given is None and scope["type"] == "websocket":
+                offered = [p.strip() for p in headers.get("sec-websocket-protocol", "").split(",")]
+                given = next((p[len(WS_TOKEN_PREFIX):] for p in offered if p.startswith(WS_TOKEN_PREFIX)), None)
+            if not self.gate.token_ok(given):
+                return 401, "token", ("missing or wrong operator token (open the address `udssc mainframe --web` "
+                                      "printed, with its #token=…)")
+        return None
 
-    @staticmethod
-    def _same_origin(headers: Any) -> bool:
-        origin = headers.get("origin")
-        if origin is None:
-            return True  # not a browser's cross-site request (curl, the tests' client)
-        return urlsplit(origin).netloc == headers.get("host", "")
+    def _guard(self, app: Any) -> Any:
+        """ASGI wrapper: the Host, Origin and token checks before any route (HTTP and WebSocket)."""
+        from starlette.datastructures import Headers
+        from starlette.responses import JSONResponse
+        from starlette.websockets import WebSocket
+
+        async def guarded(scope: dict[str, Any], receive: Any, send: Any) -> None:
+            if scope["type"] not in ("http", "websocket"):
+                return await app(scope, receive, send)
+            headers = Headers(scope=scope)
+            refusal = self._refusal(scope, headers)
+            if refusal is None:
+                return await app(scope, receive, send)
+            status, reason, detail = refusal
+            peer = scope.get("client")
+            self.gate.refuse(reason, detail, f"{scope['type']} {scope.get('path', '')} from {peer[0] if peer else '?'}")
+            response = JSONResponse({"error": detail, "refused": reason}, status_code=status,
+                                    headers={"WWW-Authenticate": "Bearer"} if status == 401 else None)
+            if scope["type"] == "http":
+                await response(scope, receive, send)
+            elif "websocket.http.response" in scope.get("extensions", {}):
+                await WebSocket(scope, receive, send).send_denial_response(response)
+            else:  # a server without the denial extension: close the handshake (HTTP 403)
+                await WebSocket(scope, receive, send).close(code=1008)
+
+        return guarded
 
     def app(self) -> Any:
-        """The Starlette application (routes: /, /static, /api/map, /api/state, /api/command, /ws)."""
+        """The ASGI application (routes: /, /static, /api/map, /api/state, /api/command, /ws), guarded."""
         from starlette.applications import Starlette
         from starlette.concurrency import run_in_threadpool
         from starlette.requests import Request
@@ -221,29 +319,22 @@ class OperatorPage:
         from starlette.staticfiles import StaticFiles
         from starlette.websockets import WebSocket, WebSocketDisconnect
 
-        def refuse(request: Request) -> Response | None:
-            if not self._same_origin(request.headers):
-                return JSONResponse({"error": "cross-origin request refused"}, status_code=403)
-            if not self._authorized(request.headers):
-                return JSONResponse({"error": "missing or wrong bearer token"}, status_code=401,
-                                    headers={"WWW-Authenticate": "Bearer"})
-            return None
+        def bad(reason: str, status: int, detail: str) -> Response:
+            self.gate.refuse(reason, detail)
+            return JSONResponse({"error": detail, "refused": reason}, status_code=status)
 
         async def index(request: Request) -> Response:
             return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
 
         async def api_map(request: Request) -> Response:
-            return refuse(request) or Response(self._map_text, media_type="application/json")
+            return Response(self._map_text, media_type="application/json")
 
         async def api_state(request: Request) -> Response:
-            return refuse(request) or Response(self.snapshot()[1], media_type="application/json")
+            return Response(self.snapshot()[1], media_type="application/json")
 
         async def api_command(request: Request) -> Response:
-            bad = refuse(request)
-            if bad is not None:
-                return bad
             if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
-                return JSONResponse({"error": "commands are application/json"}, status_code=415)
+                return bad("content_type", 415, "commands are application/json")
             try:
                 body = json.loads(await request.body())
                 cmd, car_id = body["cmd"], body.get("car_id") or None
@@ -253,7 +344,7 @@ class OperatorPage:
                     raise ValueError(z.CAR_ID_PATTERN)
                 scenario = str(body.get("scenario", ""))[:256]
             except (ValueError, KeyError, TypeError) as exc:
-                return JSONResponse({"error": f"bad command: {exc}"}, status_code=400)
+                return bad("bad_command", 400, f"bad command: {exc}")
             command = make_command(cmd, scenario=scenario, reason="operator page")
             key = await run_in_threadpool(self._send, self.session, command, car_id)
             self.commands_sent.append((key, command))
@@ -261,11 +352,8 @@ class OperatorPage:
             return JSONResponse({"ok": True, "cmd": cmd, "key": key, "seq": command.seq})
 
         async def ws_state(websocket: WebSocket) -> None:
-            if not self._same_origin(websocket.headers) or not self._authorized(websocket.headers,
-                                                                                 websocket.query_params):
-                await websocket.close(code=1008)
-                return
-            await websocket.accept()
+            offered = websocket.scope.get("subprotocols", [])
+            await websocket.accept(subprotocol=WS_SUBPROTOCOL if WS_SUBPROTOCOL in offered else None)
             period = 1.0 / self.push_hz
             sent_version, sent_at = -1, 0.0
             try:
@@ -280,11 +368,11 @@ class OperatorPage:
             except (WebSocketDisconnect, RuntimeError, OSError):
                 return
 
-        return Starlette(routes=[
+        return self._guard(Starlette(routes=[
             Route("/", index),
             Route("/api/map", api_map),
             Route("/api/state", api_state),
             Route("/api/command", api_command, methods=["POST"]),
             WebSocketRoute("/ws", ws_state),
             Mount("/static", StaticFiles(directory=STATIC_DIR)),
-        ])
+        ]))

@@ -12,14 +12,11 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))  # live_helpers, next to this file (tests/ is not a package)
 sys.path.insert(0, str(Path(__file__).parent.parent / "mainframe"))  # mf_helpers
-from live_helpers import Publisher
+from live_helpers import Publisher, chromium
 from mf_helpers import free_port, open_client
 
 from mainframe.config import RouterConfig
 from mainframe.router import open_router
-
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
 
 
 @pytest.fixture
@@ -49,15 +46,6 @@ def pub(client: Any) -> Iterator[Publisher]:
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     """Headless Chromium through chromedriver (Debian's packages; nothing is downloaded)."""
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                "--window-size=1600,1000", "--force-device-scale-factor=1"):
-        opts.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
-    driver.set_page_load_timeout(20)
+    driver = chromium(1600, 1000)
     yield driver
     driver.quit()

@@ -14,6 +14,23 @@ from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
 
 CITY = load_map("merge")
+CHROMIUM = "/usr/bin/chromium"
+CHROMEDRIVER = "/usr/bin/chromedriver"
+
+
+def chromium(width: int = 1600, height: int = 1000, *extra_args: str) -> Any:
+    """Headless Debian Chromium through chromedriver (nothing is downloaded), at this window size."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                f"--window-size={width},{height}", "--force-device-scale-factor=1", *extra_args):
+        opts.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
+    driver.set_page_load_timeout(20)
+    return driver
 ZONE = CITY.merging_zones[0]
 
 
@@ -98,12 +115,13 @@ def wait_until(pred: Callable[[], Any], timeout: float = 10.0, interval: float =
         ev.wait(interval)
 
 
-def page_loads(browser: Any, port: int) -> bool:
-    """The operator page at this port loads in the browser (False while its server is not up)."""
+def page_loads(browser: Any, port: int, token: str = "") -> bool:
+    """The operator page at this port loads in the browser (False while its server is not up);
+    with ``token``, opened as the address the mainframe prints (``#token=…``)."""
     from selenium.webdriver.common.by import By
 
     try:
-        browser.get(f"http://127.0.0.1:{port}/")
+        browser.get(f"http://127.0.0.1:{port}/" + (f"#token={token}" if token else ""))
     except Exception:
         return False
     return bool(browser.find_elements(By.ID, "btn-estop"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import threading
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ from sim_harness.scenario import load_scenario
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_that_an_estop_click_during_a_run_stops_every_car_within_100_ms_of_simulated_time(
-        tmp_path: Path, browser: Any) -> None:
+        tmp_path: Path, browser: Any, capsys: pytest.CaptureFixture[str]) -> None:
     sc = dataclasses.replace(load_scenario().with_cars(2, 1), max_duration_s=30.0)
     port = free_port()
     out: dict[str, Any] = {}
@@ -31,7 +32,12 @@ def test_that_an_estop_click_during_a_run_stops_every_car_within_100_ms_of_simul
         sc, controller="optimal", out_dir=tmp_path, progress=False, realtime=True, duration_s=12.0,
         web=("127.0.0.1", port))), daemon=True)
     run.start()
-    wait_until(lambda: page_loads(browser, port), timeout=60.0)
+    # the run prints the page's address with its token (as `udssc sim merge --web` shows it to a person)
+    err: list[str] = []
+    printed = wait_until(lambda: err.append(capsys.readouterr().err) or re.search(
+        rf"operator page on (http://127\.0\.0\.1:{port}/#token=\S+)", "".join(err)), timeout=60.0)
+    assert printed, "the run did not print the operator page's address"
+    wait_until(lambda: page_loads(browser, port, printed.group(1).split("#token=")[1]), timeout=60.0)
     # every car is driving (the page shows them running), then one click
     wait_until(lambda: _states(browser) == {"m1": "running", "m2": "running", "s1": "running"}, timeout=60.0)
     browser.save_screenshot(str(tmp_path / "page-before-estop.png"))

@@ -106,7 +106,7 @@ def test_the_page_shows_every_car_and_stops_them(router: tuple[Any, str], client
         # the server goes away: the page says so, and comes back by itself on the restarted server
         page.stop()
         assert wait_until(lambda: conn_state(browser) == "down"), "the page did not notice the restart"
-        page = OperatorPage(session, CITY, port=page_port).start()
+        page = OperatorPage(session, CITY, port=page_port, token=page.token).start()  # the token file's
         assert wait_until(lambda: conn_state(browser) == "up", timeout=15), "the page did not reconnect"
 
         def shown_again() -> dict | None:
@@ -144,14 +144,16 @@ def _http(url: str, *, data: bytes | None = None, headers: dict | None = None) -
         return exc.code, json.loads(exc.read() or b"{}")
 
 
-def test_a_lan_address_needs_a_token(client: Any) -> None:
-    with pytest.raises(PageError, match="without a token"):
-        OperatorPage(client, CITY, host="0.0.0.0")
-    with pytest.raises(PageError, match="without a token"):
-        OperatorPage(client, CITY, host="192.168.1.10")
-    with pytest.raises(PageError, match="16 printable"):
-        OperatorPage(client, CITY, host="0.0.0.0", token="short")
-    OperatorPage(client, CITY, host="0.0.0.0", token="x" * 16)  # accepted (not started)
+def test_a_lan_address_needs_tls_and_a_good_token(client: Any) -> None:
+    for host in ("0.0.0.0", "192.168.1.10", "mainframe.lab"):
+        with pytest.raises(PageError, match=r"without TLS.*--web-cert"):
+            OperatorPage(client, CITY, host=host, token="x" * 16)
+    with pytest.raises(PageError, match="at least 16"):
+        OperatorPage(client, CITY, token="short-token")
+    with pytest.raises(PageError, match="at least 16"):
+        OperatorPage(client, CITY, token="sixteen chars with spaces")
+    page = OperatorPage(client, CITY)  # loopback: a fresh token of its own, never none
+    assert len(page.token) >= 32 and page.token != OperatorPage(client, CITY).token
 
 
 def test_token_origin_and_content_type_are_enforced(client: Any, page_port: int) -> None:
@@ -159,7 +161,8 @@ def test_token_origin_and_content_type_are_enforced(client: Any, page_port: int)
     sent: list = []
     with OperatorPage(client, CITY, port=page_port, token=token,
                       send=lambda session, cmd, car: sent.append((cmd, car)) or z.key_fleet_cmd(car)) as page:
-        url = page.url
+        url = page.base_url
+        assert page.url == url + "#token=" + token
         assert _http(url + "api/map")[0] == 401
         assert _http(url + "api/map", headers={"Authorization": "Bearer wrong-token-0123456789"})[0] == 401
         good = {"Authorization": f"Bearer {token}"}
@@ -188,25 +191,26 @@ def test_the_page_asks_for_the_token_and_uses_it(router: tuple[Any, str], pub: P
     token = "lab-operator-token-42"
     with OperatorPage(router[0], CITY, port=page_port, token=token) as page:
         publish_cars(pub, 5.0)
-        browser.get(page.url)
+        browser.get(page.base_url)
         box = browser.find_element(By.ID, "token-box")
         assert wait_until(lambda: box.is_displayed()), "no token asked"
         browser.find_element(By.ID, "token-input").send_keys(token)
         browser.find_element(By.CSS_SELECTOR, "#token-form button").click()
         assert wait_until(lambda: conn_state(browser) == "up")
         assert wait_until(lambda: set(drawn_cars(browser)) == set(CARS))
-        browser.get(page.url + "#token=" + token)  # a link with the token works too (and leaves the address bar)
+        browser.get(page.url)  # the printed link, with the token, works too (and leaves the address bar)
         assert wait_until(lambda: conn_state(browser) == "up")
         assert "token" not in browser.current_url
 
 
-def _start_mainframe(endpoint: str, web_port: int, log: Any) -> Any:
-    """``udssc mainframe --web`` as its own process (what an operator runs)."""
+def _start_mainframe(endpoint: str, web_port: int, log: Any, token_file: Any) -> Any:
+    """``udssc mainframe --web`` as its own process (what an operator runs; systemd gives it a token file)."""
     import subprocess
     import sys
 
     return subprocess.Popen([sys.executable, "-m", "udssc.cli", "mainframe", "--listen", endpoint, "--pose-source",
-                             "none", "--web", f"127.0.0.1:{web_port}"], stdout=log, stderr=subprocess.STDOUT)
+                             "none", "--web", f"127.0.0.1:{web_port}", "--web-token-file", str(token_file)],
+                            stdout=log, stderr=subprocess.STDOUT)
 
 
 @pytest.mark.timeout(120)
@@ -214,15 +218,18 @@ def test_the_page_comes_back_after_the_mainframe_process_is_killed_and_restarted
     import signal
 
     endpoint, web_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    token_file = tmp_path / "operator.token"
     with (tmp_path / "mainframe.log").open("w") as log:
-        proc = _start_mainframe(endpoint, web_port, log)
+        proc = _start_mainframe(endpoint, web_port, log, token_file)
         try:
-            assert wait_until(lambda: page_loads(browser, web_port), timeout=30), "the page never came up"
+            assert wait_until(token_file.exists, timeout=30), "no token file written"
+            token = token_file.read_text().strip()
+            assert wait_until(lambda: page_loads(browser, web_port, token), timeout=30), "the page never came up"
             assert wait_until(lambda: conn_state(browser) == "up", timeout=15)
             proc.send_signal(signal.SIGKILL)  # the mainframe dies: router, page and all
             proc.wait(10)
             assert wait_until(lambda: conn_state(browser) == "down", timeout=15), "the page did not notice"
-            proc = _start_mainframe(endpoint, web_port, log)  # systemd restarts it on the same ports
+            proc = _start_mainframe(endpoint, web_port, log, token_file)  # systemd restarts it: same ports, token
             assert wait_until(lambda: conn_state(browser) == "up", timeout=30), "the page did not reconnect"
             assert browser.find_elements(By.CSS_SELECTOR, "#map path, #map line, svg path")  # the city is drawn
         finally:

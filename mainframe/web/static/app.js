@@ -9,7 +9,8 @@ let ws = null;
 let retryMs = 250;
 let lastState = null;
 
-// ---------------------------------------------------------------- token (only when the server asks)
+// ---------------------------------------------------------------- token (the address the mainframe printed
+// carries it in the fragment, which the browser never sends; the tab keeps it in sessionStorage)
 
 function takeTokenFromUrl() {
   const m = location.hash.match(/token=([^&]+)/);
@@ -104,8 +105,6 @@ function drawCars(cars) {
     g.classList.toggle("invalid", c.valid === false);
     g.querySelector("rect.body").setAttribute("fill", color);
     const label = $("labels").querySelector(`text[data-car="${CSS.escape(c.id)}"]`);
-    label.setAttribute("x", c.x);
-    label.setAttribute("y", -c.y - 0.085);
     const q = c.queue_i ? ` (${c.queue_i},${c.queue_j})` : "";
     label.textContent = `${c.id}${q}${c.t_m_s > 0 ? " t_m " + fmt(c.t_m_s) : ""}`;
     const ref = $("refs").querySelector(`circle[data-car="${CSS.escape(c.id)}"]`);
@@ -121,7 +120,65 @@ function drawCars(cars) {
   for (const g of $("cars").querySelectorAll("g.car")) {
     const hide = !seen.has(g.dataset.car);
     g.style.display = hide ? "none" : "";
+    const label = $("labels").querySelector(`text[data-car="${CSS.escape(g.dataset.car)}"]`);
+    if (label) label.style.display = hide ? "none" : "";
   }
+  placeLabels(cars.filter((c) => c.x !== null));
+}
+
+// Labels never cover each other nor another car: each goes to the first free place near its car
+// (above, below, then further out, then to the sides), with a leader line when it had to move.
+function placeLabels(cars) {
+  const [len] = MAP.car_size_m;
+  const half = len / 2 + 0.01;
+  const boxes = cars.map((c) => ({ x0: c.x - half, x1: c.x + half, y0: -c.y - half, y1: -c.y + half, car: c.id }));
+  const overlaps = (a, b) => a.x0 < b.x1 && b.x0 < a.x1 && a.y0 < b.y1 && b.y0 < a.y1;
+  const order = [...cars].sort((a, b) => (a.queue_i || 99) - (b.queue_i || 99) || (a.id < b.id ? -1 : 1));
+  for (const c of order) {
+    const label = $("labels").querySelector(`text[data-car="${CSS.escape(c.id)}"]`);
+    const lead = leadNode(c.id);
+    label.setAttribute("x", c.x);
+    label.setAttribute("y", -c.y);
+    const bb = label.getBBox();
+    const w = bb.width + 0.01, h = bb.height;
+    const base = -c.y - bb.y;  // baseline offset of the text within its box
+    const candidates = [];
+    for (let k = 0; k < 6; k++) {
+      candidates.push([0, -half - 0.005 - h - k * h]);   // above, stacked further out
+      candidates.push([0, half + 0.005 + k * h]);        // below
+    }
+    for (let k = 0; k < 3; k++) {
+      candidates.push([half + w / 2 + 0.01 + k * w, -h / 2]);  // right
+      candidates.push([-half - w / 2 - 0.01 - k * w, -h / 2]); // left
+    }
+    let chosen = candidates[0], first = true;
+    for (const [dx, dy] of candidates) {
+      const box = { x0: c.x + dx - w / 2, x1: c.x + dx + w / 2, y0: -c.y + dy, y1: -c.y + dy + h };
+      if (!boxes.some((b) => b.car !== c.id && overlaps(box, b)) && !boxes.some((b) => b.car === c.id && b.label && overlaps(box, b))) {
+        chosen = [dx, dy];
+        break;
+      }
+      first = false;
+    }
+    const [dx, dy] = chosen;
+    label.setAttribute("x", c.x + dx);
+    label.setAttribute("y", -c.y + dy + base);
+    boxes.push({ x0: c.x + dx - w / 2, x1: c.x + dx + w / 2, y0: -c.y + dy, y1: -c.y + dy + h, car: c.id + "#label", label: true });
+    const moved = !first && chosen !== candidates[0] && chosen !== candidates[1];
+    lead.style.display = moved ? "" : "none";
+    if (moved) {
+      lead.setAttribute("x1", c.x);
+      lead.setAttribute("y1", -c.y);
+      lead.setAttribute("x2", c.x + dx);
+      lead.setAttribute("y2", -c.y + dy + (dy < 0 ? h : 0));
+    }
+  }
+}
+
+function leadNode(id) {
+  let l = $("labels").querySelector(`line.label-lead[data-car="${CSS.escape(id)}"]`);
+  if (!l) l = el("line", { class: "label-lead", "data-car": id }, $("labels"));
+  return l;
 }
 
 function cell(tr, text, cls) {
@@ -129,6 +186,7 @@ function cell(tr, text, cls) {
   td.textContent = text;
   if (cls) td.className = cls;
   tr.appendChild(td);
+  return td;
 }
 
 function drawFleet(cars) {
@@ -141,12 +199,21 @@ function drawFleet(cars) {
     cell(tr, c.state || "?", c.state === "fault" ? "bad" : "");
     cell(tr, c.mode);
     cell(tr, c.battery_mv ? fmt(c.battery_mv / 1000) + " V" : "–", c.battery_mv && c.battery_mv < 4800 ? "bad" : "");
-    cell(tr, c.fw_version || "–");
-    cell(tr, c.sw_version || "–");
+    cell(tr, `${c.fw_version || "–"} / ${c.sw_version || "–"}`, "versions");
     cell(tr, c.link_ok === null ? "?" : c.link_ok ? "ok" : "down", c.link_ok === false ? "bad" : "");
-    cell(tr, String(c.link_errors), c.link_errors ? "bad" : "");
+    // only errors after the link came up are faults; the handshake's start-up retries are shown apart
+    const errs = cell(tr, String(c.link_errors), c.link_errors ? "bad" : "");
+    errs.dataset.errors = c.link_errors;
+    errs.dataset.startup = c.link_errors_startup || 0;
+    if (c.link_errors_startup) {
+      const s = document.createElement("span");
+      s.className = "startup";
+      s.textContent = `+${c.link_errors_startup} at start`;
+      s.title = "counted before the car's link first came up (the firmware booting), or before this page opened";
+      errs.appendChild(s);
+    }
     cell(tr, c.valid === null ? c.source || "–" : c.valid ? "ok" : c.flags.join(",") || "invalid", c.valid === false ? "bad" : "");
-    cell(tr, c.stop_reason || "");
+    cell(tr, c.stop_reason || "", "reason");
     return tr;
   });
   $("fleet").tBodies[0].replaceChildren(...rows);
@@ -189,6 +256,8 @@ function render(state) {
   drawList("commands", state.commands, (c) => `${c.cmd} → ${c.key.split("/").pop()} (seq ${c.seq}) ${c.reason}`);
   const rej = Object.entries(state.decode.rejected).map(([k, n]) => `${k} ${n}`).join(", ");
   $("decode").textContent = `decoded ${state.decode.ok}` + (rej ? `, rejected: ${rej}` : "");
+  const refused = Object.entries(state.refused || {}).map(([k, n]) => `${k} ${n}`).join(", ");
+  $("refused").textContent = refused ? `requests refused: ${refused}` : "";
 }
 
 // ---------------------------------------------------------------- connection
@@ -215,8 +284,8 @@ async function start() {
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const q = token() ? "?token=" + encodeURIComponent(token()) : "";
-  ws = new WebSocket(`${proto}//${location.host}/ws${q}`);
+  // a browser cannot give a WebSocket headers: the token rides as a subprotocol, never in the URL
+  ws = new WebSocket(`${proto}//${location.host}/ws`, ["udssc.v1", "bearer." + token()]);
   ws.onopen = () => {
     retryMs = 250;
     setConn(true, "live");
