@@ -64,10 +64,17 @@ def router_config(config: RouterConfig, security: SecurityConfig | None = None, 
 
 
 def open_router(config: RouterConfig, security: SecurityConfig | None = None, *, cars: Sequence[str] = ()) -> Any:
-    """Open the router session (raises zenoh.ZError if an endpoint cannot be bound)."""
+    """Open the router session. Raises zenoh.ZError at once, naming the endpoint, if one cannot be
+    bound or is not one (a port outside 0..65535); it never waits."""
     import zenoh
 
-    return zenoh.open(router_config(config, security, cars=cars))
+    try:
+        conf = router_config(config, security, cars=cars)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # make_config's endpoint check: what zenoh would refuse, in our words
+        raise zenoh.ZError(str(exc)) from None
+    return zenoh.open(conf)
 
 
 def client_config(connect: list[str] | None = None, *, lease_ms: int | None = None, keep_alive: int | None = None,

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 import time
@@ -19,9 +18,9 @@ from typing import Any
 
 from pi_runtime.calibrate import CalibratedService
 from pi_runtime.config import CarConfig, ConfigError, load_config
-from pi_runtime.link import FirmwareLink, LinkParams, PySerialTransport, wheels_message
+from pi_runtime.link import FirmwareLink, LinkParams, PortOpener, wheels_message
 from pi_runtime.sdnotify import notify
-from pi_runtime.service import CAR_ZENOH_RUNTIME, ZenohIO, build_id_of
+from pi_runtime.service import CAR_ZENOH_RUNTIME, StopSignals, ZenohIO, build_id_of
 from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
 
@@ -58,7 +57,8 @@ def make_link(cfg: CarConfig) -> FirmwareLink:
                         # the wheel calibration, in every handshake (the nominal wheel without one: a
                         # firmware left calibrated by an earlier run is reset); handshake_messages()
                         wheels=wheels_message(cfg.calibration))
-    return CarLink(lambda: PySerialTransport(s.port, s.baud), params)
+    # only ever the device first opened: a lost port's name may come back as another device
+    return CarLink(PortOpener(s.port, s.baud), params)
 
 
 class StartupError(RuntimeError):
@@ -159,9 +159,10 @@ def open_session(make_conf: Callable[[], Any], stop: threading.Event, endpoints:
                  attempt_s: float = 2.0) -> Any | None:
     """Open the Zenoh client session, retrying until the router answers or ``stop`` is set.
 
-    One bounded attempt at a time (not Zenoh's retry-forever open, which blocks the main thread in
-    native code where SIGTERM cannot reach Python), and a warning per attempt, so an unreachable
-    router is visible in the journal. None if stopped first."""
+    One bounded attempt at a time (not Zenoh's retry-forever open), and a warning per attempt, so
+    an unreachable router is visible in the journal. Each attempt runs on a helper thread while this
+    one watches ``stop``: a stop during an attempt returns at once (the attempt's session, if it
+    opens after all, is closed). None if stopped first."""
     import zenoh
 
     t0 = time.monotonic()
@@ -169,12 +170,40 @@ def open_session(make_conf: Callable[[], Any], stop: threading.Event, endpoints:
         conf = make_conf()
         conf.insert_json5("connect/timeout_ms", str(int(attempt_s * 1000)))
         conf.insert_json5("connect/exit_on_failure", "true")
-        try:
-            return zenoh.open(conf)
-        except zenoh.ZError as exc:
-            log.warning("router %s unreachable for %.0f s (%s); retrying", ", ".join(endpoints),
-                        time.monotonic() - t0, str(exc).split(" at /", 1)[0])
-            stop.wait(0.2)
+        box: dict[str, Any] = {}  # "out": the session or the ZError; "abandoned": the stop came first
+        lock = threading.Lock()
+        done = threading.Event()
+
+        def attempt(conf: Any = conf, box: dict[str, Any] = box, lock: threading.Lock = lock,
+                    done: threading.Event = done) -> None:
+            try:
+                out: Any = zenoh.open(conf)
+            except zenoh.ZError as exc:
+                out = exc
+            with lock:
+                box["out"] = out
+                abandoned = box.get("abandoned", False)
+            done.set()
+            if abandoned and not isinstance(out, Exception):
+                out.close()  # opened after the stop: nobody will use it
+
+        threading.Thread(target=attempt, name="zenoh-open", daemon=True).start()
+        while not done.wait(0.05) and not stop.is_set():
+            pass
+        with lock:
+            out = box.get("out")
+            if stop.is_set():
+                box["abandoned"] = True
+        if stop.is_set():
+            if out is not None and not isinstance(out, Exception):
+                out.close()
+            return None
+        if not isinstance(out, Exception):
+            return out
+        result = out
+        log.warning("router %s unreachable for %.0f s (%s); retrying", ", ".join(endpoints),
+                    time.monotonic() - t0, str(result).split(" at /", 1)[0])
+        stop.wait(0.2)
     return None
 
 
@@ -205,10 +234,21 @@ def run(cfg: CarConfig, stop: threading.Event | None = None, *, flasher: Flasher
         return z.make_config("client", connect=list(cfg.zenoh.connect), lease_ms=cfg.zenoh.lease_ms,
                              keep_alive=cfg.zenoh.keep_alive, tls=cfg.security.tls())
 
+    try:
+        make_conf()  # an endpoint that cannot be one is refused now, naming it
+    except ValueError as exc:
+        log.error("zenoh.connect: %s", exc)
+        return 2
+    links = [link]
+    # a stop (a signal) halts the link at once: no port re-opened, no wait for the firmware
+    threading.Thread(target=lambda: stop.wait() and links[-1].halt(), name="halt-on-stop", daemon=True).start()
     link.start()
     flash_note = ""
     if cfg.firmware.auto_flash and expected is not None:
         link, flash_note = ensure_firmware(cfg, link, expected, flasher=flasher)
+        links.append(link)
+        if stop.is_set():
+            link.halt()
     code = 0
     try:
         session = open_session(make_conf, stop, list(cfg.zenoh.connect))
@@ -263,13 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"udssc car: invalid configuration: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    StopSignals(stop).install()  # (service.StopSignals: the process ends within its grace in every state)
     return run(cfg, stop)
 
 

@@ -33,11 +33,13 @@ import contextlib
 import logging
 import os
 import select
+import stat
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from protocol.serial import PROTOCOL_VERSION, StreamDecoder, UnsupportedVersion, encode_frame
@@ -163,6 +165,93 @@ class PySerialTransport:
 
 OPEN_WARNING_PERIOD_S = 10.0
 
+# port names that select the device itself (udev's by-id names carry its serial number, by-path its
+# socket): whatever appears there is the device the car was configured for
+FOLLOWED_PORT_DIRS = ("/dev/serial/by-id/", "/dev/serial/by-path/")
+
+
+class PortChanged(OSError):
+    """The port's name now leads to another device than the one the car opened first."""
+
+
+@dataclass(frozen=True)
+class DeviceIdentity:
+    """What tells one serial device from another that takes its name later: a USB device's vendor,
+    product and serial number (they survive an unplug and replug of the same board), else the
+    device node itself (its device number, inode and creation time: a pseudo-terminal number that
+    is freed and handed to another program's pty gets a new node)."""
+
+    key: tuple[object, ...]
+    text: str
+
+
+def device_identity(path: str) -> DeviceIdentity:
+    """The identity of the character device ``path`` leads to (symlinks followed); OSError if none."""
+    st = os.stat(path)
+    if not stat.S_ISCHR(st.st_mode):
+        return DeviceIdentity(("file", st.st_dev, st.st_ino, st.st_ctime_ns), f"file inode {st.st_ino}")
+    major, minor = os.major(st.st_rdev), os.minor(st.st_rdev)
+    usb = _usb_ids(major, minor)
+    if usb is not None:
+        return DeviceIdentity(("usb", *usb), f"USB {usb[0]}:{usb[1]} serial {usb[2]}")
+    return DeviceIdentity(("node", st.st_rdev, st.st_ino, st.st_ctime_ns),
+                          f"device {major}:{minor} node {st.st_ino} made at {st.st_ctime_ns / 1e9:.3f}")
+
+
+def _usb_ids(major: int, minor: int) -> tuple[str, str, str] | None:
+    """(vendor, product, serial) of the USB device behind a tty (sysfs), or None (not USB, no serial)."""
+    try:
+        dev = (Path(f"/sys/dev/char/{major}:{minor}").resolve(strict=True) / "device").resolve(strict=True)
+    except OSError:
+        return None  # a pseudo-terminal, or no sysfs
+    for d in (dev, *dev.parents):
+        if d == Path("/sys/devices") or d == Path("/"):
+            return None
+        if (d / "idVendor").is_file():
+            try:
+                ids = [(d / n).read_text().strip() for n in ("idVendor", "idProduct", "serial")]
+            except OSError:
+                return None  # a USB device without a serial number: its node is its identity
+            return ids[0], ids[1], ids[2]
+    return None
+
+
+class PortOpener:
+    """Opens the car's serial port for :class:`FirmwareLink`, and only ever the same device.
+
+    The first open remembers the device's :class:`DeviceIdentity`; a later open (after the port was
+    lost) refuses, with :class:`PortChanged`, a device that took the name since: another program's
+    pseudo-terminal that reuses a freed /dev/pts number, or another Zumo on /dev/ttyACM0. The same
+    board plugged back in (same USB serial number) is taken again. A port under
+    :data:`FOLLOWED_PORT_DIRS` (``follow``: None decides by the name) is followed to whatever device
+    it names. A process that must take another device is restarted (systemd does so)."""
+
+    def __init__(self, port: str, baud: int = 250_000, *, follow: bool | None = None,
+                 transport: Callable[[str, int], SerialTransport] | None = None) -> None:
+        self.port = port
+        self.baud = baud
+        self.follow = port.startswith(FOLLOWED_PORT_DIRS) if follow is None else follow
+        self._transport = transport or PySerialTransport
+        self.identity: DeviceIdentity | None = None
+
+    def __call__(self) -> SerialTransport:
+        ident = device_identity(self.port)  # before opening: an open resets a foreign tty's line settings
+        if self.identity is not None and ident != self.identity and not self.follow:
+            raise PortChanged(f"{self.port} is now {ident.text}, not the {self.identity.text} this car opened "
+                              "first: refusing it (restart the car to take it; a /dev/serial/by-id port is "
+                              "followed)")
+        transport = self._transport(self.port, self.baud)
+        try:
+            again = device_identity(self.port)
+        except OSError:
+            again = None
+        if again != ident:  # the name moved between the check and the open
+            transport.close()
+            raise PortChanged(f"{self.port} changed while it was being opened")
+        if self.identity is None or self.follow:
+            self.identity = ident
+        return transport
+
 
 def _open_failure_text(exc: BaseException) -> str:
     text = str(exc)
@@ -252,6 +341,7 @@ class FirmwareLink:
         self._pumped_s = -float("inf")  # time.monotonic() of the last pump()
         self._waiters = 0  # blocking waits for a reply: they need the reader thread on the port
         self._reader_wake = threading.Event()  # the reader thread must look again (state, waiters, stop)
+        self._halted = threading.Event()  # the process is stopping: no port opened again, waits end
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -263,6 +353,19 @@ class FirmwareLink:
         self.state = "connecting"
         self._thread = threading.Thread(target=self._run, name="firmware-link", daemon=True)
         self._thread.start()
+
+    def halt(self) -> None:
+        """The car is stopping (a signal): never open the port again, and end every wait for the
+        firmware at once (a lockstep step's wait, a handshake's); acked commands (the shutdown's
+        Stop) still wait for their reply on a port that is open."""
+        self._halted.set()
+        with self._cond:
+            self._cond.notify_all()
+        self._reader_wake.set()
+
+    @property
+    def halted(self) -> bool:
+        return self._halted.is_set()
 
     def close(self) -> None:
         self._stop.set()
@@ -284,7 +387,7 @@ class FirmwareLink:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while self.state != "connected":
-                if self.state == "incompatible":
+                if self.state == "incompatible" or self._halted.is_set():
                     return False
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -298,6 +401,8 @@ class FirmwareLink:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while self.state not in wanted:
+                if self._halted.is_set():
+                    return False
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -324,7 +429,7 @@ class FirmwareLink:
         with self._cond:
             while self.telemetry is None or self.telemetry.fw_time_ms < fw_time_ms:
                 left = deadline - time.monotonic()
-                if left <= 0:
+                if left <= 0 or self._halted.is_set():
                     return None
                 self._cond.wait(left)
             return self.telemetry
@@ -353,7 +458,7 @@ class FirmwareLink:
         with self._cond:
             while not settled():
                 left = deadline - time.monotonic()
-                if left <= 0:
+                if left <= 0 or self._halted.is_set():
                     return False
                 self._cond.wait(left)
         return True
@@ -520,10 +625,15 @@ class FirmwareLink:
         failing_since: float | None = None
         next_warning = 0.0
         while not self._stop.is_set():
+            if self._halted.is_set():  # stopping: the port is not opened again (close() ends the thread)
+                self._stop.wait(self.params.reconnect_period_s)
+                continue
             try:
                 transport = self._opener()
             except (OSError, ValueError) as exc:
                 self.counters["open_failed"] += 1
+                if isinstance(exc, PortChanged):
+                    self.counters["port_changed"] += 1
                 now = time.monotonic()
                 failing_since = now if failing_since is None else failing_since
                 if now >= next_warning:  # at once, then every OPEN_WARNING_PERIOD_S: visible, not a flood
@@ -608,7 +718,7 @@ class FirmwareLink:
         attempt = 0
         while self.params.hello_attempts <= 0 or attempt < self.params.hello_attempts:
             attempt += 1
-            if self._stop.is_set() or self.state != "handshake":
+            if self._stop.is_set() or self._halted.is_set() or self.state != "handshake":
                 return
             with self._lock:
                 self.hello = None
@@ -619,7 +729,7 @@ class FirmwareLink:
                 return
             deadline = time.monotonic() + self.params.hello_timeout_s
             with self._cond:
-                while self.hello is None and self.state == "handshake":
+                while self.hello is None and self.state == "handshake" and not self._halted.is_set():
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
