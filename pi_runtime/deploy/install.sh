@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Install the udssc car program on a Raspberry Pi (Raspberry Pi OS / Debian), as root:
 #   sudo ./install.sh [path/to/udssc/checkout] [car-id]
-# Creates the `udssc` system user, a venv in /opt/udssc/venv, /etc/udssc/car.toml (kept if present),
-# the udev rule naming the car's USB link /dev/udssc-car, and enables udssc-car.service.
+# Creates the `udssc` system user, a venv in /opt/udssc/venv holding udssc[car] (the car's libraries only),
+# /etc/udssc/car.toml (kept if present), the udev rule naming the car's USB link /dev/udssc-car, and enables udssc-car.service.
 # Re-running it upgrades the code and keeps the config.
 set -euo pipefail
 
@@ -18,9 +18,23 @@ id udssc >/dev/null 2>&1 || useradd --system --home-dir "$PREFIX" --shell /usr/s
 usermod -aG dialout udssc
 
 install -d -m 0755 "$PREFIX" /etc/udssc
-[ -x "$PREFIX/venv/bin/python" ] || python3 -m venv "$PREFIX/venv"
+# A 32-bit Pi (armv7l): the registry has no armv7l wheel of numpy or cffi (cryptography's), so Debian's,
+# seen through the venv (pi_runtime/README.md: Deployment)
+VENV_OPTS=()
+if [ "$(uname -m)" = armv7l ]; then
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q python3-numpy python3-cffi
+  VENV_OPTS=(--system-site-packages)
+fi
+if [ -x "$PREFIX/venv/bin/python" ]; then
+  # the venv is kept (re-running upgrades the code); on armv7l it must see Debian's packages
+  [ "${#VENV_OPTS[@]}" -eq 0 ] ||
+    sed -i 's/^include-system-site-packages = false$/include-system-site-packages = true/' "$PREFIX/venv/pyvenv.cfg"
+else
+  python3 -m venv "${VENV_OPTS[@]}" "$PREFIX/venv"
+fi
 "$PREFIX/venv/bin/pip" install -q --upgrade pip
-"$PREFIX/venv/bin/pip" install -q "$SRC"
+# the car's set only (pyproject.toml: the `car` extra), from wheels alone: nothing is compiled on a Pi
+"$PREFIX/venv/bin/pip" install -q --only-binary=:all: "$SRC[car]"
 install -d "$PREFIX/pi_runtime"
 install -m 0644 "$SRC/pi_runtime/README.md" "$PREFIX/pi_runtime/README.md"
 

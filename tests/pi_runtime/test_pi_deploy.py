@@ -45,3 +45,13 @@ def test_that_the_example_config_is_valid() -> None:
 
 def test_that_the_install_script_parses() -> None:
     assert subprocess.run(["bash", "-n", str(DEPLOY / "install.sh")], timeout=30).returncode == 0
+
+
+def test_that_the_install_script_installs_only_the_cars_set_from_wheels() -> None:
+    text = (DEPLOY / "install.sh").read_text()
+    pip_installs = [line.strip() for line in text.splitlines() if "/bin/pip\" install" in line]
+    # pip itself, then udssc[car] (pyproject.toml), never the whole project
+    assert pip_installs == ['"$PREFIX/venv/bin/pip" install -q --upgrade pip',
+                            '"$PREFIX/venv/bin/pip" install -q --only-binary=:all: "$SRC[car]"']
+    # a 32-bit Pi takes from Debian what has no armv7l wheel (pi_runtime/README.md: Deployment)
+    assert "apt-get install -y -q python3-numpy python3-cffi" in text and "--system-site-packages" in text
