@@ -8,12 +8,12 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-# (gcc and python3-dev: make compile, mypyc's C against the Python headers)
+# (gcc and python3-dev: make compile, mypyc's C against the Python headers; cmake and g++: ros2-msgs)
 APT_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev avrdude systemd udev chromium chromium-driver \
-	gcc python3-dev
+	gcc python3-dev cmake g++
 SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
-.PHONY: test demo deps apt-deps venv compile firmware check-generated lint pytest bench clean
+.PHONY: test demo deps apt-deps venv ros2-msgs compile firmware check-generated lint pytest bench clean
 
 test: deps compile firmware check-generated lint pytest
 
@@ -32,8 +32,12 @@ venv: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,ros2]'
 	touch $@
+
+# tf2_msgs (/tf of the ROS 2 bridge) built into the venv: the ROS 2 wheels have none; a no-op when current
+ros2-msgs: venv apt-deps
+	$(PY) -m mainframe.ros2.msgs_build
 
 # the hot modules compiled with mypyc into build/accel/ (never next to the sources), with the manifest that
 # udssc/accel.py checks at import: used only if built from exactly the current sources (README: Compiled modules).
@@ -60,7 +64,7 @@ check-generated: venv
 lint: venv
 	$(VENV)/bin/ruff check .
 
-pytest: venv compile firmware
+pytest: venv compile firmware ros2-msgs
 	$(VENV)/bin/pytest -q
 
 demo: deps compile firmware

@@ -28,7 +28,7 @@ from mainframe.config import DEV_ENDPOINT, ConfigError, MainframeConfig, load_co
 FLEET_SUBCOMMANDS = ("start", "stop", "estop", "status")
 
 
-def _install_stop_handlers(stop: Any) -> None:
+def install_stop_handlers(stop: Any) -> None:
     """SIGINT/SIGTERM end the command cleanly (recordings are finished, sessions closed)."""
     def handler(signum: int, _frame: Any) -> None:
         stop()
@@ -43,35 +43,50 @@ def _install_stop_handlers(stop: Any) -> None:
 
 def mainframe_run(config: MainframeConfig, *, stop: threading.Event | None = None,
                   foxglove: tuple[str, int] | None = None, web: tuple[str, int] | None = None,
-                  web_token: str | None = None) -> int:
+                  web_token: str | None = None, web_token_file: Path | None = None,
+                  web_tls: tuple[Path, Path] | None = None, foxglove_origins: Sequence[str] = ()) -> int:
     """Run the mainframe until ``stop`` is set (or SIGINT/SIGTERM); with ``foxglove`` / ``web``
-    (host, port) also the Foxglove live view and the operator page, on the router's session."""
+    (host, port) also the Foxglove live view and the operator page, on the router's session.
+
+    Both views need the operator token (``web_token``; a fresh one for this run when None), and
+    TLS (``web_tls``: certificate, key) on any address but loopback. The token is printed in the
+    views' addresses unless it came from ``web_token_file`` (then the file is named instead)."""
     import zenoh
 
     from mainframe.app import Mainframe
+    from mainframe.web.access import new_token
 
     stop = stop or threading.Event()
+    token = web_token or new_token()
+    cert, key = web_tls if web_tls is not None else (None, None)
     try:
         mf = Mainframe(config).start()
     except zenoh.ZError as exc:
         raise RouterOpenError(f"cannot open the router on {', '.join(config.router.listen)}: "
                               f"{zenoh_error_text(exc)}") from exc
     views: list[Any] = []
+
+    def announce(what: str, url: str) -> None:
+        where = f"{url.split('?')[0].split('#')[0]} (token in {web_token_file})" if web_token_file else url
+        print(f"{what} on {where}", flush=True)
+
     try:
         try:
             if foxglove is not None:
-                from mainframe.live import LiveView
+                from mainframe.live import FOXGLOVE_APP_ORIGINS, LiveView
 
-                views.append(LiveView(mf.session, mf.city, *foxglove).start())
-                print(f"Foxglove live view on ws://{foxglove[0]}:{views[-1].port}", flush=True)
+                views.append(LiveView(mf.session, mf.city, *foxglove, token=token, tls_cert=cert, tls_key=key,
+                                      origins=(*FOXGLOVE_APP_ORIGINS, *foxglove_origins)).start())
+                announce("Foxglove live view", views[-1].url)
             if web is not None:
                 from mainframe.web.server import OperatorPage
 
-                views.append(OperatorPage(mf.session, mf.city, *web, token=web_token).start())
-                print(f"operator page on {views[-1].url}", flush=True)
-        except Exception as exc:  # LiveViewError / PageError: a port in use, a LAN address without a token
+                views.append(OperatorPage(mf.session, mf.city, *web, token=token, tls_cert=cert,
+                                          tls_key=key).start())
+                announce("operator page", views[-1].url)
+        except Exception as exc:  # LiveViewError / PageError: a port in use, a LAN address without TLS
             raise RouterOpenError(str(exc)) from exc
-        _install_stop_handlers(stop.set)
+        install_stop_handlers(stop.set)
         print(f"mainframe listening on {', '.join(config.router.listen)} (poses: {config.poses.source}, "
               f"clock: {config.clock})", flush=True)
         while not stop.wait(0.5):
@@ -138,8 +153,17 @@ def main(argv: list[str]) -> int:
     p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
                    help="serve the Foxglove live view (default 127.0.0.1:8765; layout: mainframe/foxglove/)")
     p.add_argument("--web", nargs="?", const="127.0.0.1:8080", metavar="[HOST:]PORT",
-                   help="serve the operator web page (default 127.0.0.1:8080; a LAN address needs --web-token-file)")
-    p.add_argument("--web-token-file", type=Path, help="file holding the operator page's bearer token")
+                   help="serve the operator web page (default 127.0.0.1:8080; another address needs --web-cert)")
+    p.add_argument("--web-token-file", type=Path, metavar="FILE",
+                   help="the views' operator token: read from FILE (0600), or a new one written there if FILE "
+                        "does not exist (default: a fresh token per run, printed in the views' addresses)")
+    p.add_argument("--web-cert", type=Path, metavar="FILE",
+                   help="TLS certificate (PEM) of the page and the live view, e.g. the PKI's mainframe.pem; "
+                        "required off loopback")
+    p.add_argument("--web-key", type=Path, metavar="FILE", help="the key of --web-cert")
+    p.add_argument("--foxglove-origin", action="append", default=[], metavar="ORIGIN",
+                   help="a browser origin allowed to open the live view besides https://app.foxglove.dev "
+                        "(repeatable)")
     a = p.parse_args(argv)
     try:
         from mainframe.live import parse_host_port
@@ -149,15 +173,35 @@ def main(argv: list[str]) -> int:
         check_startup(config)
         foxglove = parse_host_port(a.foxglove) if a.foxglove else None
         web = parse_host_port(a.web) if a.web else None
-        token = a.web_token_file.read_text().strip() if a.web_token_file else None
-    except (ConfigError, OSError, ValueError) as exc:  # MapError and RecordingError are ValueErrors
+        token, web_tls = _view_access(a, web is not None or foxglove is not None)
+    except (ConfigError, OSError, ValueError) as exc:  # MapError, RecordingError, AccessError are ValueErrors
         print(f"udssc mainframe: {exc}", file=sys.stderr)
         return 2
     try:
-        return mainframe_run(config, foxglove=foxglove, web=web, web_token=token)
+        return mainframe_run(config, foxglove=foxglove, web=web, web_token=token,
+                             web_token_file=a.web_token_file if token else None, web_tls=web_tls,
+                             foxglove_origins=a.foxglove_origin)
     except RouterOpenError as exc:
         print(f"udssc mainframe: {exc}", file=sys.stderr)
         return 1
+
+
+def _view_access(a: argparse.Namespace, views: bool) -> tuple[str | None, tuple[Path, Path] | None]:
+    """(token, (cert, key)) of the views from the options; ValueError (AccessError) naming the problem."""
+    from mainframe.web.access import AccessError, token_from_file
+
+    if (a.web_cert is None) != (a.web_key is None):
+        raise AccessError("--web-cert and --web-key go together (the certificate and its key)")
+    if not views:
+        if a.web_token_file or a.web_cert or a.foxglove_origin:
+            raise AccessError("--web-token-file, --web-cert and --foxglove-origin need --web or --foxglove")
+        return None, None
+    token = None
+    if a.web_token_file is not None:
+        token, created = token_from_file(a.web_token_file)
+        if created:
+            print(f"operator token written to {a.web_token_file} (0600)", flush=True)
+    return token, (a.web_cert, a.web_key) if a.web_cert is not None else None
 
 
 class RouterOpenError(RuntimeError):
@@ -256,7 +300,11 @@ def record_run(output: Path, *, connect: Sequence[str] = (DEV_ENDPOINT,), durati
 
 
 def record_main(argv: list[str]) -> int:
-    """``udssc record -o run.mcap [--connect EP] [--duration S]``"""
+    """``udssc record -o run.mcap [--connect EP] [--duration S]``; ``udssc record export --ros2 run.mcap``"""
+    if argv[:1] == ["export"]:
+        from mainframe.ros2.bag import main as export_main
+
+        return export_main(argv[1:])
     p = argparse.ArgumentParser(prog="udssc record", description="record every udssc/v1/** sample to MCAP")
     p.add_argument("-o", "--output", type=Path, required=True)
     p.add_argument("--connect", action="append")
@@ -264,7 +312,7 @@ def record_main(argv: list[str]) -> int:
     p.add_argument("--progress", type=float, default=0.0, help="print the received count every S seconds")
     a = p.parse_args(argv)
     stop = threading.Event()
-    _install_stop_handlers(stop.set)
+    install_stop_handlers(stop.set)
     try:
         stats = record_run(a.output, connect=a.connect or [DEV_ENDPOINT], duration_s=a.duration, stop=stop,
                            progress_s=a.progress)
@@ -291,7 +339,7 @@ def replay_main(argv: list[str]) -> int:
         print("udssc replay: --speed must be > 0", file=sys.stderr)
         return 2
     stop = threading.Event()
-    _install_stop_handlers(stop.set)
+    install_stop_handlers(stop.set)
     try:
         with open_client(a.connect or [DEV_ENDPOINT]) as session:
             st = replay(session, a.recording, speed=a.speed, as_mocap=a.as_mocap, restamp=not a.no_restamp, stop=stop)

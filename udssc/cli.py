@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("pi_runtime.calibrate:main", "drive this car on the mat and measure its wheels, track and marker"),
     "sim": ("sim_harness.cli:main", "simulation: `udssc sim merge` runs the seed's merging experiment"),
     "controllers": ("pi_runtime.controllers.cli:main", "list the installed merging controllers (plugins)"),
+    "ros2": ("mainframe.ros2.cli:main", "`udssc ros2 bridge`: the city as ROS 2 topics, fleet commands as services"),
     "map": ("protocol.mapview:main", "`udssc map show NAME --out FILE.png`: draw a map (roads, lanes, zones, routes)"),
 }
 
