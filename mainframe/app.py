@@ -44,6 +44,7 @@ from protocol.zenoh_v1 import (
     DecodeStats,
     InfoDigest,
     InfoSet,
+    Observed,
     PayloadError,
     Pose,
     PoseBatch,
@@ -53,6 +54,7 @@ from protocol.zenoh_v1 import (
     SimReady,
     car_id_from_key,
     encode,
+    key_observed,
     key_pose,
     key_queue,
     key_sim_ready,
@@ -66,6 +68,10 @@ PARTICIPANT = "mainframe"
 KEY_ALL_SIM = "udssc/v1/sim/**"
 _SIM_MOCAP_PREFIX = KEY_SIM_MOCAP + "/"
 
+
+# an information set is ~600 bytes and a car's telemetry ~2 KB: anything much larger on a car's key
+# is not one (refused before decoding, counted as too_large)
+MAX_CAR_PAYLOAD_BYTES = 16384
 
 class Mainframe:
     """One running mainframe. ``start()`` opens the router (unless a session is given) and the
@@ -236,12 +242,20 @@ class Mainframe:
             self._q.put(("clock", clk))
 
     def _on_info(self, sample: Any) -> None:
-        info = self.decode_stats.decode(InfoSet, sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        if len(payload) > MAX_CAR_PAYLOAD_BYTES:
+            self.decode_stats.rejected["too_large"] += 1
+            return
+        info = self.decode_stats.decode(InfoSet, payload)
         if info is not None and self._key_car(sample.key_expr) == info.car_id:
             self._q.put(("info", info))
 
     def _on_telemetry(self, sample: Any) -> None:
-        tel = self.decode_stats.decode(CarTelemetry, sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        if len(payload) > MAX_CAR_PAYLOAD_BYTES:
+            self.decode_stats.rejected["too_large"] += 1
+            return
+        tel = self.decode_stats.decode(CarTelemetry, payload)
         if tel is not None and self._key_car(sample.key_expr) == tel.car_id:
             self._q.put(("telemetry", tel))
 
@@ -325,7 +339,7 @@ class Mainframe:
         elif kind == "clock":
             self._lockstep(ev[1])
         elif kind == "info":
-            self.core.on_info(ev[1])
+            self.core.on_info(ev[1], self.now())
         elif kind == "telemetry":
             self.core.on_telemetry(ev[1], self.now())
         elif kind == "alive":
@@ -360,4 +374,6 @@ def _key_of(msg: Output) -> str:
         return KEY_SAFETY_EVENTS
     if isinstance(msg, InfoDigest):
         return KEY_INFO_DIGEST
+    if isinstance(msg, Observed):
+        return key_observed(msg.car_id)
     return KEY_FLEET_STATUS

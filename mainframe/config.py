@@ -137,6 +137,9 @@ class CoordinatorConfig:
     info_digest_hz: float = 2.0  # InfoDigest (every car's newest InfoSet) this often; 0: none (cars then
     #                              take every car's information sets at their full rate)
     roads: dict[str, str] = field(default_factory=dict)  # car id → road id until the car's InfoSet names one
+    # each car gets, every step, what motion capture measures of the cars this close (its shield's input)
+    observed_radius_m: float = 1.5  # 0: no Observed relayed
+    observed_max_cars: int = 8
 
     def __post_init__(self) -> None:
         _require(isinstance(self.seed, int), "coordinator.seed", f"must be an integer, got {self.seed!r}")
@@ -151,6 +154,10 @@ class CoordinatorConfig:
                  f"must be in [0, 50] Hz (0: no digest), got {self.info_digest_hz}")
         for car in self.roads:
             _require(valid_car_id(car), f"coordinator.roads.{car}", CAR_ID_PATTERN)
+        _require(math.isfinite(self.observed_radius_m) and 0 <= self.observed_radius_m <= 20,
+                 "coordinator.observed_radius_m", f"must be in [0, 20] m (0: none), got {self.observed_radius_m}")
+        _require(isinstance(self.observed_max_cars, int) and 1 <= self.observed_max_cars <= 64,
+                 "coordinator.observed_max_cars", f"must be an integer in [1, 64], got {self.observed_max_cars!r}")
 
 
 @dataclass(frozen=True)

@@ -121,7 +121,8 @@ class _Car:
     fresh: bool = False  # a new valid pose since the last step
     info_road: str | None = None
     info_route: str | None = None  # the route its InfoSet names (a car that turns from road to road)
-    route_d: float | None = None  # its last distance along that route (projection window)
+    route_d: float | None = None  # its last distance along the route it was projected on (projection window)
+    projected_route: str | None = None
     nearest_road: str | None = None
     station: dict[str, float] = field(default_factory=dict)  # last station per road (projection window)
     last_projection: tuple[str, float, float, float, float] | None = None  # road, x, y, yaw -> lateral
@@ -169,7 +170,7 @@ class Coordinator:
         """The road (a car on a route: its approach) and route named by the car's InfoSet; an
         unknown road or route is ignored (and counted)."""
         if route:
-            if route not in self.city.routes:
+            if not self.city.has_route(route):
                 self.rejected_roads += 1
                 return False
             c = self._car(car_id)
@@ -240,24 +241,9 @@ class Coordinator:
             if not c.fresh:
                 continue
             c.fresh = False
-            if c.info_route is not None:
-                self._step_route(car_id, c, arrivals, exits)
-                continue
-            road = self.road_of(car_id)
-            if road is None:
-                continue
-            self._project(c, road)
-            s = c.station[road]
-            queued_in = [zid for zid, q in self.queues.items() if car_id in q]
-            pos = self.city.zone_pos(road, s)
-            for zid in queued_in:
-                if (pos is None or pos.zone.id != zid or pos.region == "exit"
-                        or (pos.region == "approach" and pos.p_m < -self.config.exit_margin_m)):
-                    exits[zid].append(car_id)
-            if self.config.require_liveliness and car_id not in self._alive:
-                continue
-            if pos is not None and pos.region in ("control", "merge") and pos.zone.id not in queued_in:
-                arrivals[pos.zone.id].append((car_id, road, pos.p_m))
+            route_id = c.info_route or self.road_of(car_id)  # a car that names no route: its road's own
+            if route_id is not None:
+                self._step_route(car_id, c, route_id, arrivals, exits)
         changed = []
         for zid, q in self.queues.items():  # (admitted in a canonical order, then drawn: MergeQueue.admit)
             removed = q.remove(exits[zid])
@@ -266,13 +252,14 @@ class Coordinator:
                 changed.append(zid)
         return changed
 
-    def _step_route(self, car_id: str, c: _Car, arrivals: dict[str, list[tuple[str, str, float]]],
+    def _step_route(self, car_id: str, c: _Car, route_id: str, arrivals: dict[str, list[tuple[str, str, float]]],
                     exits: dict[str, list[str]]) -> None:
-        """A car on a route: where it is along it (projected from its pose, near where it was), and
-        so which zones' control or merging zones it is in now — one queue per zone, each under the
-        approach the route enters it by (several at once where control zones overlap)."""
-        assert c.info_route is not None
-        route = self.city.route(c.info_route)
+        """Where a car is along its route (projected from its pose, near where it was), and so which
+        zones' control or merging zones it is in now — one queue per zone, each under the approach
+        the route enters it by (several at once where control zones overlap)."""
+        route = self.city.route(route_id)
+        if c.projected_route != route_id:
+            c.projected_route, c.route_d = route_id, None
         d, _, _ = self.city.route_project(route, c.x, c.y, c.yaw, near_m=c.route_d)
         c.route_d = d
         places = self.city.route_zones(route, d)

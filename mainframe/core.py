@@ -16,15 +16,28 @@ from collections.abc import Iterable, Sequence
 from mainframe.config import MainframeConfig
 from mainframe.coordinator import Coordinator
 from mainframe.fleet import FleetTracker
+from mainframe.observed import Observer
 from mainframe.poses import MocapFrame, MocapPoseMapper, PoseGates
 from mainframe.safety import SafetyMonitor
+from mainframe.supervisor import Supervisor
 from protocol.citymap import CityMap
-from protocol.zenoh_v1 import CarTelemetry, FleetStatus, InfoDigest, InfoSet, Pose, QueueSnapshot, SafetyEvent
+from protocol.zenoh_v1 import (
+    CarTelemetry,
+    FleetStatus,
+    InfoDigest,
+    InfoSet,
+    Observed,
+    Pose,
+    QueueSnapshot,
+    SafetyEvent,
+)
 
-Output = Pose | SafetyEvent | QueueSnapshot | FleetStatus | InfoDigest
+Output = Pose | SafetyEvent | QueueSnapshot | FleetStatus | InfoDigest | Observed
 
 # a car's information set is left out of the digest once this old (the cars forget it then too)
 DIGEST_FORGET_S = 30.0
+# how far a time from the network may lie ahead of the mainframe's clock (the lab's NTP, ~10 ms)
+MAX_CLOCK_AHEAD_S = 0.5
 
 
 class MainframeCore:
@@ -35,6 +48,9 @@ class MainframeCore:
         self.safety = SafetyMonitor(config.safety)
         self.fleet = FleetTracker()
         self.gates = PoseGates(config.poses)
+        cc = config.coordinator
+        self.observer = Observer(cc.observed_radius_m, cc.observed_max_cars)
+        self.supervisor = Supervisor(city)
         self.mapper = MocapPoseMapper(config.poses.mocap, self.gates) if config.poses.source == "mocap" else None
         self.counters: Counter[str] = Counter()
         self._pending_poses: list[Pose] = []
@@ -83,8 +99,15 @@ class MainframeCore:
         assert self.mapper is not None, "poses.source is not mocap"
         self._pending_poses.extend(self.mapper.poses(frame))
 
-    def on_info(self, info: InfoSet) -> None:
+    def on_info(self, info: InfoSet, now_s: float | None = None) -> None:
+        """A car's information set; with ``now_s``, one stamped later than the mainframe's clock
+        allows (``MAX_CLOCK_AHEAD_S``) is refused and counted: adopted, it would outrank the car's
+        every later one in the digest for good."""
+        if now_s is not None and info.t_s > now_s + MAX_CLOCK_AHEAD_S:
+            self.counters["info_from_future"] += 1
+            return
         self.coordinator.set_info_road(info.car_id, info.road, info.route)
+        self.supervisor.on_info(info)
         old = self._infos.get(info.car_id)
         if old is None or info.t_s >= old.t_s:
             self._infos[info.car_id] = info
@@ -117,6 +140,10 @@ class MainframeCore:
         gate = self.gates.gate
         fresh = {c: (p.x_m, p.y_m, p.yaw_rad) for c, p in self._latest.items() if not gate(c).stale(now_s)}
         out.extend(self.safety.step(now_s, fresh))
+        measured = {c: m for c in fresh if (m := self.observer.state(c)) is not None}
+        out.extend(self.supervisor.step(now_s, measured))
+        if self.config.coordinator.observed_radius_m > 0:
+            out.extend(self.observer.around(now_s, fresh, self.supervisor.untrusted))
         snapshots = 0
         if self._changed:
             changed = self.coordinator.snapshots(now_s, sorted(self._changed))
@@ -132,11 +159,13 @@ class MainframeCore:
         poses, self._pending_poses = self._pending_poses, []
         t_publish = max(now_s, 0.0)
         latest, update = self._latest, self.coordinator.update_pose
+        observe = self.observer.update
         flagged = 0
         for pose in poses:
             if pose.valid:
                 latest[pose.car_id] = pose
                 update(pose.car_id, pose.x_m, pose.y_m, pose.yaw_rad)
+                observe(pose.car_id, pose.t_capture_s, pose.x_m, pose.y_m, pose.yaw_rad)
             else:
                 flagged += 1
         if poses:

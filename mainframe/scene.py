@@ -334,12 +334,14 @@ class CityState:
 # ---------------------------------------------------------------------------- geometry
 
 
-def _lane_point(road: Road, s: float, offset: float) -> tuple[float, float, float]:
+def lane_point(road: Road, s: float, offset: float) -> tuple[float, float, float]:
+    """(x, y, heading) at station s, ``offset`` to the left of the road's centre line."""
     p = road.point_at(s)
     return p.x_m - offset * math.sin(p.heading_rad), p.y_m + offset * math.cos(p.heading_rad), p.heading_rad
 
 
-def _stations(road: Road, s0: float, s1: float, step: float) -> list[float]:
+def stations(road: Road, s0: float, s1: float, step: float) -> list[float]:
+    """Stations from s0 to s1 (both included), at most ``step`` apart, evenly spaced."""
     n = max(1, math.ceil((s1 - s0) / step))
     return [s0 + (s1 - s0) * k / n for k in range(n + 1)]
 
@@ -347,7 +349,7 @@ def _stations(road: Road, s0: float, s1: float, step: float) -> list[float]:
 def road_polyline(road: Road, offset: float = 0.0, step_m: float = 0.02) -> list[tuple[float, float]]:
     """Points of a road's line at a lateral offset (left +), one every ``step_m``; a closed road's
     last point is its first (draw it as a loop)."""
-    pts = [_lane_point(road, s, offset)[:2] for s in _stations(road, 0.0, road.length_m, step_m)]
+    pts = [lane_point(road, s, offset)[:2] for s in stations(road, 0.0, road.length_m, step_m)]
     return pts[:-1] if road.closed else pts
 
 
@@ -358,9 +360,9 @@ def road_half_width(city: CityMap, road: Road) -> float:
 def band_outline(city: CityMap, road: Road, s0: float, s1: float, step_m: float = 0.02) -> list[tuple[float, float]]:
     """The outline of a road's stretch [s0, s1] (stations, unwrapped): left edge forward, right edge back."""
     w = road_half_width(city, road)
-    ss = _stations(road, s0, s1, step_m)
-    left = [_lane_point(road, s, w)[:2] for s in ss]
-    right = [_lane_point(road, s, -w)[:2] for s in reversed(ss)]
+    ss = stations(road, s0, s1, step_m)
+    left = [lane_point(road, s, w)[:2] for s in ss]
+    right = [lane_point(road, s, -w)[:2] for s in reversed(ss)]
     return left + right
 
 
@@ -393,20 +395,19 @@ def reference_p(info: z.InfoSet, t_s: float | None = None) -> float:
 
 
 def reference_point(city: CityMap, info: z.InfoSet, t_s: float | None = None) -> tuple[float, float, float] | None:
-    """(x, y, heading) of the virtual robot a car tracks: :func:`reference_p` from its zone's
-    control-zone entry along its road and lane. None if the road or its zone is not on the map."""
-    road = city.roads.get(info.road)
-    if road is None:
+    """(x, y, heading) of the virtual robot a car tracks: :func:`reference_p` along the zone pass the
+    car's p is measured on, from where the car is on its route (``d_m``; a car naming no route is on
+    its road's own). None if the route is not on the map."""
+    route_id = info.route or info.road
+    if not city.has_route(route_id):
         return None
-    zone = next((zn for zn in city.merging_zones if zn.id == info.zone_id and zn.entry_for(info.road)), None)
-    zone = zone or next((zn for zn in city.merging_zones if zn.entry_for(info.road)), None)
-    if zone is None:
-        return None
-    entry = zone.entry_for(info.road)
-    assert entry is not None
-    s = entry.merge_start_m - zone.control_length_m + reference_p(info, t_s)
-    offset = road.lanes[info.lane] if 0 <= info.lane < len(road.lanes) else 0.0
-    return _lane_point(road, road.normalize(s), offset)
+    route = city.route(route_id) if route_id in city.routes else city.road_route(route_id, _lane(city, info))
+    p = city.route_point(route, info.d_m - info.p_m + reference_p(info, t_s))
+    return p.x_m, p.y_m, p.heading_rad
+
+
+def _lane(city: CityMap, info: z.InfoSet) -> int:
+    return info.lane if 0 <= info.lane < len(city.roads[info.road].lanes) else 0
 
 
 def city_bounds(city: CityMap, margin_m: float = 0.2) -> tuple[float, float, float, float]:
@@ -485,11 +486,11 @@ ZONE_RGB = {"control": (1.0, 0.65, 0.0), "merge": (0.95, 0.1, 0.1)}
 
 def _surface(city: CityMap, road: Road, step_m: float) -> TriangleListPrimitive:
     w = road_half_width(city, road)
-    ss = _stations(road, 0.0, road.length_m, step_m)
+    ss = stations(road, 0.0, road.length_m, step_m)
     pts: list[Point3] = []
     for a, b in itertools.pairwise(ss):
-        la, ra = _lane_point(road, a, w), _lane_point(road, a, -w)
-        lb, rb = _lane_point(road, b, w), _lane_point(road, b, -w)
+        la, ra = lane_point(road, a, w), lane_point(road, a, -w)
+        lb, rb = lane_point(road, b, w), lane_point(road, b, -w)
         for x, y, _ in (la, ra, lb, lb, ra, rb):
             pts.append(Point3(x=x, y=y, z=-0.002))
     return TriangleListPrimitive(pose=_pose(), points=pts, color=_color(ROAD_RGB))
@@ -505,10 +506,10 @@ def city_scene(city: CityMap, t_ns: int, step_m: float = 0.02) -> SceneUpdate:
         lines = [_line(road_polyline(road, off, step_m), EDGE_RGB, 0.006, loop=road.closed) for off in (w, -w)]
         for o in road.lanes:  # dashes of 5 cm every 10 cm
             dash: list[tuple[float, float]] = []
-            for s in _stations(road, 0.0, road.length_m - 0.05, 0.1)[:-1]:
-                dash += [_lane_point(road, s, o)[:2], _lane_point(road, s + 0.05, o)[:2]]
+            for s in stations(road, 0.0, road.length_m - 0.05, 0.1)[:-1]:
+                dash += [lane_point(road, s, o)[:2], lane_point(road, s + 0.05, o)[:2]]
             lines.append(_line(dash, LANE_RGB, 0.004, zz=0.001, kind=LinePrimitiveLineType.LineList))
-        x, y, _ = _lane_point(road, 0.0, w + 0.08)
+        x, y, _ = lane_point(road, 0.0, w + 0.08)
         entities.append(SceneEntity(timestamp=ts, frame_id=FRAME_CITY, id=f"road/{rid}", lines=lines,
                                     triangles=[_surface(city, road, max(step_m, 0.05))],
                                     texts=[_text(f"road {rid}", x, y, 0.02, EDGE_RGB, 12.0)]))
@@ -518,10 +519,10 @@ def city_scene(city: CityMap, t_ns: int, step_m: float = 0.02) -> SceneUpdate:
         texts = []
         for e in zn.entries:
             road = city.road(e.road)
-            x, y, _ = _lane_point(road, e.merge_start_m - zn.control_length_m, road_half_width(city, road) + 0.06)
+            x, y, _ = lane_point(road, e.merge_start_m - zn.control_length_m, road_half_width(city, road) + 0.06)
             texts.append(_text(f"{zn.id}: control L={zn.control_length_m:g} m", x, y, 0.02, ZONE_RGB["control"], 11.0))
         e0 = zn.entries[0]
-        x, y, _ = _lane_point(city.road(e0.road), e0.merge_start_m, road_half_width(city, city.road(e0.road)) + 0.06)
+        x, y, _ = lane_point(city.road(e0.road), e0.merge_start_m, road_half_width(city, city.road(e0.road)) + 0.06)
         texts.append(_text(f"{zn.id}: merging S={zn.length_m:g} m", x, y, 0.02, ZONE_RGB["merge"], 11.0))
         entities.append(SceneEntity(timestamp=ts, frame_id=FRAME_CITY, id=f"zone/{zn.id}", lines=lines, texts=texts))
     return SceneUpdate(entities=entities)
@@ -596,7 +597,7 @@ def zones_scene(state: CityState, t_ns: int, marker_s: float = SAFETY_MARKER_S) 
         text = f"queue {zn.id} (seq {q.seq if q else '-'})\n" + ("\n".join(rows) if rows else "empty")
         e0 = zn.entries[0]
         road = city.road(e0.road)
-        x, y, _ = _lane_point(road, e0.merge_start_m + zn.length_m / 2.0, road_half_width(city, road) + 0.35)
+        x, y, _ = lane_point(road, e0.merge_start_m + zn.length_m / 2.0, road_half_width(city, road) + 0.35)
         entities.append(SceneEntity(timestamp=ts, frame_id=FRAME_CITY, id=f"queue/{zn.id}",
                                     texts=[_text(text, x, y, 0.05, (1.0, 0.85, 0.4), 12.0)]))
     for k, (t_rx, ev) in enumerate(state.events):

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from pi_runtime.controllers import UnknownController, check_name, load_controller
+from pi_runtime.sandbox import DECIDE_BUDGET_S
 from protocol.zenoh_v1 import CAR_ID_PATTERN, TlsFiles, valid_car_id
 
 
@@ -121,6 +122,7 @@ class VehicleConfig:
     track_m: float = 0.09
     max_wheel_speed_mps: float = 0.6  # below the ~0.7 m/s saturation of the wheel loop
     length_m: float = 0.13
+    width_m: float = 0.105
 
     def __post_init__(self) -> None:
         _pos(self.wheel_radius_m, "vehicle.wheel_radius_m")
@@ -132,6 +134,7 @@ class VehicleConfig:
         _req(self.max_wheel_speed_mps <= 0.8, "vehicle.max_wheel_speed_mps",
              f"{self.max_wheel_speed_mps} m/s exceeds the firmware's 0.8 m/s (did you pass mm/s?)")
         _pos(self.length_m, "vehicle.length_m")
+        _pos(self.width_m, "vehicle.width_m")
 
 
 @dataclass(frozen=True)
@@ -242,6 +245,7 @@ class MergingConfig:
     hold_gap_m: float = 0.02  # lateral monitor: where a held car stops, short of the merging zone
     lateral_margin_s: float = 0.05  # lateral monitor: a car in the zone must be out this long before we enter
     replan_tol_s: float = 1e-3  # re-plan when the planned predecessor's t_m moved by more than this
+    decide_budget_s: float = DECIDE_BUDGET_S  # CPU time a controller plugin's call may take (pi_runtime.sandbox)
 
     def __post_init__(self) -> None:
         _pos(self.hold_margin_m, "merging.hold_margin_m")
@@ -252,6 +256,34 @@ class MergingConfig:
                  + (" (did you pass milliseconds?)" if v > 2 else ""))
         _req(math.isfinite(self.hold_gap_m) and 0 <= self.hold_gap_m < 0.5, "merging.hold_gap_m",
              f"must be in [0, 0.5) m, got {self.hold_gap_m}")
+        budget = self.decide_budget_s
+        _req(math.isfinite(budget) and 0.001 <= budget <= 1.0, "merging.decide_budget_s",
+             f"must be in [0.001, 1] s, got {budget}" + (" (did you pass milliseconds?)" if budget > 1 else ""))
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """The safety shield's margins (:mod:`pi_runtime.shield`, ``docs/safety.md``)."""
+
+    enabled: bool = True
+    margin_m: float = 0.05  # kept between footprints at a stop (the near-miss line is 0.02 m; mocap noise, curves)
+    lead_brake_mps2: float = 0.6  # the hardest a car ahead is assumed to brake (twice the seed's |u_min|)
+    latency_s: float = 0.05  # beyond a measurement's age: a tick (20 ms), the firmware, the tracking lag
+    reach_m: float = 1.5  # cars farther ahead along the route than this are not looked at
+    clear_margin_s: float = 0.3  # a stalled occupant must be out this long before this car can be there
+    stalled_mps: float = 0.03  # a car in a conflict area slower than this is stalled there (measured)
+    observed_max_age_s: float = 0.5  # a measurement older than this is no measurement
+
+    def __post_init__(self) -> None:
+        for name, hi in (("margin_m", 0.5), ("latency_s", 1.0), ("clear_margin_s", 5.0), ("observed_max_age_s", 5.0)):
+            v = getattr(self, name)
+            _req(math.isfinite(v) and 0 <= v <= hi, f"shield.{name}", f"must be in [0, {hi}], got {v}")
+        _req(math.isfinite(self.lead_brake_mps2) and 0.05 <= self.lead_brake_mps2 <= 20, "shield.lead_brake_mps2",
+             f"must be in [0.05, 20] m/s², got {self.lead_brake_mps2}")
+        _req(math.isfinite(self.stalled_mps) and 0 <= self.stalled_mps <= 0.5, "shield.stalled_mps",
+             f"must be in [0, 0.5] m/s, got {self.stalled_mps}")
+        _req(math.isfinite(self.reach_m) and 0.2 <= self.reach_m <= 10, "shield.reach_m",
+             f"must be in [0.2, 10] m, got {self.reach_m}")
 
 
 @dataclass(frozen=True)
@@ -372,6 +404,7 @@ class CarConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     idm: IdmConfig = field(default_factory=IdmConfig)
     merging: MergingConfig = field(default_factory=MergingConfig)
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
     security: SecurityConfig = field(default_factory=SecurityConfig)
     # [controllers.<name>] tables: each controller's own parameters, as its Params dataclass

@@ -24,12 +24,14 @@ from dataclasses import dataclass, replace
 
 from pi_runtime.config import CarConfig
 from pi_runtime.estimator import Estimate, PoseEstimator
-from pi_runtime.lane import Lane, LaneFieldParams, RouteLane, VirtualRobot, lane_follow
-from pi_runtime.merging import MergeController, active_pass, merge_params, stop_accel
+from pi_runtime.lane import LaneFieldParams, RouteLane, VirtualRobot, lane_follow
+from pi_runtime.merging import Longitudinal, MergeController, merge_params, stop_accel
 from pi_runtime.path import Path, has_left
+from pi_runtime.sandbox import PLAN_HORIZON_S
+from pi_runtime.shield import Shield
 from pi_runtime.tracking import Pose2D, TrackingGains, track, wheel_command_mmps
 from protocol import zenoh_v1 as z
-from protocol.citymap import CityMap, RouteZonePos, ZonePos, load_map
+from protocol.citymap import CityMap, ZonePos, load_map
 from protocol.serial_messages import SetWheelSpeeds, Stop, Telemetry
 
 Command = SetWheelSpeeds | Stop
@@ -38,6 +40,7 @@ Command = SetWheelSpeeds | Stop
 AUTO_RESUME_REASONS = frozenset({"pose stale", "no pose", "firmware link lost"})
 RESUME_AFTER_TICKS = 10  # fresh pose and link for this many ticks in a row (0.2 s at 50 Hz)
 ROUTE_END_GAP_M = 0.05  # a car on an open route stops this far before its end
+SHIELD_EPISODE_GAP_S = 0.5  # the shield acting again within this is the same intervention
 
 # a car whose information set is older than this (50 Hz in a zone, 1 Hz outside) has gone silent;
 # it is kept as a stopped obstacle until SILENT_FORGET_S, or until it publishes again
@@ -57,9 +60,6 @@ INTEREST_ZONE_M = 0.3  # cars of other roads this close to the merging zone, or 
 # how far a time in a message may lie ahead of the car's clock (wall clocks are NTP-synchronised
 # to ~10 ms on the lab network; in simulation they are equal)
 MAX_CLOCK_AHEAD_S = 0.5
-# how far ahead of now a car may announce its merging time t_m (a 35-car queue at 1 car/s is
-# ~40 s; 10 minutes is no plan, it is a forged or broken message)
-MAX_PLAN_AHEAD_S = 600.0
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,7 @@ class CarInputs:
     queues: Sequence[z.QueueSnapshot] = ()
     fleet: Sequence[z.FleetCommand] = ()
     digests: Sequence[z.InfoDigest] = ()
+    observed: Sequence[z.Observed] = ()  # what motion capture measures of the cars around (the shield's)
 
 
 @dataclass(frozen=True, init=False)
@@ -119,19 +120,21 @@ class CarController:
                  perf_counter: Callable[[], float] = time.perf_counter) -> None:
         self.cfg = cfg
         self.cmap = cmap or load_map(cfg.map.name)
-        self.road = self.cmap.road(cfg.map.road)
-        # a car on a route turns from road to road: its station is the distance along the route
-        self.route = self.cmap.route(cfg.map.route) if cfg.map.route else None
-        self.path = Path(self.cmap, self.route) if self.route is not None else None
-        self.lane: Lane | RouteLane = (RouteLane(self.cmap, self.route) if self.route is not None
-                                       else Lane(self.road, cfg.map.lane))
-        self._loop_m = self.lane.length_m if self.lane.closed else None
-        self._lateral_passes: dict[tuple[str, str], bool] = {}
+        # every car drives a route (one that turns from road to road, or a road's own): where it is,
+        # is the distance along it
+        self.route = (self.cmap.route(cfg.map.route) if cfg.map.route
+                      else self.cmap.road_route(cfg.map.road, cfg.map.lane))
+        self.path = Path(self.cmap, self.route)
+        self.lane = RouteLane(self.cmap, self.route)
         self.estimator = PoseEstimator(cfg.estimator)
         self.vr = VirtualRobot(self.lane, cfg.map.start_station_m, 0.0)
         self.params = merge_params(cfg)
         self.bounds = self.params.bounds
         self.merge = MergeController(cfg.id, self.cmap, cfg.map.road, cfg.map.lane, self.params, path=self.path)
+        self.shield = Shield(self.cmap, self.path, self.lane, self.bounds, cfg.shield, cfg.vehicle.length_m,
+                             cfg.vehicle.width_m)
+        self.observed: z.Observed | None = None  # the newest measurement of the cars around
+        self._shield_last_s = -math.inf  # when the shield last lowered the car's acceleration
         t = cfg.tracking
         self.gains = TrackingGains(t.zeta, t.a_radps, t.v_floor_mps)
         self.field = LaneFieldParams(t.lane_gain_1pm)
@@ -190,9 +193,8 @@ class CarController:
                 self.counters["digest_out_of_order"] += 1
                 continue
             self._digest_t_s, self._digest_period_s = d.t_s, d.period_s
-            self.digest = {i.car_id: i for i in d.infos
-                           if i.car_id != self.cfg.id and i.t_s <= latest_ok_s
-                           and i.t_m_s <= latest_ok_s + MAX_PLAN_AHEAD_S}
+            self.digest = {i.car_id: self._without_absurd_plan(i, latest_ok_s) for i in d.infos
+                           if i.car_id != self.cfg.id and i.t_s <= latest_ok_s}
         # Y of the cars this tick is interested in (info_interest, chosen last tick) are taken; the others'
         # wait, the newest two per car, until the car is of interest: what the service does with the
         # payloads it has not decoded, so every engine's controller holds the same information sets
@@ -212,13 +214,21 @@ class CarController:
         for info in infos:
             if info.car_id == self.cfg.id:
                 continue
-            if info.t_s > latest_ok_s or info.t_m_s > latest_ok_s + MAX_PLAN_AHEAD_S:
+            if info.t_s > latest_ok_s:
                 self.counters["info_from_future"] += 1
                 continue
+            info = self._without_absurd_plan(info, latest_ok_s)
             # keep the newest two: a tick at t uses the newest one published before t (see _fresh_infos)
             prev = self.infos.get(info.car_id)
             self._older_infos[info.car_id] = prev if prev is not None and prev.t_s < info.t_s else None
             self.infos[info.car_id] = info
+        for obs in inp.observed:
+            if obs.car_id != self.cfg.id:
+                self.counters["observed_wrong_car"] += 1
+            elif obs.t_s > latest_ok_s:
+                self.counters["observed_from_future"] += 1
+            elif self.observed is None or obs.t_s >= self.observed.t_s:
+                self.observed = obs
         for p in inp.poses:
             if p.car_id != self.cfg.id:
                 self.counters["pose_wrong_car"] += 1
@@ -231,6 +241,14 @@ class CarController:
                 continue
             result = self.estimator.add_pose(p.t_capture_s, p.x_m, p.y_m, p.yaw_rad, inp.t_s)
             self.counters[_POSE_COUNTERS.get(result) or f"pose_{result}"] += 1
+
+    def _without_absurd_plan(self, info: z.InfoSet, latest_ok_s: float) -> z.InfoSet:
+        """An information set whose t_m lies beyond any plan (PLAN_HORIZON_S ahead) is kept for where
+        its car is, without its plan: dropping it would make the car invisible to the cars behind."""
+        if info.t_m_s <= latest_ok_s + PLAN_HORIZON_S:
+            return info
+        self.counters["info_plan_refused"] += 1
+        return replace(info, t_m_s=0.0, t_f_s=0.0)
 
     def _fresh_infos(self, now_s: float) -> dict[str, z.InfoSet]:
         """The other cars' newest information sets published strictly before ``now_s``.
@@ -249,8 +267,11 @@ class CarController:
         period_s = self._digest_period_s
         before_s = now_s - 1e-9
         silent = self._silent_infos
+        untrusted = self.observed.untrusted if self.observed is not None else ()
         out = {}
         for cid in sorted({*infos, *digest}):  # sorted: the same order in every process
+            if cid in untrusted:  # its Y disagrees with motion capture: not believed (the shield sees it)
+                continue
             chosen: z.InfoSet | None = None
             info = infos.get(cid)
             if info is not None:
@@ -282,7 +303,7 @@ class CarController:
                 del silent[cid]
         return out
 
-    def _update_interest(self, others: Mapping[str, z.InfoSet], pos: ZonePos | RouteZonePos | None,
+    def _update_interest(self, others: Mapping[str, z.InfoSet], pos: ZonePos | None,
                          s_est: float = 0.0) -> None:
         """The cars this car may follow or yield to next tick (their Y at full rate): the nearest
         INTEREST_AHEAD ahead on its lane, its INTEREST_QUEUE predecessors in the zone's queue (the
@@ -293,24 +314,13 @@ class CarController:
         if self._digest_t_s == -math.inf:
             self.info_interest = None
             return
-        road, lane = self.cfg.map.road, self.cfg.map.lane
-        p_own = _p(pos)
-        loop_m = self._loop_m
         ahead: list[tuple[float, str]] = []
         wanted: set[str] = set()
         path = self.path
         for cid, o in others.items():
-            if path is not None:  # a car on a route: ahead along it, whatever road it is on
-                g = path.gap_m(s_est, o)
-                if g is not None and g > 0:
-                    ahead.append((g, cid))
-                    continue
-            if path is None and o.road == road and o.lane == lane:
-                d = o.p_m - p_own
-                if loop_m is not None:
-                    d %= loop_m
-                if d > 0:
-                    ahead.append((d, cid))
+            g = path.ahead_m(s_est, o)  # ahead along the route, whatever road either is on
+            if g is not None:
+                ahead.append((g, cid))
             elif pos is not None and o.zone_id == pos.zone.id and (
                     o.region == "merge" or (o.region == "control"
                                             and o.p_m >= pos.zone.control_length_m - INTEREST_ZONE_M)):
@@ -358,15 +368,19 @@ class CarController:
         if self.state == "running":
             pos = self.zone_at(self.vr.s_m)
             if pos is not None and pos_est is not None and pos_est.zone.id != pos.zone.id:
-                pos_est = None if self.route is None else self._same_pass(pos, s_est)
+                pos_est = self._same_pass(pos, s_est)
             zone_queue = self.queues.get(pos.zone.id) if pos else None
             lc = self.merge.step(now_s, pos, self.vr.v_mps, _p(pos_est), est.v_mps, zone_queue,
                                  others, ref_t_s=now_s - dt, d_est_m=s_est)
             u = lc.u_mps2
+            u_safe = self._shield(now_s, est, s_est, u, pos_est)
+            if u_safe < u:  # the shield overrides the plan: it brakes, the controller re-plans from there
+                u, lc = u_safe, Longitudinal(u_safe)
+                self.merge.interrupt()
             if lc.p_m is not None and pos is not None:
                 self.vr.set_state(max(lc.p_m - pos.p_m, 0.0), max(lc.v_mps or 0.0, 0.0))
             else:
-                if self.route is not None and not self.route.closed:
+                if not self.route.closed:
                     u = min(u, self._route_end_accel())
                 self.vr.step(dt, u, 0.0, max(self.bounds.v_max_mps, self.cfg.limits.v_srz_mps))
             self._u_ref = u
@@ -401,29 +415,36 @@ class CarController:
 
     # ------------------------------------------------------------------ pieces of the tick
 
-    def zone_at(self, s_m: float) -> ZonePos | RouteZonePos | None:
-        """The zone a station (on a route: a route distance) is in or approaching: the one zone
-        geometry of the map (:meth:`CityMap.zone_pos`; on a route :meth:`CityMap.route_zones`,
-        the pass the car deals with now: :func:`pi_runtime.merging.active_pass`)."""
-        if self.route is None:
-            return self.cmap.zone_pos(self.cfg.map.road, s_m)
-        assert self.path is not None
-        return active_pass(self.path.places(s_m), self._has_lateral)
+    def _shield(self, now_s: float, est: Estimate, s_est: float, u_mps2: float, pos: ZonePos | None) -> float:
+        """The shield's limit on this tick's acceleration (pi_runtime.shield), from the car's place
+        (the virtual robot's when it is ahead: the car catches up with it) and the measurements."""
+        obs = self.observed
+        if obs is None:
+            return u_mps2
+        d, v = self.vr.s_m, self.vr.v_mps
+        if est.initialized:
+            ahead = self.vr.s_m - s_est
+            if self.route.closed:
+                n = self.route.length_m
+                ahead = (ahead + n / 2) % n - n / 2
+            d, v = (self.vr.s_m if ahead > 0 else s_est), max(self.vr.v_mps, est.v_mps)
+        out = self.shield.limit(now_s, d, v, u_mps2, pos, obs.cars)
+        if out.why:
+            # one intervention: from the first tick it acts until it has let the car be for a while
+            # (a car held at its limit is let go and held again tick after tick)
+            if now_s - self._shield_last_s > SHIELD_EPISODE_GAP_S:
+                self.counters["shield_interventions"] += 1
+            self.counters["shield_ticks"] += 1
+            self._shield_last_s = now_s
+        return out.u_mps2
 
-    def _has_lateral(self, place: RouteZonePos) -> bool:
-        """Whether any approach of the zone merges into or crosses this pass's (remembered per pass)."""
-        key = (place.zone.id, place.zone_pass.entry.id)
-        known = self._lateral_passes.get(key)
-        if known is None:
-            zone, mine = place.zone, place.zone_pass.entry.id
-            known = self._lateral_passes[key] = any(zone.conflict(mine, e.id) in ("merging", "crossing")
-                                                    for e in zone.entries)
-        return known
+    def zone_at(self, d_m: float) -> ZonePos | None:
+        """The zone pass a route distance is in or approaching (:meth:`Path.zone_at`)."""
+        return self.path.zone_at(d_m)
 
-    def _same_pass(self, pos: ZonePos | RouteZonePos, s_m: float) -> RouteZonePos | None:
+    def _same_pass(self, pos: ZonePos, s_m: float) -> ZonePos | None:
         """The estimate's place in the virtual robot's zone pass (the estimate and the reference may
         straddle the boundary between two passes; merging compares them in one pass)."""
-        assert self.route is not None and isinstance(pos, RouteZonePos)
         zp = pos.zone_pass
         p = s_m - zp.control_start_m
         if self.route.closed:  # the nearest lap
@@ -432,12 +453,11 @@ class CarController:
         big_l = zp.zone.control_length_m
         region = ("approach" if p < 0 else "control" if p < big_l else "merge" if p < big_l + zp.length_m
                   else "exit")
-        return RouteZonePos(zp, region, p)  # type: ignore[arg-type]
+        return ZonePos(zp, region, p)  # type: ignore[arg-type]
 
     def _route_end_accel(self) -> float:
         """Brake to a stop ROUTE_END_GAP_M before the end of an open route (the end of the table),
         from where braking gently (half of |u_min|) begins; no limit before that."""
-        assert self.route is not None
         left = self.route.length_m - ROUTE_END_GAP_M - self.vr.s_m
         v = max(self.vr.v_mps, 0.0)
         if left > v * v / -self.bounds.u_min_mps2 + 1e-3:
@@ -521,7 +541,7 @@ class CarController:
     def shutdown(self) -> None:
         self.state, self.stop_reason = "stopped", "shutdown"
 
-    def _info_due(self, now_s: float, est: Estimate, pos_est: ZonePos | RouteZonePos | None,
+    def _info_due(self, now_s: float, est: Estimate, pos_est: ZonePos | None,
                   s_est: float = 0.0) -> z.InfoSet | None:
         """Y_i at the control rate in the zone, in the exit region after it, on the last
         ``full_rate_before_m`` of the approach, and wherever a car of this lane follows within
@@ -541,33 +561,18 @@ class CarController:
         period = 0.0 if in_zone else 1.0 / cfg.service.info_outside_hz
         region = pos_est.region if pos_est else ""
         due = now_s - self._last_info_t >= period - 1e-9 or region != self._last_info_region
-        if not due and self.path is not None:
+        if not due:
+            # a follower this close reads our position to keep its gap: a slow Y is a stale gap to it
             reach_m = cfg.limits.delta_m + cfg.limits.v_max_mps * period
             path = self.path
             due = any(-reach_m < g < 0.0 for others in (self.infos, self.digest) for o in others.values()
                       if (g := path.gap_m(s_est, o)) is not None)
-        elif not due and pos_est is not None:
-            # a follower this close reads our position to keep its gap: a slow Y is a stale gap to it
-            reach_m = cfg.limits.delta_m + cfg.limits.v_max_mps * period
-            loop_m = self._loop_m
-            road, lane, p_own = cfg.map.road, cfg.map.lane, pos_est.p_m
-            for others in (self.infos, self.digest):
-                for o in others.values():
-                    if o.road == road and o.lane == lane:
-                        behind = p_own - o.p_m
-                        if loop_m is not None:
-                            behind %= loop_m
-                        if 0.0 < behind < reach_m:
-                            due = True
-                            break
-                if due:
-                    break
         if not due:
             return None
         self._last_info_t, self._last_info_region = now_s, region
         pos_ref = self.zone_at(self.vr.s_m)
         if pos_ref is not None and pos_est is not None and pos_ref.zone.id != pos_est.zone.id:
-            pos_ref = None if self.route is None else self._same_pass(pos_est, self.vr.s_m)
+            pos_ref = self._same_pass(pos_est, self.vr.s_m)
         reference = (_clip(_p(pos_ref), 1e3), _clip(self.vr.v_mps, 2.0), _clip(self._u_ref, 20.0))
         return self.merge.info(now_s, pos_est, _p(pos_est), est.v_mps, s_est, reference, cfg.service.controller)
 
@@ -581,8 +586,7 @@ class CarController:
         counters: dict[str, int] = {k: int(v) for k, v in self.counters.items()}
         counters.update({f"est_{k}": int(v) for k, v in self.estimator.counters.items()})
         counters.update({f"merge_{k}": int(v) for k, v in self.merge.state.counters.items()})
-        if self.path is not None:
-            counters["info_unknown_place"] = self.path.unknown_places
+        counters["info_unknown_place"] = self.path.unknown_places
         counters.update(extra_counters or {})
         if fw.telemetry is not None:
             counters["fw_watchdog_trips"] = fw.telemetry.watchdog_trips
@@ -609,8 +613,8 @@ def _odometry(left_mmps: int, right_mmps: int, track_m: float) -> tuple[float, f
     return 0.5 * (left + right), (right - left) / track_m
 
 
-def _p(pos: ZonePos | RouteZonePos | None) -> float:
-    """p (from the control-zone entry) of a ZonePos, 0 off every zone."""
+def _p(pos: ZonePos | None) -> float:
+    """p (from the control-zone entry) of a zone pass, 0 off every zone."""
     return 0.0 if pos is None else float(pos.p_m)
 
 

@@ -80,10 +80,11 @@ class RouteLane:
         return p.x_m, p.y_m, p.heading_rad, p.curvature_1pm
 
     def project(self, x_m: float, y_m: float, heading_rad: float = 0.0,
-                near_s_m: float | None = None) -> tuple[float, float, float]:
+                near_s_m: float | None = None, window_m: float = 0.5) -> tuple[float, float, float]:
         """(route distance, lateral offset from the lane centre (left +), heading error); with
-        ``near_s_m`` (the last route distance) only the legs within 0.5 m of it (see route_project)."""
-        d, road_id, pr = self.cmap.route_project(self.route, x_m, y_m, heading_rad, near_m=near_s_m)
+        ``near_s_m`` (the last route distance) only the legs within ``window_m`` of it (see route_project)."""
+        d, road_id, pr = self.cmap.route_project(self.route, x_m, y_m, heading_rad, near_m=near_s_m,
+                                                 window_m=window_m)
         lane = next((leg.lane for leg, d0 in zip(self.route.legs, self.route.leg_starts, strict=True)
                      if leg.road == road_id and d0 - 1e-9 <= d <= d0 + leg.length_m + 1e-9), 0)
         return d, pr.lateral_m - self.cmap.road(road_id).lanes[lane], pr.heading_error_rad

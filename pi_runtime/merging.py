@@ -26,6 +26,7 @@ Pieces, from pure to stateful:
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
@@ -36,7 +37,17 @@ from mypy_extensions import mypyc_attr
 from pi_runtime.config import CarConfig
 from pi_runtime.controllers.api import Decision, Pass, Share, ZoneContext, ZoneController
 from pi_runtime.path import Path
-from protocol.citymap import CityMap, MergingZone, Region, RouteZonePos, ZonePos
+from pi_runtime.sandbox import (
+    DECIDE_BUDGET_S,
+    PLAN_HORIZON_S,
+    PLAN_SLACK_S,
+    Fault,
+    PluginGuard,
+    decision_fault,
+    earliest_entry_s,
+    plan_fault,
+)
+from protocol.citymap import CityMap, MergingZone, Region, ZonePos
 from protocol.zenoh_v1 import InfoSet, QueueSnapshot
 
 BOUND_TOL = 1e-9
@@ -334,67 +345,6 @@ def gap_accepted(p_self_m: float, v_self_mps: float, zone: MergingZone, others: 
     return True
 
 
-# --------------------------------------------------------------------------- zone geometry
-# one definition, in the map: protocol.citymap.CityMap.zone_pos
-
-
-def zone_pos(cmap: CityMap, road_id: str, s_m: float) -> ZonePos | None:
-    """:meth:`CityMap.zone_pos` (kept as a function for the car's call sites)."""
-    return cmap.zone_pos(road_id, s_m)
-
-
-def active_pass(places: tuple[RouteZonePos, ...],
-                lateral: Callable[[RouteZonePos], bool] = lambda z: True) -> RouteZonePos | None:
-    """The one zone pass a car on a route deals with now, of :meth:`CityMap.route_zones`: the zone
-    it is inside, else the control zone whose merging zone comes first, else the next zone ahead,
-    else the exit region of the zone it passed last. In a compact city the control zones of
-    neighbouring zones overlap; the choice only ever moves forward along the route (never back to
-    a zone already handed over), so a pass's plan is not reset by a neighbour's.
-
-    Passes where no path crosses or merges into the car's (``lateral`` false: a diverge, where the
-    cars of both approaches share the lane in, or an approach nobody conflicts with) are left to car
-    following when a pass that has such conflicts is at hand: a roundabout's exit lies just before
-    its next entry, and a car that dealt with the exit until its end reached the entry's merging
-    zone with no time left to keep the separation from the cars entering there."""
-    if not places:
-        return None
-    crossing = tuple(z for z in places if lateral(z))
-    places = crossing or places
-    inside = [z for z in places if z.region == "merge"]
-    if inside:
-        return inside[0]
-    control = [z for z in places if z.region == "control"]
-    if control:
-        return min(control, key=lambda z: z.zone.control_length_m - z.p_m)
-    ahead = [z for z in places if z.region == "approach"]
-    if ahead:
-        return ahead[0]
-    return min(places, key=lambda z: z.p_m)  # the exit of the zone passed last
-
-
-def leader_gap(own: InfoSet, others: list[InfoSet], road_length_m: float | None) -> tuple[InfoSet, float] | None:
-    """The nearest car physically ahead on our lane and its centre-to-centre distance.
-
-    Same road and lane: p difference (modulo the loop length). Another road: only while it is in
-    the shared merging zone of the same zone and we have not passed it.
-    """
-    best: tuple[InfoSet, float] | None = None
-    for o in others:
-        if o.car_id == own.car_id:
-            continue
-        if o.road == own.road and o.lane == own.lane:
-            d = o.p_m - own.p_m
-            if road_length_m is not None:
-                d %= road_length_m
-        elif o.zone_id == own.zone_id and o.region == "merge" and own.region in ("approach", "control", "merge"):
-            d = o.p_m - own.p_m
-        else:
-            continue
-        if d > 0 and (best is None or d < best[1]):
-            best = (o, d)
-    return best
-
-
 # ------------------------------------------------------------- helpers shared by the car and its controllers
 
 
@@ -479,6 +429,7 @@ class MergeParams:
     reject_jump_m: float = 0.01  # a (p, v) reference further ahead than v*dt + this is refused (the car brakes)
     entry_gap_m: float = 0.05  # admission: where a car told to wait stops, short of the control-zone entry
     entry_look_m: float = 0.1  # admission is asked from braking distance + this before the entry
+    decide_budget_s: float = DECIDE_BUDGET_S  # CPU time a plugin call may take (pi_runtime.sandbox)
 
 
 @mypyc_attr(native_class=False)  # (compiled by make compile: __getattr__ reads the controller's memo via __dict__)
@@ -535,6 +486,25 @@ class Longitudinal:
         object.__setattr__(self, "v_mps", v_mps)
 
 
+def announced_t_m(t_m_s: float, now_s: float, pos: ZonePos | None, p_est_m: float, v_max_mps: float) -> float:
+    """The merging-zone entry a car announces for a planned t_m: no later than the plan horizon
+    (:data:`pi_runtime.sandbox.PLAN_HORIZON_S`), and, before the merging zone, no earlier than the
+    car can get there at v_max from where it is (less :data:`PLAN_SLACK_S`, what tracking lag makes of an honest plan's
+    last stretch at v_max); 0 (no plan) stays 0."""
+    if t_m_s <= 0.0:
+        return t_m_s
+    if t_m_s > now_s + PLAN_HORIZON_S:
+        return now_s + PLAN_HORIZON_S
+    if pos is not None and pos.region == "control":  # (in the approach, t_m is still the last pass's)
+        earliest = earliest_entry_s(now_s, pos.zone.control_length_m - p_est_m, v_max_mps)
+        if t_m_s < earliest - PLAN_SLACK_S:
+            return earliest
+    return t_m_s
+
+
+FALLBACK_CONTROLLER = "baseline"  # the built-in safe behaviour a faulted plugin's pass falls back to
+
+
 class MergeController:
     """Per-tick longitudinal decision of one car; I/O-free.
 
@@ -544,13 +514,14 @@ class MergeController:
     elsewhere the car follows the road (IDM at v_cruise)."""
 
     def __init__(self, car_id: str, cmap: CityMap, road_id: str, lane: int, params: MergeParams,
-                 controller: ZoneController | None = None, path: Path | None = None) -> None:
+                 controller: ZoneController | None = None, path: Path | None = None,
+                 cpu_clock: Callable[[], float] = time.thread_time) -> None:
         """``controller``: a controller object to run instead of the one ``params.controller`` names
         (embedding, tests); by default the installed plugin of that name with ``params.controller_params``.
-        ``path``: the car's route (a car that turns from road to road; None: it drives ``road_id``).
-        On a route, the car's "road" (``road_id``, Y_i's road, the queue's approach: the seed's j) is
-        the approach of the zone pass it is in or heading for, and the car ahead is found along the
-        route (:class:`pi_runtime.path.Path`)."""
+        ``path``: the car's route (default: the whole of road ``road_id`` in ``lane``, the road's own
+        route). The car's "road" (``road_id``, Y_i's road, the queue's approach: the seed's j) is the
+        approach of the zone pass it is in or heading for, and the car ahead is found along the route
+        (:class:`pi_runtime.path.Path`)."""
         from pi_runtime.controllers import load_controller
 
         self.car_id = car_id
@@ -558,76 +529,134 @@ class MergeController:
         self.road_id = road_id
         self.lane = lane
         self.params = params
-        self.road = cmap.road(road_id)
-        self.path = path
+        self.path = path if path is not None else Path(cmap, cmap.road_route(road_id, lane))
         if controller is None:
             controller = load_controller(params.controller)(params.controller_params)
         self.controller: ZoneController = controller
-        self.state = MergeState(memo=self.controller.Memo())
+        # every call into the plugin goes through the guard; after a fault the built-in safe
+        # behaviour drives the rest of that zone pass (pi_runtime.sandbox)
+        self.guard = PluginGuard(params.controller, params.decide_budget_s, cpu_clock)
+        self.fallback: ZoneController = load_controller(FALLBACK_CONTROLLER)()
+        self._fallback_memo: Any = None
+        self._fallback_zone = ""  # the zone whose pass the fallback drives ("": the plugin drives)
+        self.state = MergeState()
+        self.state.memo = self._new_memo()
         self._ref_t_s = 0.0
-        if path is not None:
-            self._loop_m = path.length_m if path.closed else None
-        else:
-            self._loop_m = self.road.length_m if self.road.closed else None
-        self._lead_on_path = False  # the car ahead this tick was found along the route (a route car)
+        self._loop_m = self.path.length_m if self.path.closed else None
+        self._lead_on_path = False  # the car ahead this tick was found along the route
         self._pass_prm: dict[tuple[str, str, float], MergeParams] = {}  # per zone pass (_pass_params)
         self._held_for = ""  # the car the lateral monitor holds this one for
+        self._corrected_t_s = -math.inf  # the last tick whose announcement was corrected
 
-    def approach_of(self, pos: ZonePos | RouteZonePos | None, d_m: float = 0.0) -> str:
-        """The car's "road" at a place: its one road, or on a route the approach of the zone pass
-        (the road it physically is on where no zone lies ahead)."""
-        if self.path is None:
-            return self.road_id
-        if isinstance(pos, RouteZonePos):
+    def approach_of(self, pos: ZonePos | None, d_m: float = 0.0) -> str:
+        """The car's "road" at a place: the approach of the zone pass (the road it physically is on
+        where no zone lies ahead)."""
+        if pos is not None:
             return pos.zone_pass.entry.id
         return self.cmap.route_station(self.path.route, d_m)[0]
 
     def interrupt(self) -> None:
         """Something outside the controller moved the car (a monitor, a stop, a re-seat): it must re-plan."""
-        self.controller.interrupt(self.state.memo)
+        if self._fallback_zone:
+            self.fallback.interrupt(self._fallback_memo)
+            return
+        _, fault = self.guard.call("interrupt", self.controller.interrupt, self.state.memo)
+        if fault is not None:
+            self._fall_back(fault, self.state.zone_id)
 
-    def info(self, now_s: float, pos: ZonePos | RouteZonePos | None, p_est_m: float, v_est_mps: float,
+    @property
+    def in_fallback(self) -> bool:
+        """The plugin faulted in this zone pass: the built-in fallback drives it."""
+        return bool(self._fallback_zone)
+
+    def _new_memo(self) -> Any:
+        memo, fault = self.guard.call("Memo()", self.controller.Memo)
+        if fault is not None:
+            self._fall_back(fault, self.state.zone_id)
+        return memo
+
+    def _fall_back(self, fault: Fault, zone_id: str) -> None:
+        """The plugin faulted: count it, and let the built-in fallback drive the rest of this pass,
+        announcing no plan of its own (the plugin's announcement is not the car's any more)."""
+        st = self.state
+        counters = st.counters
+        name = "plugin_overruns" if fault.kind == "overrun" else "plugin_errors"
+        counters[name] = counters.get(name, 0) + 1
+        if not self._fallback_zone:
+            counters["fallbacks"] = counters.get("fallbacks", 0) + 1
+        st.t_m_s, st.t_f_s, st.feasible = 0.0, 0.0, True
+        st.mode, st.reason = "fallback", f"{self.params.controller}: {fault.why}"
+        if not self._fallback_zone:
+            self._fallback_memo = self.fallback.Memo()
+        self._fallback_zone = zone_id or "?"
+
+    def _decide(self, ctx: ZoneContext) -> Longitudinal:
+        """The plugin's decision, guarded (pi_runtime.sandbox); the fallback's after a fault."""
+        st, b = self.state, self.params.bounds
+        if not self._fallback_zone:
+            d, fault = self.guard.call("decide", self.controller.decide, ctx, st.memo)
+            if fault is None:
+                why = decision_fault(d, b.u_min_mps2, b.u_max_mps2)
+                if not why and d.share is not None:  # type: ignore[union-attr]
+                    why = plan_fault(d.share.t_m_s, ctx.now_s)  # type: ignore[union-attr]
+                if not why:
+                    return self._apply(ctx, d)  # type: ignore[arg-type]
+                fault = self.guard.fault("error", f"decide returned {why}")
+            self._fall_back(fault, ctx.pos.zone.id)
+        d = self.fallback.decide(ctx, self._fallback_memo)
+        out = self._apply(ctx, d)
+        st.mode = "fallback"
+        return out
+
+    def info(self, now_s: float, pos: ZonePos | None, p_est_m: float, v_est_mps: float,
              d_est_m: float = 0.0, reference: tuple[float, float, float] = (0.0, 0.0, 0.0),
              controller: str = "") -> InfoSet:
         """Y_i(t) = {p_i, v_i, Q, t_i^m} (seed Def. 3), with the fields a follower needs; ``d_est_m``
         is where the car is along its route (its station, for a car on one road); ``reference`` the
-        (p, v, u) of the virtual robot it tracks, ``controller`` the plugin's name (what it publishes)."""
+        (p, v, u) of the virtual robot it tracks, ``controller`` the plugin's name (what it publishes).
+
+        What the car announces is what it can keep (:func:`announced_t_m`): the plugin cannot make
+        its car lie about when it reaches the zone."""
         st = self.state
-        if st.t_f_s > 0:
+        t_m = announced_t_m(st.t_m_s, now_s, pos, p_est_m, self.params.bounds.v_max_mps)
+        if t_m != st.t_m_s and self._corrected_t_s != now_s:
+            self._corrected_t_s = now_s  # (counted once per tick: a tick asks for Y_i more than once)
+            st.counters["share_corrected"] = st.counters.get("share_corrected", 0) + 1
+        if st.t_f_s > t_m:
             t_f = st.t_f_s  # announced by the controller: crossing slower than v_srz
         else:
             # S of this pass (an approach's path through an intersection is longer or shorter than another's)
-            span_m = pos.zone_pass.length_m if isinstance(pos, RouteZonePos) else pos.zone.length_m if pos else 0.0
-            t_f = st.t_m_s + span_m / self.params.v_srz_mps if st.t_m_s > 0 else 0.0
+            span_m = pos.zone_pass.length_m if pos is not None else 0.0
+            t_f = t_m + span_m / self.params.v_srz_mps if t_m > 0 else 0.0
         path = self.path
         return InfoSet(car_id=self.car_id, t_s=max(now_s, 0.0), road=self.approach_of(pos, d_est_m), lane=self.lane,
                        zone_id=pos.zone.id if pos else "", region=pos.region if pos else "approach",
                        p_m=max(-1e3, min(1e3, p_est_m)), v_mps=max(-2.0, min(2.0, v_est_mps)),
                        queue_i=st.queue_i, queue_j=st.queue_j, t0_s=max(st.t0_s, 0.0),
-                       t_m_s=max(st.t_m_s, 0.0), t_f_s=max(t_f, 0.0), feasible=st.feasible,
+                       t_m_s=max(t_m, 0.0), t_f_s=max(t_f, 0.0), feasible=st.feasible,
                        p_ref_m=reference[0], v_ref_mps=reference[1], u_ref_mps2=reference[2], controller=controller,
-                       route=path.route.id if path is not None else "", d_m=max(-1e4, min(1e4, d_est_m)))
+                       route=path.route.id, d_m=max(-1e4, min(1e4, d_est_m)))
 
-    def step(self, now_s: float, pos: ZonePos | RouteZonePos | None, v_ref_mps: float, p_est_m: float,
+    def step(self, now_s: float, pos: ZonePos | None, v_ref_mps: float, p_est_m: float,
              v_est_mps: float,
              queue: QueueSnapshot | None, infos: dict[str, InfoSet], ref_t_s: float | None = None,
-             d_est_m: float = 0.0) -> Longitudinal:
+             d_est_m: float | None = None) -> Longitudinal:
         """One decision at ``now_s``. ``pos``/``v_ref`` are the virtual robot's state at ``ref_t_s``
         (the previous tick; default now), ``p_est``/``v_est`` the car's. A plan starts from the
         virtual robot's state at the time that state holds, so the reference is the closed form from
-        the entry (t_i^0, v_i(t_i^0)) and never stands still for a tick when it starts."""
+        the entry (t_i^0, v_i(t_i^0)) and never stands still for a tick when it starts. ``d_est_m``:
+        where the car is along its route (default: from its place in the pass, the pass's control-zone
+        entry + ``p_est_m``, wrapped on a closed route)."""
         prm, st = self.params, self.state
         self._ref_t_s = now_s if ref_t_s is None else ref_t_s
-        if self.path is not None:
-            self.road_id = self.approach_of(pos, d_est_m)
-            if isinstance(pos, RouteZonePos):
-                prm = self._pass_params(pos)
-        if pos is None:
+        if d_est_m is None:
+            d_est_m = self.path.route.normalize(pos.zone_pass.control_start_m + p_est_m) if pos is not None else 0.0
+        self.road_id = self.approach_of(pos, d_est_m)
+        if pos is None:  # past its last zone: follow the car ahead along the route
             st.mode = "cruise"
-            if self.path is not None:  # past its last zone: follow the car ahead along the route
-                own = self.info(now_s, pos, p_est_m, v_est_mps, d_est_m)
-                return Longitudinal(follow_accel(prm, v_ref_mps, prm.v_cruise_mps, self._route_leader(own, infos)))
-            return Longitudinal(toward_accel(v_ref_mps, prm.v_cruise_mps, prm.bounds))
+            own = self.info(now_s, pos, p_est_m, v_est_mps, d_est_m)
+            return Longitudinal(follow_accel(prm, v_ref_mps, prm.v_cruise_mps, self._route_leader(own, infos)))
+        prm = self._pass_params(pos)
         prev_region = st.region
         if pos.zone.id != st.zone_id:
             self._reset(pos.zone.id)
@@ -647,16 +676,14 @@ class MergeController:
             st.in_pass = False
             if pos.region == "exit":
                 st.admitted = False  # the next lap's pass is admitted afresh
+                self._fallback_zone = ""  # and its plugin gets its chance again
             if prev_region == "merge":
                 st.queue_i = st.queue_j = 0  # left the queue (the coordinator drops us too)
         st.region = pos.region
 
         own = self.info(now_s, pos, p_est_m, v_est_mps, d_est_m)
         others = {cid: o for cid, o in infos.items() if cid != self.car_id}
-        if self.path is not None:
-            lead = self._route_leader(own, others)
-        else:
-            lead = leader_gap(own, list(others.values()), self.road.length_m if self.road.closed else None)
+        lead = self._route_leader(own, others)
 
         # Rear-end monitor (seed eq. rearend), outside every plan: brake whenever the car ahead is
         # closer than delta plus the distance we close on it while braking at u_min (and while its
@@ -710,7 +737,7 @@ class MergeController:
             ctx = ZoneContext(self.car_id, self.road_id, self.lane, now_s, self._ref_t_s, pos, v_ref_mps, p_est_m,
                               v_est_mps, Pass(st.t0_s, st.v0_mps, st.p0_m), queue, MappingProxyType(others), lead,
                               st.share, st.mode, prm, st.counters, self._loop_m)
-            return self._apply(ctx, self.controller.decide(ctx, st.memo))
+            return self._decide(ctx)
         # approach / exit: car following at road speed, the way the controller asks for
         st.mode = "follow"
         if getattr(self.controller, "road_following", "idm") == "delta":
@@ -718,8 +745,8 @@ class MergeController:
         else:
             u = follow_accel(prm, v_ref_mps, prm.v_cruise_mps, lead)
         # a pass where no path merges into or crosses ours (a diverge) is car following: no admission,
-        # no entry speed to keep (its controller does not plan it: active_pass)
-        lateral = not isinstance(pos, RouteZonePos) or any(
+        # no entry speed to keep (its controller does not plan it: pi_runtime.path.active_pass)
+        lateral = any(
             pos.zone.conflict(pos.zone_pass.entry.id, e.id) in _LATERAL for e in pos.zone.entries)
         if pos.region == "approach" and not st.admitted and lateral:
             wait = self._admission(now_s, pos, v_ref_mps, p_est_m, v_est_mps, queue, others, lead)
@@ -733,7 +760,7 @@ class MergeController:
             u = self._entry_speed(pos, v_ref_mps, u, lead)
         return Longitudinal(u)
 
-    def _entry_speed(self, pos: ZonePos | RouteZonePos, v_ref_mps: float, u_mps2: float,
+    def _entry_speed(self, pos: ZonePos, v_ref_mps: float, u_mps2: float,
                      lead: tuple[InfoSet, float] | None) -> float:
         """Enter the control zone at v >= v_min with room ahead, or not yet (a controller that
         promises the bounds).
@@ -761,7 +788,7 @@ class MergeController:
             return u_mps2  # it stops before the entry anyway (waiting, or following a stopped car)
         v_e = math.sqrt(v_e2)
         crowded = False
-        if lead is not None and (self._lead_on_path if self.path is not None else lead[0].road == self.road_id):
+        if lead is not None and self._lead_on_path:
             # (another road's car: the lateral monitor's)
             v_lead = lead[0].v_mps
             need_gap = safe_gap_m(max(v_e, b.v_min_mps), v_lead, prm.delta_m, b.u_min_mps2, prm.reaction_s)
@@ -814,7 +841,7 @@ class MergeController:
             return Longitudinal(min(max(d.u_mps2, b.u_min_mps2), b.u_max_mps2))
         return Longitudinal(d.u_mps2, d.p_m, d.v_mps)
 
-    def _admission(self, now_s: float, pos: ZonePos | RouteZonePos, v_ref_mps: float, p_est_m: float,
+    def _admission(self, now_s: float, pos: ZonePos, v_ref_mps: float, p_est_m: float,
                    v_est_mps: float,
                    queue: QueueSnapshot | None, others: dict[str, InfoSet], lead: tuple[InfoSet, float] | None
                    ) -> str | None:
@@ -840,7 +867,15 @@ class MergeController:
         ctx = ZoneContext(self.car_id, self.road_id, self.lane, now_s, self._ref_t_s, pos, v_ref_mps, p_est_m,
                           v_est_mps, Pass(t_e, v_e, 0.0), queue, MappingProxyType(others), lead, st.share,
                           st.mode, prm, st.counters, self._loop_m)
-        wait = self.controller.admit(ctx)
+        if self._fallback_zone:
+            wait = self.fallback.admit(ctx)
+        else:
+            wait, fault = self.guard.call("admit", self.controller.admit, ctx)
+            if fault is None and wait is not None and not isinstance(wait, str):
+                fault = self.guard.fault("error", f"admit returned {type(wait).__name__}, not None or a reason")
+            if fault is not None:
+                self._fall_back(fault, pos.zone.id)
+                wait = self.fallback.admit(ctx)
         if wait is None:
             st.admitted = True
         return wait
@@ -852,7 +887,7 @@ class MergeController:
         prm = self.params
         return max(prm.entry_gap_m, prm.v_cruise_mps ** 2 / (2.0 * prm.bounds.u_max_mps2))
 
-    def _rear_gap_m(self, lead: InfoSet, pos: ZonePos | RouteZonePos) -> float:
+    def _rear_gap_m(self, lead: InfoSet, pos: ZonePos) -> float:
         """The rear-end monitor's gap to the car ahead: delta (seed eq. rearend) behind a car of this
         road, and behind any car once this one is in the merging zone. A car of another road inside
         the merging zone while this one is still before it is not on this lane: the seed separates the
@@ -860,24 +895,24 @@ class MergeController:
         before the zone if it would not be out in time), so only their footprints must stay apart:
         one car length plus the lateral monitor's hold gap. Braking to delta behind it took planned
         cars below v_min in the control zone and set off the cars behind (issue 11)."""
-        if lead.road == self.road_id or pos.region == "merge" or (self.path is not None and self._lead_on_path):
+        if lead.road == self.road_id or pos.region == "merge" or self._lead_on_path:
             return self.params.delta_m
         return min(self.params.delta_m, self.params.car_length_m + self.params.hold_gap_m)
 
     def _reset(self, zone_id: str) -> None:
         counters = self.state.counters
-        self.state = MergeState(zone_id=zone_id, counters=counters, memo=self.controller.Memo())
+        if self._fallback_zone and self._fallback_zone != zone_id:
+            self._fallback_zone = ""  # a new zone: the plugin's chance again
+        self.state = MergeState(zone_id=zone_id, counters=counters)
+        self.state.memo = self._new_memo()
 
-    def _zone_occupant(self, pos: ZonePos | RouteZonePos, others: Iterable[InfoSet]) -> InfoSet | None:
+    def _zone_occupant(self, pos: ZonePos, others: Iterable[InfoSet]) -> InfoSet | None:
         """A car of another road inside this car's merging zone (by its latest Y), if any."""
-        if self.path is not None:  # only the approaches whose paths meet ours inside the zone
-            zone = pos.zone
-            return next((o for o in others if o.zone_id == zone.id and o.road != self.road_id and o.region == "merge"
-                         and zone.conflict(self.road_id, o.road) in _LATERAL), None)
-        return next((o for o in others if o.zone_id == pos.zone.id and o.road != self.road_id
-                     and o.region == "merge"), None)
+        zone = pos.zone  # only the approaches whose paths meet ours inside the zone
+        return next((o for o in others if o.zone_id == zone.id and o.road != self.road_id and o.region == "merge"
+                     and zone.conflict(self.road_id, o.road) in _LATERAL), None)
 
-    def _pass_params(self, pos: RouteZonePos) -> MergeParams:
+    def _pass_params(self, pos: ZonePos) -> MergeParams:
         """The merging parameters for one zone pass of a route: where a car waits before this zone
         (``hold_margin_m`` of a yielding plan, ``hold_gap_m`` of the lateral monitor) moved back, if
         it must, so that the car waits outside the merging zone of a zone just before it on its route
@@ -888,7 +923,6 @@ class MergeController:
         known = self._pass_prm.get(key)
         if known is not None:
             return known
-        assert self.path is not None
         prm = self.params
         route = self.path.route
         half, room = prm.car_length_m / 2, prm.hold_gap_m  # the car's half length; room kept to a zone
@@ -916,11 +950,10 @@ class MergeController:
         return known
 
     def _route_leader(self, own: InfoSet, others: dict[str, InfoSet]) -> tuple[InfoSet, float] | None:
-        """:func:`leader_gap` for a car on a route: the nearest car ahead along the route (whatever
-        road either is on), or a car of a conflicting approach inside the shared merging zone that
-        this car has not passed (as on one road: by p). Sets ``_lead_on_path``."""
+        """The car ahead and its centre-to-centre distance: the nearest car ahead along the route
+        (whatever road either is on), or a car of a conflicting approach inside the shared merging
+        zone that this car has not passed (by p). Sets ``_lead_on_path``."""
         path = self.path
-        assert path is not None
         best: tuple[InfoSet, float] | None = None
         on_path = False
         in_box = own.region in ("approach", "control", "merge")
@@ -933,9 +966,9 @@ class MergeController:
         for o in others.values():
             if o.car_id == own.car_id:
                 continue
-            d = path.gap_m(own.d_m, o)
+            d = path.ahead_m(own.d_m, o)
             along = d is not None
-            if d is None or d <= 0:
+            if d is None:
                 if (zone is not None and o.zone_id == own.zone_id and o.region == "merge" and o.road != own.road
                         and zone.conflict(own.road, o.road) is not None):
                     d, along = o.p_m - own.p_m, False
@@ -948,12 +981,11 @@ class MergeController:
         self._lead_on_path = on_path
         return best
 
-    def _split_gap(self, places: list[RouteZonePos], o: InfoSet) -> float | None:
+    def _split_gap(self, places: list[ZonePos], o: InfoSet) -> float | None:
         """How far ahead (by p) another car that is not on our route is inside one of these merging
         zones, on a branch that shares our lane in (a diverge): the other branch, or our own road
         beyond where our route turns off it; None if it is in none of them. Inside the zone the
         branches are closer than a car's width: a car standing there is in our way."""
-        assert self.path is not None
         at = self.path.where(o)
         if at is None:
             return None
@@ -982,4 +1014,4 @@ def merge_params(cfg: CarConfig) -> MergeParams:
                        controller=name, controller_params=cfg.controllers.get(name),
                        gap_margin_s=i.gap_margin_s, separation_margin_s=lim.separation_margin_s,
                        hold_margin_m=m.hold_margin_m, replan_tol_s=m.replan_tol_s, reaction_s=m.reaction_s,
-                       hold_gap_m=m.hold_gap_m, lateral_margin_s=m.lateral_margin_s)
+                       hold_gap_m=m.hold_gap_m, lateral_margin_s=m.lateral_margin_s, decide_budget_s=m.decide_budget_s)

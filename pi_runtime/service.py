@@ -23,9 +23,14 @@ with a fresh pose and link resumes.
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import logging
 import math
+import os
 import queue
+import select
+import signal
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -164,7 +169,8 @@ class Service:
         self._publish = publish or (lambda _k, _b: None)
         self.controller = CarController(cfg, cmap)
         self.cmap = self.controller.cmap
-        self.stats = {name: z.DecodeStats() for name in ("pose", "queue", "info", "digest", "fleet", "clock")}
+        self.stats = {name: z.DecodeStats() for name in ("pose", "queue", "info", "digest", "observed", "fleet",
+                                                          "clock")}
         self._lock = threading.Lock()  # the buffers below are filled on Zenoh threads
         self._poses: deque[z.Pose] = deque(maxlen=64)
         self._fleet: deque[z.FleetCommand] = deque(maxlen=16)
@@ -174,6 +180,7 @@ class Service:
         # tick and only for the controller's info_interest: [payload, decoded already]
         self._raw_infos: dict[str, deque[list[Any]]] = {}
         self._digests: list[z.InfoDigest] = []
+        self._observed: list[z.Observed] = []
         # called with the controller's new info_interest when it changes (ZenohIO, wall clock: what
         # the car subscribes to); None: nobody follows it
         self.on_interest: Callable[[frozenset[str] | None], None] | None = None
@@ -262,6 +269,16 @@ class Service:
             with self._lock:
                 self._digests.append(digest)
 
+    def on_observed(self, payload: Any) -> None:
+        obs = self.stats["observed"].decode(z.Observed, payload)
+        if obs is None:
+            return
+        if obs.car_id != self.cfg.id:
+            self.stats["observed"].rejected["wrong_car"] += 1
+            return
+        with self._lock:
+            self._observed.append(obs)
+
     def on_fleet(self, payload: Any) -> None:
         cmd = self.stats["fleet"].decode(z.FleetCommand, payload)
         if cmd is not None:
@@ -328,6 +345,7 @@ class Service:
             queues, self._queues = self._queues, []
             infos, self._infos = self._infos, []
             digests, self._digests = self._digests, []
+            observed, self._observed = self._observed[-1:], []  # (the newest is what the shield uses)
             wanted = self._take_raw_infos(self.controller.info_interest)
         if cpu is not None:
             cpu.mark("poll")
@@ -335,7 +353,8 @@ class Service:
         if cpu is not None:
             cpu.mark("decode")
         before = self.controller.state
-        out = self.controller.tick(CarInputs(now_s, self.firmware_status(), poses, infos, queues, fleet, digests))
+        out = self.controller.tick(CarInputs(now_s, self.firmware_status(), poses, infos, queues, fleet, digests,
+                                             observed))
         interest = self.controller.info_interest
         if self.on_interest is not None and interest != self._interest_told:
             try:
@@ -510,6 +529,8 @@ class Service:
             target_ms = round(clk.t_s * 1000) - math.ceil(1000 / cfg.serial.telemetry_hz)
             why = ""
             grace_s = cfg.service.sim_telemetry_grace_s
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("step %d: waiting for firmware time %d ms", clk.step, target_ms)
             if self.link is not None and target_ms > 0 and self.link.wait_fw_time(
                     target_ms, grace_s or cfg.service.sim_timeout_s) is None:
                 tel = self.link.telemetry
@@ -526,6 +547,8 @@ class Service:
                     self.counters["sim_handshake_retry"] += 1
                 else:
                     why = f"the firmware handshake did not progress within {cfg.service.sim_timeout_s} s"
+            if why and stop.is_set():  # the waits ended for the stop (link.halt()), not for the firmware
+                break
             self._sim_link_fresh = not why
             if why and self.state != "fault":
                 self._fault(why)
@@ -553,6 +576,110 @@ class Service:
         return acked
 
 
+# how long the stop after SIGTERM/SIGINT may take before the process ends without finishing it: the
+# Stop's ack (0.3 s) and the sessions' close take well under it; systemd's stop never waits out
+# TimeoutStopSec, and a car whose stop is stuck cannot keep its port (or re-open a reused one)
+STOP_GRACE_S = 1.5
+# faulthandler's own thread ends the process this much later if even the watcher thread cannot run
+# (the GIL held by a call that never returns); it writes every thread's traceback first
+STOP_BACKSTOP_S = 1.0
+
+
+class StopSignals:
+    """SIGTERM and SIGINT end the car promptly, whatever it is doing.
+
+    The first signal sets ``stop`` (the loop ends, Stop is sent and its ack awaited, the sessions
+    close) and calls the :meth:`on_stop` callbacks (the link halts: no port re-opened, no wait for the
+    firmware). A Python signal handler only runs once the main thread is back in Python, so the
+    signal is also heard by a watcher thread through the interpreter's wakeup descriptor: if the
+    process has not ended ``grace_s`` after the first signal it exits then with 128 + the signal's
+    number, naming where the main thread was, and at once on a second signal. Behind that,
+    faulthandler's native thread ends it ``STOP_BACKSTOP_S`` later, writing every thread's traceback.
+    """
+
+    def __init__(self, stop: threading.Event, grace_s: float = STOP_GRACE_S) -> None:
+        self.stop = stop
+        self.grace_s = grace_s
+        self.signum: int | None = None  # the first signal
+        self._callbacks: list[Callable[[], None]] = []
+        self._lock = threading.Lock()
+        self._rfd = -1
+
+    def on_stop(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` (once, on the thread that hears the signal) when the first signal comes."""
+        self._callbacks.append(fn)
+
+    def install(self) -> StopSignals:
+        """Take SIGTERM and SIGINT (from the main thread: Python's rule for signal handlers)."""
+        rfd, wfd = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        self._rfd = rfd
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handler)
+        signal.set_wakeup_fd(wfd, warn_on_full_buffer=False)
+        threading.Thread(target=self._watch, name="stop-signals", daemon=True).start()
+        return self
+
+    def _handler(self, signum: int, _frame: object) -> None:
+        self.begin(signum)  # (the watcher counts the signals: it hears each one once)
+
+    def begin(self, signum: int) -> bool:
+        """Start the stop for ``signum``; False if it had started already."""
+        with self._lock:
+            if self.signum is not None:
+                return False
+            self.signum = signum
+        log.info("signal %d: stopping (the process ends within %.1f s)", signum, self.grace_s)
+        faulthandler.dump_traceback_later(self.grace_s + STOP_BACKSTOP_S, exit=True, file=sys.stderr)
+        self.stop.set()
+        notify("STOPPING=1")
+        for fn in self._callbacks:
+            try:
+                fn()
+            except Exception as exc:  # a callback must not keep the others (or the stop) from running
+                log.warning("stop callback %r failed: %s", fn, exc)
+        return True
+
+    def _watch(self) -> None:
+        deadline: float | None = None
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                ready = select.select([self._rfd], [], [], left)[0]
+                data = os.read(self._rfd, 64) if ready else b""
+            except (BlockingIOError, InterruptedError):
+                continue
+            for signum in data:
+                if signum not in (signal.SIGTERM, signal.SIGINT):
+                    continue
+                if deadline is None:
+                    self.begin(signum)
+                    deadline = time.monotonic() + self.grace_s
+                else:
+                    self._exit(signum, f"signal {signum} again while stopping: exiting now")
+            if deadline is not None and not data and time.monotonic() >= deadline:
+                self._exit(self.signum or signal.SIGTERM,
+                           f"still stopping {self.grace_s:.1f} s after signal {self.signum} (the main thread is "
+                           f"at {_main_thread_at()}): exiting now")
+
+    @staticmethod
+    def _exit(signum: int, why: str) -> None:
+        log.error("%s", why)
+        for h in logging.getLogger().handlers:
+            with contextlib.suppress(Exception):
+                h.flush()
+        os._exit(128 + signum)
+
+
+def _main_thread_at(depth: int = 4) -> str:
+    """Where the main thread is: its innermost frames (file:line in function), callers after."""
+    frame = sys._current_frames().get(threading.main_thread().ident or -1)
+    where: list[str] = []
+    while frame is not None and len(where) < depth:
+        where.append(f"{frame.f_code.co_filename}:{frame.f_lineno} in {frame.f_code.co_name}")
+        frame = frame.f_back
+    return ", called from ".join(where) or "an unknown place"
+
+
 # Zenoh's runtimes in a car process (the ZENOH_RUNTIME environment variable, read when the first session
 # opens: for `udssc car` to set, unless it is set, before it opens one): every pool handed over to the
 # application pool, of one worker thread. A car's session carries a few hundred small samples a second,
@@ -569,6 +696,7 @@ CAR_ZENOH_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover:
 RING_POSES = 64
 RING_QUEUES = 64
 RING_DIGESTS = 8
+RING_OBSERVED = 4
 RING_FLEET = 16
 RING_INFO_ONE_CAR = 2
 RING_INFO_ALL_CARS = 512
@@ -625,13 +753,11 @@ class ZenohIO:
 
         self._svc = svc
         sub(z.key_pose(cfg.id), svc.on_pose, RING_POSES)
-        if cfg.map.route:  # every zone the route passes (one queue per zone)
-            zone_ids = sorted({zp.zone.id for zp in svc.cmap.zone_passes(cfg.map.route)})
-        else:
-            zone_ids = [zone.id for zone in svc.cmap.merging_zones if zone.entry_for(cfg.map.road) is not None]
-        for zone_id in zone_ids:
+        # every zone the car's route passes (one queue per zone)
+        for zone_id in sorted({zp.zone.id for zp in svc.cmap.zone_passes(svc.controller.route)}):
             sub(z.key_queue(zone_id), svc.on_queue, RING_QUEUES)
         sub(z.KEY_INFO_DIGEST, svc.on_digest, RING_DIGESTS)
+        sub(z.key_observed(cfg.id), svc.on_observed, RING_OBSERVED)
         self.set_info_interest(None)
         if cfg.service.clock == "wall":
             # on the wall clock the car subscribes to the information sets it wants; in lockstep it

@@ -379,21 +379,6 @@ Region = Literal["approach", "control", "merge", "exit"]
 EXIT_LENGTH_M = 1.0  # after the merging zone: the "exit" region, then "approach" again on a loop
 
 
-@dataclass(frozen=True, init=False)
-class ZonePos:
-    """A car's place relative to a merging zone (seed §III.A)."""
-
-    zone: MergingZone
-    region: Region
-    p_m: float  # from the control-zone entry; negative while approaching
-
-    def __init__(self, zone: MergingZone, region: Region, p_m: float) -> None:
-        # (its own __init__: see LanePoint)
-        object.__setattr__(self, "zone", zone)
-        object.__setattr__(self, "region", region)
-        object.__setattr__(self, "p_m", p_m)
-
-
 @dataclass(frozen=True)
 class RouteLeg:
     """One road of a route, driven from station ``from_m`` to ``to_m`` in lane ``lane``.
@@ -486,13 +471,21 @@ class ZonePass:
         return self.start_m - self.zone.control_length_m
 
 
-@dataclass(frozen=True)
-class RouteZonePos:
-    """A car's place on its route relative to one zone passage (``ZonePos``'s multi-zone sibling)."""
+@dataclass(frozen=True, init=False)
+class ZonePos:
+    """A car's place on its route relative to one zone passage: the one way to say where a car is
+    with respect to a zone (p = 0 at the control-zone entry, L at the merging zone, L + S at its
+    exit, S the passage's own length; negative while approaching)."""
 
     zone_pass: ZonePass
     region: Region
     p_m: float  # from the control-zone entry along the route; negative while approaching
+
+    def __init__(self, zone_pass: ZonePass, region: Region, p_m: float) -> None:
+        # (its own __init__: made several times a tick, see LanePoint)
+        object.__setattr__(self, "zone_pass", zone_pass)
+        object.__setattr__(self, "region", region)
+        object.__setattr__(self, "p_m", p_m)
 
     @property
     def zone(self) -> MergingZone:
@@ -510,15 +503,14 @@ class CityMap:
     merging_zones: tuple[MergingZone, ...]
     routes: dict[str, Route] = field(default_factory=dict)
     car_width_m: float = DEFAULT_CAR_WIDTH_M
-    # memos (see Segment.__post_init__ for why they are fields): per road, its zones (built at the
-    # first use); zone passes per route id and per route
-    _zones_of_memo: dict[str, list[tuple[MergingZone, float, float, float]]] | None = field(
-        default=None, init=False, repr=False, compare=False)
+    # memos (see Segment.__post_init__ for why they are fields): each road's own route (per lane);
+    # zone passes per route id and per route
+    _road_routes: dict[tuple[str, int], Route] = field(init=False, repr=False, compare=False)
     _passes_by_id: dict[str, tuple[ZonePass, ...]] = field(init=False, repr=False, compare=False)
     _passes_cache: dict[Route, tuple[ZonePass, ...]] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_zones_of_memo", None)  # (mypyc does not apply an init=False field's default)
+        object.__setattr__(self, "_road_routes", {})
         object.__setattr__(self, "_passes_by_id", {})
         object.__setattr__(self, "_passes_cache", {})
 
@@ -535,85 +527,37 @@ class CityMap:
         raise ZoneError(f"map {self.name!r} has no zone {zone_id!r} (zones: {[z.id for z in self.merging_zones]})",
                         f"zone {zone_id!r}")
 
-    def zone_pos(self, road_id: str, s_m: float) -> ZonePos | None:
-        """Where station s of a road lies relative to its (first) merging zone: the one zone geometry.
-
-        p = 0 at the control-zone entry, L at the merging zone, L + S at its exit (seed §III.A);
-        a car within EXIT_LENGTH_M after the exit is in "exit"; elsewhere on a loop it is
-        "approach" with p < 0 (the distance still to go, negative). None: the road has no zone.
-        Cars, coordinator, simulator and report all place a car with this function. On a road with
-        several zones (a multi-zone map; never in the original format) it returns the one that
-        matters most: the zone the station is in, else the control zone it is in (nearest its zone
-        first), else the exit region, else the nearest zone ahead. For cars that turn from road to
-        road, use :meth:`route_zones`.
-        """
-        road = self.road(road_id)
-        zones = self._zones_of.get(road_id, ())
-        if len(zones) > 1:  # a road of a multi-zone map: the zone that matters most here
-            return min(((_place(road, s_m, *z), z[2] + z[3]) for z in zones), key=_urgency)[0]
-        for z in zones:
-            return _place(road, s_m, *z)
-        return None
-
-    @property
-    def _zones_of(self) -> dict[str, list[tuple[MergingZone, float, float, float]]]:
-        # per road, its zones as (zone, control-zone start station (normalized on a loop), L, S):
-        # the constant part of zone_pos, which cars, coordinator and report call several times a tick
-        memo = self._zones_of_memo
-        if memo is None:
-            memo = self._compute_zones_of()
-            object.__setattr__(self, "_zones_of_memo", memo)
-        return memo
-
-    def _compute_zones_of(self) -> dict[str, list[tuple[MergingZone, float, float, float]]]:
-        out: dict[str, list[tuple[MergingZone, float, float, float]]] = {}
-        for zone in self.merging_zones:
-            for entry in zone.entries:
-                if entry.road not in self.roads or zone.entry_for(entry.road) is not entry:
-                    continue
-                road = self.roads[entry.road]
-                start = entry.merge_start_m - zone.control_length_m
-                out.setdefault(entry.road, []).append(
-                    (zone, road.normalize(start) if road.closed else start, zone.control_length_m,
-                     zone.span_m(entry)))
-        return out
-
-    def zone_position(self, road_id: str, s: float) -> tuple[MergingZone, str, float] | None:
-        """(zone, region, p) while station s is in a control or merging zone, else None."""
-        pos = self.zone_pos(road_id, s)
-        if pos is None or pos.region not in ("control", "merge"):
-            return None
-        return pos.zone, pos.region, pos.p_m
-
-    def first_entry_station(self, road_id: str, s_start_m: float) -> float:
-        """Unwrapped station of the first control-zone entry at or after ``s_start_m`` (a run's
-        p = unwrapped station - this, for a car that started at ``s_start_m``)."""
-        road = self.road(road_id)
-        zone = self.merging_zones[0]
-        entry = zone.entry_for(road_id)
-        if entry is None:
-            raise MapError(f"road {road_id!r} has no merging zone")
-        start = entry.merge_start_m - zone.control_length_m
-        k = math.ceil((s_start_m - start) / road.length_m) if road.closed else 0
-        return start + k * road.length_m
-
     # --- routes ---------------------------------------------------------------------------------
 
     def route(self, route: str | Route) -> Route:
-        """The route of that id (a Route is returned as it is, so every route method takes either)."""
+        """The route of that id, or the road's own route for a road's id (:meth:`road_route`);
+        a Route is returned as it is, so every route method takes either."""
         if isinstance(route, Route):
             return route
-        try:
-            return self.routes[route]
-        except KeyError:
-            raise RouteError(f"map {self.name!r} has no route {route!r} (routes: {sorted(self.routes)})",
-                             f"route {route!r}") from None
+        known = self.routes.get(route)
+        if known is not None:
+            return known
+        if route in self.roads:
+            return self.road_route(route)
+        raise RouteError(f"map {self.name!r} has no route {route!r} (routes: {sorted(self.routes)}; a road's "
+                         f"id names its own route: {sorted(self.roads)})", f"route {route!r}")
 
-    def road_route(self, road_id: str) -> Route:
-        """The whole of one road as a route (closed for a loop): the original one-road-per-car maps
-        seen through the route functions (on merge.json, route_zones then agrees with zone_pos)."""
-        road = self.road(road_id)
-        return Route(road_id, (RouteLeg(road_id, 0.0, road.length_m),), road.closed)
+    def has_route(self, route_id: str) -> bool:
+        """Whether :meth:`route` knows that id (a route of the map, or a road's own route)."""
+        return route_id in self.routes or route_id in self.roads
+
+    def road_route(self, road_id: str, lane: int = 0) -> Route:
+        """The whole of one road as a route named by the road's id (closed for a loop): how a car
+        that drives one road (the seed's loops) is placed, as every car is, along a route."""
+        key = (road_id, lane)
+        known = self._road_routes.get(key)
+        if known is None:
+            road = self.road(road_id)
+            if not 0 <= lane < len(road.lanes):
+                raise RouteError(f"road {road_id!r} has no lane {lane} ({len(road.lanes)} lanes)", f"road {road_id!r}")
+            known = self._road_routes[key] = Route(road_id, (RouteLeg(road_id, 0.0, road.length_m, lane),),
+                                                   road.closed)
+        return known
 
     def route_station(self, route: str | Route, d_m: float) -> tuple[str, float]:
         """(road id, station on that road) at distance d along the route."""
@@ -701,7 +645,8 @@ class CityMap:
         """Every passage of the route through a zone, in route order: which zones a car on this
         route takes part in, through which approach, and where (computed once per route)."""
         r = self.route(route)
-        if self.routes.get(r.id) is r:  # a route of the map: found by id (hashing a Route walks its legs)
+        if self.routes.get(r.id) is r or self._road_routes.get((r.id, r.legs[0].lane)) is r:
+            # a route of the map, or a road's own: found by id (hashing a Route walks its legs)
             known = self._passes_by_id.get(r.id)
             if known is None:
                 known = self._passes_by_id[r.id] = self._passes_of(r)
@@ -754,7 +699,7 @@ class CityMap:
                for zi, runs in passes.items() for run in runs]
         return tuple(sorted(out, key=lambda zp: (zp.start_m, zp.zone.id)))
 
-    def route_zones(self, route: str | Route, d_m: float) -> tuple[RouteZonePos, ...]:
+    def route_zones(self, route: str | Route, d_m: float) -> tuple[ZonePos, ...]:
         """Which zones a car at distance d along its route is in or approaching: the multi-zone
         sibling of :meth:`zone_pos`.
 
@@ -765,53 +710,24 @@ class CityMap:
         so a car is often in several. Empty: no zone ahead (the end of an open route)."""
         r = self.route(route)
         d = r.normalize(d_m) if r.closed else d_m
-        current: list[RouteZonePos] = []
-        ahead: RouteZonePos | None = None
+        current: list[ZonePos] = []
+        ahead: ZonePos | None = None
         for zp in self.zone_passes(r):
             big_l, big_s = zp.zone.control_length_m, zp.length_m
             p = (d - zp.control_start_m) % r.length_m if r.closed else d - zp.control_start_m
             if 0.0 <= p < big_l:
-                current.append(RouteZonePos(zp, "control", p))
+                current.append(ZonePos(zp, "control", p))
             elif big_l <= p < big_l + big_s:
-                current.append(RouteZonePos(zp, "merge", p))
+                current.append(ZonePos(zp, "merge", p))
             elif big_l + big_s <= p < big_l + big_s + EXIT_LENGTH_M:
-                current.append(RouteZonePos(zp, "exit", p))
+                current.append(ZonePos(zp, "exit", p))
             else:
                 if r.closed and p > 0:
                     p -= r.length_m
                 if p < 0 and (ahead is None or p > ahead.p_m):
-                    ahead = RouteZonePos(zp, "approach", p)
+                    ahead = ZonePos(zp, "approach", p)
         current.sort(key=lambda z: -z.p_m)
         return (*current, ahead) if ahead is not None else tuple(current)
-
-
-def _place(road: Road, s_m: float, zone: MergingZone, start: float, big_l: float, big_s: float) -> ZonePos:
-    """zone_pos for one zone of the road (its control zone starting at station ``start``)."""
-    p = road.advance(start, road.normalize(s_m)) if road.closed else s_m - start
-    if 0.0 <= p < big_l:
-        return ZonePos(zone, "control", p)
-    if big_l <= p < big_l + big_s:
-        return ZonePos(zone, "merge", p)
-    if big_l + big_s <= p < big_l + big_s + EXIT_LENGTH_M:
-        return ZonePos(zone, "exit", p)
-    if road.closed and p > 0:
-        p -= road.length_m
-    return ZonePos(zone, "approach" if p < 0 else "exit", p)
-
-
-_REGION_RANK = {"merge": 0, "control": 1, "exit": 2, "approach": 3}
-
-
-def _urgency(item: tuple[ZonePos, float]) -> tuple[int, float]:
-    """Order of a road's zones for zone_pos on a multi-zone road: in the zone, then in a control
-    zone (nearest the zone first), then just out of one, then the nearest ahead, then passed ones.
-    ``item`` is (the place, L + S of the road's approach)."""
-    pos, zone_end = item
-    if pos.region == "exit" and pos.p_m >= zone_end + EXIT_LENGTH_M:
-        return 4, pos.p_m  # beyond every region of a zone on an open road: already passed
-    if pos.region == "exit":
-        return 2, pos.p_m
-    return _REGION_RANK[pos.region], -pos.p_m
 
 
 def _route_gap(r: Route, d: float, a: float, b: float) -> float:
@@ -1261,6 +1177,9 @@ def parse_map(data: dict) -> CityMap:
         route = _parse_route(r, roads)
         if route.id in routes:
             raise RouteError(f"route {route.id!r} is defined twice", f"route {route.id!r}")
+        if route.id in roads:
+            raise RouteError(f"route {route.id!r} has the id of a road (a road's id names its own route)",
+                             f"route {route.id!r}")
         routes[route.id] = route
     try:
         car_width_m = float(data.get("car_width_m", DEFAULT_CAR_WIDTH_M))

@@ -51,6 +51,11 @@ def key_liveliness(car_id: str) -> str:
     return f"{PREFIX}/alive/car/{car_id}"
 
 
+def key_observed(car_id: str) -> str:
+    """What motion capture measures of the cars around ``car_id`` (:class:`Observed`), for its shield."""
+    return f"{PREFIX}/coord/observed/{car_id}"
+
+
 def key_sim_pose_input(car_id: str) -> str:
     """Ground-truth-with-noise poses from the simulated motion capture, read by the mainframe."""
     return f"{PREFIX}/sim/mocap/{car_id}"
@@ -83,6 +88,7 @@ KEY_ALL_QUEUES = f"{PREFIX}/coord/*/queue"
 # a car takes 50 Hz information sets only from the cars it may follow or yield to, and sees the
 # rest of the fleet here (at 35 cars, every car decoding every 50 Hz Y_j cost a Pi 3 a core).
 KEY_INFO_DIGEST = f"{PREFIX}/coord/infos"
+KEY_ALL_OBSERVED = f"{PREFIX}/coord/observed/*"
 KEY_ALL_LIVELINESS = f"{PREFIX}/alive/car/*"
 
 
@@ -188,8 +194,9 @@ class InfoSet:
     v_ref_mps: float = field(default=0.0, metadata=_rng(-2.0, 2.0))
     u_ref_mps2: float = field(default=0.0, metadata=_rng(-20.0, 20.0))
     controller: str = ""  # the name of an installed controller plugin (`udssc controllers`)
-    # where the car physically is, for the cars around it (car following across roads): a car on a
-    # route names it and its distance along it; a car on one road ("" route) its station on ``road``.
+    # where the car physically is, for the cars around it (car following across roads): the route it
+    # drives (a road's id names that road's own route) and its distance along it; "" (a producer that
+    # names no route): d_m is its station on ``road``.
     # On a route, ``road`` is the approach of the zone pass the car is in or heading for (the seed's
     # "road" of the queue: j = 1 for the same approach), and p_m is measured along that pass.
     route: str = ""
@@ -205,6 +212,34 @@ class InfoDigest:
     t_s: float = field(metadata=_rng(0.0))
     period_s: float = field(metadata=_rng(0.0, 60.0))  # the next digest is due this much later
     infos: tuple[InfoSet, ...] = ()
+
+
+@dataclass(frozen=True)
+class ObservedCar:
+    """One car as motion capture measures it: what a neighbour's safety shield trusts (never what
+    the car itself says). ``v_mps`` is the speed over the gate's last two good poses."""
+
+    car_id: str
+    t_capture_s: float = field(metadata=_rng(0.0))
+    x_m: float = field(metadata=_rng(-100.0, 100.0))
+    y_m: float = field(metadata=_rng(-100.0, 100.0))
+    yaw_rad: float = field(metadata=_rng(-math.pi - 1e-9, math.pi + 1e-9))
+    v_mps: float = field(metadata=_rng(0.0, 10.0))
+
+
+@dataclass(frozen=True)
+class Observed:
+    """The cars around one car, as the mainframe measures them, each control step: every car with a
+    fresh pose within ``coordinator.observed_radius_m`` of it, nearest first (at most
+    ``coordinator.observed_max_cars``), whether that car shares anything or not. ``untrusted``: the
+    cars whose information sets the mainframe's supervisor found to disagree with what it measures
+    (their Y must not be believed: they are cars seen only by motion capture)."""
+
+    SCHEMA: ClassVar[str] = "udssc.observed/1"
+    car_id: str
+    t_s: float = field(metadata=_rng(0.0))
+    cars: tuple[ObservedCar, ...] = ()
+    untrusted: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -265,14 +300,17 @@ class FleetStatus:
 @dataclass(frozen=True)
 class SafetyEvent:
     """A collision (the two cars' footprints overlap) or a near miss (closer than the mainframe's
-    ``safety.near_miss_m``); ``distance_m``: the footprints' separation, 0 when they overlap."""
+    ``safety.near_miss_m``); ``distance_m``: the footprints' separation, 0 when they overlap. Or the
+    supervisor's verdict on one car (``car_a`` = ``car_b``): ``untrusted`` (its information set
+    disagrees with motion capture; ``detail`` says how) or ``trusted`` again."""
 
     SCHEMA: ClassVar[str] = "udssc.safety_event/1"
-    kind: Literal["collision", "near_miss"]
+    kind: Literal["collision", "near_miss", "untrusted", "trusted"]
     t_s: float = field(metadata=_rng(0.0))
     car_a: str
     car_b: str
     distance_m: float = field(metadata=_rng(0.0, 1e3))
+    detail: str = ""
 
 
 @dataclass(frozen=True)
@@ -300,8 +338,8 @@ class SimReady:
 
 
 PAYLOADS: tuple[type, ...] = (
-    Pose, PoseBatch, QueueSnapshot, InfoSet, InfoDigest, CarTelemetry, FleetCommand, FleetStatus, SafetyEvent,
-    SimClock, SimReady,
+    Pose, PoseBatch, QueueSnapshot, InfoSet, InfoDigest, Observed, CarTelemetry, FleetCommand, FleetStatus,
+    SafetyEvent, SimClock, SimReady,
 )
 PAYLOADS_BY_SCHEMA = {cls.SCHEMA: cls for cls in PAYLOADS}
 
@@ -730,6 +768,29 @@ class TlsFiles:
     key: str
 
 
+# link protocols whose endpoints are <host>:<port> (the others are left to zenoh to check)
+_HOST_PORT_LINKS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def _endpoint_problem(ep: object, listening: bool) -> str | None:
+    """Why ``ep`` cannot be a Zenoh endpoint, or None. Zenoh itself waits (a client, for ever) or
+    answers in its own words ("invalid port value") with a Rust source path."""
+    if not isinstance(ep, str) or "/" not in ep:
+        return "must look like 'tcp/<host>:<port>'"
+    proto, _, rest = ep.partition("/")
+    if proto not in _HOST_PORT_LINKS:
+        return None
+    host, sep, port = rest.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    if not sep or not host:
+        return f"must look like '{proto}/<host>:<port>'"
+    if not port.isdigit():
+        return f"invalid port {port!r}: not a number"
+    low = 0 if listening else 1  # port 0 lets a listener take a free port
+    if not low <= int(port) <= 65535:
+        return f"invalid port {port}: outside {low}..65535"
+    return None
+
+
 def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
                 lease_ms: int | None = None, keep_alive: int | None = None, tls: TlsFiles | None = None) -> Any:
     """Build every Zenoh config in one place: explicit endpoints, multicast scouting off.
@@ -737,11 +798,19 @@ def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str
     With ``tls`` every link is mutually authenticated against the fleet CA: a listener requires a
     client certificate (``enable_mtls``) and a connector presents its own, so endpoints must be
     ``tls/host:port`` with ``host`` in the router certificate's subjectAltName.
+
+    An endpoint that cannot be one (no ``proto/host:port``, a port outside 0..65535) raises
+    ValueError naming it. A listener that cannot bind makes ``zenoh.open`` raise at once.
     """
     import zenoh
 
     if mode not in ("router", "client", "peer"):
         raise ValueError(f"zenoh mode must be router, client or peer, got {mode!r}")
+    for eps, listening in ((listen or [], True), (connect or [], False)):
+        for ep in eps:
+            problem = _endpoint_problem(ep, listening)
+            if problem is not None:
+                raise ValueError(f"zenoh endpoint {ep!r}: {problem}")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -751,6 +820,9 @@ def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str
     conf.insert_json5("transport/shared_memory/enabled", "false")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        # fail the open when an endpoint cannot be bound (address not on this host, port taken)
+        conf.insert_json5("listen/timeout_ms", "0")
+        conf.insert_json5("listen/exit_on_failure", "true")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if lease_ms is not None:

@@ -86,6 +86,9 @@ def shift_times(msg: Any, offset_s: float) -> Any:
                        t_m_s=_shift(msg.t_m_s, offset_s), t_f_s=_shift(msg.t_f_s, offset_s))
     if isinstance(msg, z.InfoDigest):
         return replace(msg, t_s=msg.t_s + offset_s, infos=tuple(shift_times(i, offset_s) for i in msg.infos))
+    if isinstance(msg, z.Observed):
+        return replace(msg, t_s=msg.t_s + offset_s,
+                       cars=tuple(replace(c, t_capture_s=c.t_capture_s + offset_s) for c in msg.cars))
     if isinstance(msg, z.FleetCommand | z.CarTelemetry):
         return replace(msg, t_s=msg.t_s + offset_s)
     raise TypeError(f"no times known for {type(msg).__name__}")
@@ -381,7 +384,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
         ext_infos = [shift_times(i, -offset) for i in ext_infos]
         ext.published.extend(ext_infos)
         for info in [*infos_prev, *ext_infos]:
-            core.on_info(info)
+            core.on_info(info, t)
         for tel in [*telemetry_prev, *(shift_times(x, -offset) for x in ext_tels)]:
             core.on_telemetry(tel, t)
         queues: list[z.QueueSnapshot] = []
@@ -398,6 +401,11 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
             elif isinstance(msg, z.InfoDigest):
                 digests.append(msg)
                 put(z.KEY_INFO_DIGEST, shift_times(msg, offset))
+            elif isinstance(msg, z.Observed):
+                if msg.car_id == ext.car_id:
+                    put(z.key_observed(msg.car_id), shift_times(msg, offset))
+                elif msg.car_id in by_id:
+                    by_id[msg.car_id].inbox_observed.append(msg)
         # the start: after settling, once the real car is up (fresh pose, firmware linked)
         fleet: tuple[z.FleetCommand, ...] = ()
         tel = inbox.last_telemetry

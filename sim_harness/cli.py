@@ -133,8 +133,23 @@ def merge_main(argv: list[str]) -> int:
     print(summary_table(reports))
     print(f"outputs in {args.out}/ (reports, trajectories.png, soc.png, MCAP recordings); "
           f"fields that depend on the wall clock: {', '.join(WALL_CLOCK_FIELDS)}")
-    ok = all(r["all_merged"] and r.get("all_through", True) and r["collisions"] == 0 for r in reports)
-    return 0 if ok else 3
+    failures = [f"{r['controller']}: {why}" for r in reports for why in run_failures(r)]
+    for line in failures:
+        print(f"udssc sim merge: {line}", file=sys.stderr)
+    return 3 if failures else 0
+
+
+def run_failures(report: dict) -> list[str]:
+    """What a run broke (empty: nothing): collisions, near misses, cars that never got through."""
+    out = []
+    if report["collisions"]:
+        out.append(f"{report['collisions']} collision(s)")
+    if report.get("near_misses"):
+        out.append(f"{report['near_misses']} near miss(es)")
+    stuck = [v["id"] for v in report["vehicles"] if v["tf"] is None]
+    if not (report["all_merged"] and report.get("all_through", True)):
+        out.append("not every car got through its zones" + (f" ({', '.join(stuck)})" if stuck else ""))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

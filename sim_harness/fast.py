@@ -28,6 +28,8 @@ import numpy as np
 
 from mainframe.config import config_from_dict as mainframe_config_from_dict
 from mainframe.core import MainframeCore
+from mainframe.supervisor import EVENT_KINDS as SUPERVISOR_EVENTS
+from mainframe.supervisor import event_record
 from pi_runtime.config import CarConfig
 from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
 from pi_runtime.link import handshake_messages
@@ -47,7 +49,7 @@ from sim_harness.merge import (
     start_pose,
     start_station,
 )
-from sim_harness.report import CarTrace, build_report
+from sim_harness.report import CarTrace, build_report, car_counters
 from sim_harness.scenario import Scenario
 from sim_harness.stepper import FleetStepper
 from sim_harness.vehicle_model import load_vehicle_model
@@ -80,7 +82,7 @@ def _filler(cls: type, n: int) -> Callable[..., Any]:
 
 
 _firmware_status = _filler(FirmwareStatus, 4)
-_car_inputs = _filler(CarInputs, 7)
+_car_inputs = _filler(CarInputs, 8)
 
 
 class MemoryLink:
@@ -196,6 +198,7 @@ class FastCar:
     trace: CarTrace
     last_station: float = 0.0
     inbox_poses: list[z.Pose] = field(default_factory=list)
+    inbox_observed: list[z.Observed] = field(default_factory=list)
     published: list[z.InfoSet] = field(default_factory=list)
     last_ping_t: float = -1e9
 
@@ -244,11 +247,13 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
             c.firmware.stop()
     for c in cars:
         _attach_reference(c, c.published)  # type: ignore[arg-type]
+        c.trace.car_counters = car_counters(c.controller.telemetry(result["t_end"]).counters)
     return build_report(
         controller=controller, seed=sc.seed, firmware="emulator", params=sc.report_params(),
         traces=[c.trace for c in cars], city=city,
         realtime_factor=result["t_end"] / max(result["loop_wall_s"], 1e-9), wall_s=time.perf_counter() - t_wall0,
         extra={"engine": "fast", "sim_time_s": round(result["t_end"], 6), "steps": result["steps"],
+               "supervisor_events": result["supervisor_events"],
                "counters": {"info_rejected": 0, "ready_rejected": 0}, "recording": {"samples": 0}},
     )
 
@@ -274,7 +279,7 @@ def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSe
                                   link.fw_version)
         if target_ms > 0 and not fresh and c.controller.state != "fault":
             link.send(c.controller.fault(f"firmware time did not reach {target_ms} ms"))
-        inputs = _car_inputs(t, status, c.inbox_poses, infos, queues, fleet, digests)
+        inputs = _car_inputs(t, status, c.inbox_poses, infos, queues, fleet, digests, c.inbox_observed)
         if cpu is None:
             out = c.controller.tick(inputs)
         else:
@@ -282,6 +287,7 @@ def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSe
             out = c.controller.tick(inputs)
             cpu["controller_s"] = cpu.get("controller_s", 0.0) + time.thread_time() - c0
         c.inbox_poses = []
+        c.inbox_observed = []
         if connected:
             if out.command is not None:
                 link.send(out.command)
@@ -301,6 +307,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
           dt: float, substeps: int, duration: float, track_m: float, progress: bool,
           cpu: dict[str, float] | None = None) -> dict:
     goals = RunGoals(city, cars)
+    supervisor: list[dict] = []  # the mainframe supervisor's verdicts (untrusted / trusted cars)
     bodies = [c.body for c in cars]
     by_id = {c.car_id: c for c in cars}
     car_ids = [c.car_id for c in cars]
@@ -337,7 +344,7 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         else:
             core.on_mocap_captures(car_ids, captures)
         for info in infos_prev:
-            core.on_info(info)
+            core.on_info(info, t)
         for tel in telemetry_prev:
             core.on_telemetry(tel, t)
         for c in leaving:  # after its last information set, as a stopped process's token goes
@@ -354,6 +361,12 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
                 queues.append(msg)
             elif isinstance(msg, z.InfoDigest):
                 digests.append(msg)
+            elif isinstance(msg, z.Observed):
+                target = by_id.get(msg.car_id)
+                if target is not None:
+                    target.inbox_observed.append(msg)
+            elif isinstance(msg, z.SafetyEvent) and msg.kind in SUPERVISOR_EVENTS:
+                supervisor.append(event_record(msg))
         fleet = (z.FleetCommand("start", t, "scenario start", sc.name),) if step == start_step else ()
         # 3. the cars, each with the others' information sets of the previous step
         infos_now, telemetry_now = tick_cars(active, city, t, infos_prev, queues, fleet, digests, telemetry_ms, cpu)
@@ -374,4 +387,4 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
     if cpu is not None:
         cpu["loop_s"] = time.thread_time() - cpu0
         cpu.setdefault("controller_s", 0.0)
-    return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0}
+    return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0, "supervisor_events": supervisor}

@@ -34,12 +34,22 @@ from typing import Any
 
 import numpy as np
 
+from mainframe.supervisor import EVENT_KINDS as SUPERVISOR_EVENTS
+from mainframe.supervisor import event_record
 from pi_runtime.path import LEAVE_M, LEAVE_SPEED_MPS
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
 from sim_harness.faults import Fault, FaultOutcome, NoisyLine, check_faults
 from sim_harness.proxy import LinkProxy
-from sim_harness.report import NEAR_MISS_M, CarTrace, build_report, zones_goal_m
+from sim_harness.report import (
+    NEAR_MISS_M,
+    CarTrace,
+    build_report,
+    car_counters,
+    car_route,
+    first_entry_m,
+    zones_goal_m,
+)
 from sim_harness.scenario import Placement, Scenario, deep_merge
 from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
@@ -170,21 +180,28 @@ class Lockstep:
         the others ignore a repeated step)."""
         got: dict[str, z.SimReady] = {}
         deadline = time.monotonic() + timeout_s
-        next_resend = time.monotonic() + 1.0
+        next_look = next_resend = time.monotonic() + 1.0
         while set(got) != names:
             try:
                 msg = self._q.get(timeout=0.5)
             except queue.Empty:
                 msg = None
+            if msg is not None and msg.step == step and msg.participant in names:
+                got[msg.participant] = msg
+                if set(got) == names:
+                    break
+            # whatever keeps arriving (the joined cars announce step 0 every 0.5 s, so the queue is
+            # never empty for long): the deadline and the processes are looked at all the same
+            now = time.monotonic()
+            if msg is None or now >= next_look:
+                next_look = now + 0.5
                 for name, proc in processes.items():
                     if proc.poll() is not None:
                         raise SimError(f"{name} exited with code {proc.returncode} at step {step}") from None
-                if resend is not None and time.monotonic() >= next_resend:
-                    resend()
-                    next_resend = time.monotonic() + 1.0
-            if msg is not None and msg.step == step and msg.participant in names:
-                got[msg.participant] = msg
-            elif time.monotonic() > deadline:
+            if resend is not None and now >= next_resend:
+                resend()
+                next_resend = now + 1.0
+            if now > deadline:
                 missing = sorted(names - set(got))
                 raise SimError(f"no SimReady for step {step} from {missing} within {timeout_s} s")
         self.ready.update(got)
@@ -229,6 +246,21 @@ class TelemetryLog:
         with self._lock:
             tel = self.latest.get(car_id)
         return tel.state if tel is not None and tel.t_s >= since_t_s else ""
+
+
+class SupervisorLog:
+    """The mainframe supervisor's verdicts (safety events about one car: untrusted, trusted again)."""
+
+    def __init__(self) -> None:
+        self.stats = z.DecodeStats()
+        self._lock = threading.Lock()
+        self.events: list[dict] = []
+
+    def on_sample(self, sample: Any) -> None:
+        ev = self.stats.decode(z.SafetyEvent, sample.payload.to_bytes())
+        if ev is not None and ev.kind in SUPERVISOR_EVENTS:
+            with self._lock:
+                self.events.append(event_record(ev))
 
 
 class AliveLog:
@@ -345,8 +377,6 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
     who and when (``aborted``), it never hangs. ``secure``: every session over mTLS with the
     router's access control (a fresh fleet PKI in the work folder). ``foxglove`` / ``web``: the
     live view and the operator page on this process's session, for the length of the run."""
-    import zenoh
-
     from mainframe.recorder import Recorder
 
     city: CityMap = sc.city()
@@ -357,6 +387,11 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
     if secure and zenoh_listen and not zenoh_listen.startswith("tls/"):
         raise SimError(f"--secure listens on tls/ only, got --zenoh-listen {zenoh_listen}")
     endpoint = zenoh_listen or f"{'tls/localhost' if secure else 'tcp/127.0.0.1'}:{free_port()}"
+    try:  # an endpoint that cannot be one is refused before anything starts
+        z.make_config("router", listen=[endpoint])
+    except ValueError as exc:
+        raise SimError(f"--zenoh-listen: {exc}") from None
+    _refuse_taken_port(endpoint)
     rng = np.random.default_rng(sc.seed)
     battery_params = BatteryParams.load()
     mocap = VirtualMocap(MocapParams(sc.mocap_rate_hz, sc.mocap_noise_pos_m, sc.mocap_noise_yaw_rad,
@@ -393,12 +428,14 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
         mf_cfg = work / "mainframe.toml"
         write_toml(mf_cfg, _mainframe_config(sc, endpoint, {c.car_id: c.road for c in cars}, pki))
         spawn("mainframe", ["mainframe", "--config", str(mf_cfg)])
-        with zenoh.open(z.make_config("client", connect=[endpoint], tls=_tls_of(pki, "sim"))) as session:
+        with open_sim_session(endpoint, _tls_of(pki, "sim"), processes["mainframe"], work / "mainframe.log") as session:
             lockstep = Lockstep()
             infos = InfoLog()
             telemetry = TelemetryLog()
+            supervisor = SupervisorLog()
             alive = AliveLog()
             subs = [session.declare_subscriber(z.KEY_ALL_SIM_READY, lockstep.on_sample),
+                    session.declare_subscriber(z.KEY_SAFETY_EVENTS, supervisor.on_sample),
                     session.declare_subscriber(z.KEY_ALL_INFO, infos.on_sample),
                     session.declare_subscriber(z.KEY_ALL_TELEMETRY, telemetry.on_sample),
                     session.liveliness().declare_subscriber(z.KEY_ALL_LIVELINESS, alive.on_sample, history=True)]
@@ -469,11 +506,14 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
     wall = time.perf_counter() - t_wall0
     for c in cars:
         _attach_reference(c, infos.take(c.car_id))
+        tel = telemetry.latest.get(c.car_id)  # (its last telemetry: at most a telemetry period old)
+        c.trace.car_counters = car_counters(tel.counters if tel is not None else {})
     report = build_report(
         controller=controller, seed=sc.seed, firmware=firmware, params=sc.report_params(),
         traces=[c.trace for c in cars], city=city, realtime_factor=result["t_end"] / max(result["loop_wall_s"], 1e-9),
         wall_s=wall,
         extra={"sim_time_s": round(result["t_end"], 6), "steps": result["steps"],
+               "supervisor_events": sorted(supervisor.events, key=lambda e: (e["t_s"], e["car"])),
                "counters": {"info_rejected": infos.stats.rejected_total,
                             "ready_rejected": lockstep.stats.rejected_total},
                "recording": {"samples": recorder.written if recorder else 0},
@@ -482,6 +522,75 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
                                                                               strict=False)]},
     )
     return report
+
+
+# how long the mainframe (the router) may take to listen: its start imports numpy and the map
+ROUTER_START_S = 60.0
+ROUTER_ATTEMPT_S = 1.0  # one bounded connect attempt; the mainframe's process is watched between them
+
+
+def open_sim_session(endpoint: str, tls: z.TlsFiles | None, router: subprocess.Popen, router_log: Path,
+                     timeout_s: float = ROUTER_START_S) -> Any:
+    """The simulator's client session to the mainframe's router on ``endpoint``.
+
+    Never an open that waits for ever (a client's default): bounded attempts, and between them
+    the mainframe's process is watched, so a router that could not listen ends the run at once
+    with the mainframe's own message (read from its log, which is otherwise all that says why)."""
+    import zenoh
+
+    conf_args = {"connect": [endpoint], "tls": tls}
+    deadline = time.monotonic() + timeout_s
+    last = ""
+    while True:
+        if router.poll() is not None:
+            raise SimError(f"the mainframe exited with code {router.returncode} before its router listened on "
+                           f"{endpoint}: {_log_reason(router_log)}")
+        conf = z.make_config("client", **conf_args)
+        conf.insert_json5("connect/timeout_ms", str(int(ROUTER_ATTEMPT_S * 1000)))
+        conf.insert_json5("connect/exit_on_failure", "true")
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            last = str(exc).split(" at /", 1)[0].strip()
+        if time.monotonic() > deadline:
+            raise SimError(f"no router answered on {endpoint} within {timeout_s:.0f} s ({last}); the mainframe "
+                           f"is still running: {_log_reason(router_log)}")
+
+
+def _refuse_taken_port(endpoint: str) -> None:
+    """SimError if another program listens on the endpoint's port: the mainframe could not listen
+    there, and this process's session would join that program's router (another run's)."""
+    import errno
+
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit() or int(port) == 0:
+        return
+    try:
+        family, kind, _, _, address = socket.getaddrinfo(host.strip("[]"), int(port), type=socket.SOCK_STREAM)[0]
+    except OSError:
+        return  # the mainframe's own message says why it cannot listen there
+    with socket.socket(family, kind) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # (a closed socket's TIME_WAIT is no listener)
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise SimError(f"--zenoh-listen {endpoint}: the port is in use by another program (another "
+                               "run's router?)") from None
+
+
+def _log_reason(log: Path, lines: int = 3) -> str:
+    """What a participant's log says went wrong: its own "udssc ...:" error lines, else its last lines."""
+    try:
+        text = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return f"(no log at {log})"
+    noise = ("not using the compiled modules",)
+    useful = [ln for ln in text if ln.strip() and not any(n in ln for n in noise)]
+    errors = [ln for ln in useful if ln.startswith("udssc ")]
+    picked = errors[-lines:] or useful[-lines:]
+    return " | ".join(picked) + f" (log: {log})" if picked else f"(nothing in {log})"
 
 
 def _start_views(session: Any, city: CityMap, foxglove: tuple[str, int] | None,
@@ -857,13 +966,13 @@ class RunGoals:
         for c in cars:
             tr = c.trace
             if not tr.route and len(city.merging_zones) == 1 and zone.entry_for(c.road) is not None:
-                self._entry[c.car_id] = city.first_entry_station(c.road, c.start_station_m)
+                self._entry[c.car_id] = first_entry_m(city, tr, c.start_station_m)
                 self._threshold[c.car_id] = exit_p + 0.05
             else:
                 self._entry[c.car_id] = 0.0
                 self._threshold[c.car_id] = zones_goal_m(city, tr, c.start_station_m)
-        self._open = {c.car_id: self.city.route(c.trace.route).length_m for c in cars
-                      if c.trace.route and not self.city.route(c.trace.route).closed}
+        routes = {c.car_id: car_route(c.trace, city) for c in cars}
+        self._open = {cid: r.length_m for cid, r in routes.items() if not r.closed}
 
     def leaving(self, cars: list[Any], t: float) -> list[Any]:
         """The cars that leave the table now (marked in their traces): within LEAVE_M of the end of their
@@ -906,39 +1015,24 @@ def run_over(step: int, t: float, dt: float, duration: float, all_done_step: int
 
 def _record(c: SimCar, city: CityMap, t: float) -> None:
     """One lockstep sample of the car's ground truth into its trace (both engines, every step): its
-    unwrapped station on its road, or on a route its unwrapped distance along the route."""
+    unwrapped distance along its route (a road's own route for a car on one road)."""
     tr = c.trace
     body, battery = c.body, c.battery
     x, y, yaw = body.x_m, body.y_m, body.yaw_rad
     station = tr.station
-    if tr.route:
-        route = city.route(tr.route)
-        near = c.last_station if station else route.normalize(c.start_station_m)
-        d = city.route_project(route, x, y, yaw, near_m=near, window_m=0.5)[0]
-        if station:
-            advance = d - c.last_station
-            if route.closed and advance > route.length_m / 2:  # a small backwards move across the wrap
-                advance -= route.length_m
-            elif route.closed and advance < -route.length_m / 2:  # forwards across the wrap
-                advance += route.length_m
-            s = station[-1] + advance
-        else:
-            s = c.start_station_m
-        c.last_station = d
-        _append(tr, t, x, y, yaw, body.v_mps, s, battery)
-        return
-    road = city.road(c.road)
+    route = car_route(tr, city)
+    near = c.last_station if station else route.normalize(c.start_station_m)
+    d = city.route_project(route, x, y, yaw, near_m=near, window_m=0.5)[0]
     if station:
-        # near the last station: the full-road search costs more than the rest of the record
-        proj = road.project(x, y, yaw, near_s=c.last_station, window_m=0.5)
-        advance = road.advance(c.last_station, proj.station_m)
-        if advance > road.length_m / 2:  # a small backwards move across the wrap
-            advance -= road.length_m
+        advance = d - c.last_station
+        if route.closed and advance > route.length_m / 2:  # a small backwards move across the wrap
+            advance -= route.length_m
+        elif route.closed and advance < -route.length_m / 2:  # forwards across the wrap
+            advance += route.length_m
         s = station[-1] + advance
     else:
-        proj = road.project(x, y, yaw)
         s = c.start_station_m
-    c.last_station = proj.station_m
+    c.last_station = d
     _append(tr, t, x, y, yaw, body.v_mps, s, battery)
 
 

@@ -61,12 +61,13 @@ recursion's t0 + L/v0.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from pi_runtime.merging import unconstrained_profile
-from protocol.citymap import CityMap, Route, ZonePass
+from protocol.citymap import CityMap, MapError, Route, ZonePass
 from protocol.footprint import separations_m
 from sim_harness.vehicle_model import load_vehicle_model
 
@@ -108,6 +109,7 @@ class CarTrace:
     planned_zone: str = ""  # route cars: the zone of planned_tm (the first zone the car planned through)
     left_s: float | None = None  # when it left the table at the end of its open route (samples from then on
     # are not in the world: no collisions, conflicts or gaps)
+    car_counters: dict[str, int] = field(default_factory=dict)  # what the car counted (CAR_COUNTERS)
 
 
 def _crossing(t: np.ndarray, p: np.ndarray, level: float) -> float | None:
@@ -141,7 +143,7 @@ def analyse_vehicle(trace: CarTrace, city: CityMap) -> VehicleResult:
     zone = city.merging_zones[0]
     t = np.asarray(trace.t)
     s = np.asarray(trace.station)
-    entry_station = city.first_entry_station(trace.road, float(s[0]))
+    entry_station = first_entry_m(city, trace, float(s[0]))
     p = s - entry_station
     t0 = _crossing(t, p, 0.0)
     if t0 is None and p[0] >= 0.0:
@@ -161,8 +163,7 @@ def tracking_rms(vr: VehicleResult, city: CityMap) -> float:
     tr = vr.trace
     if vr.t0 is None or vr.tf is None or not tr.ref_t:
         return math.nan
-    road = city.road(tr.road)
-    route = city.route(tr.route) if tr.route else None
+    route = car_route(tr, city)
     t = np.asarray(tr.t)
     rt = np.asarray(tr.ref_t)
     rp = np.asarray(tr.ref_p)
@@ -173,12 +174,8 @@ def tracking_rms(vr: VehicleResult, city: CityMap) -> float:
         j = int(np.searchsorted(rt, t[i] - 1e-9))
         if j >= len(rt) or abs(rt[j] - t[i]) > 1e-6:
             continue
-        if route is None:
-            ref = road.point_at(vr.entry_station + rp[j])
-        elif tr.ref_d:  # the reference's own place (its p runs along the zone pass it was planned in)
-            ref = city.route_point(route, tr.ref_d[j])
-        else:
-            ref = city.route_point(route, vr.entry_station + rp[j])
+        # the reference's own place (its p runs along the zone pass it was planned in), else its first pass's
+        ref = city.route_point(route, tr.ref_d[j] if tr.ref_d else vr.entry_station + rp[j])
         errs.append(math.hypot(tr.x[i] - ref.x_m, tr.y[i] - ref.y_m))
     return float(math.sqrt(np.mean(np.square(errs)))) if errs else math.nan
 
@@ -203,11 +200,8 @@ def _yaw(trace: CarTrace, city: CityMap) -> np.ndarray:
         if len(trace.yaw) != len(trace.t):
             raise ValueError(f"car {trace.car_id}: {len(trace.yaw)} yaw samples for {len(trace.t)} times")
         return np.asarray(trace.yaw, dtype=float)
-    if trace.route:
-        route = city.route(trace.route)
-        return np.array([city.route_point(route, d).heading_rad for d in trace.station])
-    road = city.road(trace.road)
-    return np.array([road.point_at(s).heading_rad for s in trace.station])
+    route = car_route(trace, city)
+    return np.array([city.route_point(route, d).heading_rad for d in trace.station])
 
 
 def footprint_episodes(results: list[VehicleResult], city: CityMap, length_m: float, width_m: float,
@@ -482,6 +476,16 @@ def _gone(trace: CarTrace) -> np.ndarray:
     return t >= trace.left_s - 1e-9
 
 
+# what the car counted of its controller plugin, per car in the report (the car's merge_<name> counters)
+CAR_COUNTERS = ("plugin_errors", "plugin_overruns", "fallbacks", "share_corrected", "shield_interventions")
+
+
+def car_counters(counters: Mapping[str, int]) -> dict[str, int]:
+    """The report's per-car counters (CAR_COUNTERS) from a car's telemetry counters (the merging
+    controller's carry ``merge_``)."""
+    return {name: int(counters.get(name, 0) or counters.get("merge_" + name, 0)) for name in CAR_COUNTERS}
+
+
 def car_route(trace: CarTrace, city: CityMap) -> Route:
     """The route a trace's stations run along: its route, or its whole road (``road_route``)."""
     return city.route(trace.route) if trace.route else city.road_route(trace.road)
@@ -512,7 +516,7 @@ def car_passes(city: CityMap, route: Route, d0_m: float) -> list[CarPass]:
     """The zone passages a car starting at distance ``d0_m`` of the route drives, each once: on an open
     route those whose zone lies ahead (it starts before the zone's entry), on a closed one (a loop)
     each passage's first occurrence whose control zone starts at or after d0 (the first pass the merge
-    report has always measured, ``CityMap.first_entry_station``)."""
+    report measures, :func:`first_entry_m`)."""
     out = []
     for zp in city.zone_passes(route):
         if route.closed:
@@ -521,6 +525,15 @@ def car_passes(city: CityMap, route: Route, d0_m: float) -> list[CarPass]:
         elif zp.start_m >= d0_m - 1e-9:
             out.append(CarPass(zp, zp.control_start_m))
     return sorted(out, key=lambda c: (c.control_start_m, c.zone_id))
+
+
+def first_entry_m(city: CityMap, trace: CarTrace, d0_m: float) -> float:
+    """Unwrapped route distance of the first control-zone entry at or after ``d0_m`` (a run's
+    p = unwrapped distance - this, for a car that started at ``d0_m``)."""
+    passes = car_passes(city, car_route(trace, city), d0_m)
+    if not passes:
+        raise MapError(f"car {trace.car_id}: no merging zone ahead on its route")
+    return passes[0].control_start_m
 
 
 def zones_goal_m(city: CityMap, trace: CarTrace, d0_m: float) -> float:
@@ -750,6 +763,7 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
             "final_soc": _round(r.trace.soc[-1] if r.trace.soc else 1.0),
             "reference": reference, "measured": measured,
             "soc": _soc_series(r.trace),
+            **{name: r.trace.car_counters.get(name, 0) for name in CAR_COUNTERS},
         })
     report = {
         "schema": REPORT_SCHEMA,

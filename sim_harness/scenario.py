@@ -51,7 +51,8 @@ SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SCHEMA = "udssc.scenario/1"
 MAX_CARS = 35  # the UDSSC fleet
 LOOP_FOLLOW_MARGIN_M = 0.03  # Scenario.loop_capacity: slack a queued car keeps beyond delta
-CAR_SECTIONS = ("serial", "vehicle", "limits", "tracking", "estimator", "idm", "merging", "service", "controllers")
+CAR_SECTIONS = ("serial", "vehicle", "limits", "tracking", "estimator", "idm", "merging", "shield", "service",
+                "controllers")
 # per-car keys the simulator sets itself (one car's identity, port, endpoint, place, clock)
 _SIM_OWNED = {"service": {"clock", "controller"}}
 ROAD_PREFIXES = {"main": "m", "secondary": "s"}  # car-id prefixes of the two road groups

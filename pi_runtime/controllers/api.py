@@ -29,7 +29,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
-from protocol.citymap import MergingZone, RouteZonePos, ZonePos
+from protocol.citymap import MergingZone, ZonePos
 from protocol.zenoh_v1 import InfoSet, QueueEntry, QueueSnapshot
 
 if TYPE_CHECKING:
@@ -95,7 +95,7 @@ class ZoneContext:
     lane: int
     now_s: float
     ref_t_s: float  # the time at which pos and v_mps hold (the previous tick); plans start there
-    pos: ZonePos | RouteZonePos  # the virtual robot the car tracks: zone, region ("control" | "merge"), p_m
+    pos: ZonePos  # the virtual robot the car tracks: zone, region ("control" | "merge"), p_m
     v_mps: float  # the virtual robot's speed
     p_est_m: float  # the car's estimated p (motion capture + odometry)
     v_est_mps: float

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from places import road_info, road_place
 
 from pi_runtime.config import config_from_dict
 from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
@@ -29,7 +30,6 @@ from pi_runtime.merging import (
     plan_profile_earlier,
     unconstrained_profile,
     within_bounds,
-    zone_pos,
 )
 from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
@@ -46,7 +46,7 @@ def params() -> MergeParams:
 
 
 def info(car: str, road: str, region: str, p: float, v: float, t_m: float = 0.0, t: float = 10.0) -> InfoSet:
-    return InfoSet(car, t, road, 0, "merge1", region, p, v, 1, 1, 0.0, t_m, 0.0)  # type: ignore[arg-type]
+    return road_info(car, road, region, p, v, t_m_s=t_m, t_s=t)
 
 
 def _reference_within_bounds(mc: MergeController, pos0: float, v0: float, now: float, q: QueueSnapshot,
@@ -56,7 +56,7 @@ def _reference_within_bounds(mc: MergeController, pos0: float, v0: float, now: f
     s, v, t = pos0, v0, now
     v_low, modes = v, []
     for _ in range(round(seconds / 0.02)):
-        pos = zone_pos(cmap, "main", s)
+        pos = road_place(cmap, "main", s)
         if pos is None or pos.region != "control":
             break
         out = mc.step(t + 0.02, pos, v, pos.p_m, v, q, infos, ref_t_s=t)
@@ -117,7 +117,7 @@ def test_that_a_car_with_no_arc_yet_runs_along_v_min_instead_of_stopping_in_the_
 
 def test_that_the_rear_end_gap_to_the_other_roads_car_in_the_merging_zone_is_its_footprint_until_we_enter() -> None:
     cmap = load_map("merge")
-    pos = zone_pos(cmap, "main", ENTRY_MAIN_M + 0.8)
+    pos = road_place(cmap, "main", ENTRY_MAIN_M + 0.8)
     other = {"s1": info("s1", "secondary", "merge", 0.8 + 0.25, V_SRZ)}  # 0.25 m ahead (< delta), leaving
     mc = MergeController("m1", cmap, "main", 0, params())
     mc.step(10.0, pos, V_SRZ, pos.p_m, V_SRZ, None, other)
@@ -133,7 +133,7 @@ def test_that_the_rear_end_gap_to_the_other_roads_car_in_the_merging_zone_is_its
     mc.step(10.0, pos, V_SRZ, pos.p_m, V_SRZ, None, same)
     assert mc.state.mode == "brake"
     # once inside the merging zone ourselves, delta to any car ahead
-    inside = zone_pos(cmap, "main", ENTRY_MAIN_M + L + 0.05)
+    inside = road_place(cmap, "main", ENTRY_MAIN_M + L + 0.05)
     ahead = {"s1": info("s1", "secondary", "merge", L + 0.05 + 0.25, V_SRZ)}
     mc = MergeController("m1", cmap, "main", 0, params())
     mc.step(10.0, inside, V_SRZ, inside.p_m, V_SRZ, None, ahead)
@@ -171,7 +171,7 @@ def test_that_a_car_enters_the_control_zone_at_v_min_with_room_or_waits_before_i
     # issue 11, sweep run 4: m8 crossed the entry at 0.048 m/s exactly delta behind m7 and was
     # braked below v_min by the rear-end monitor at once
     cmap = load_map("merge")
-    pos = zone_pos(cmap, "main", ENTRY_MAIN_M - 0.06)  # 6 cm before the entry
+    pos = road_place(cmap, "main", ENTRY_MAIN_M - 0.06)  # 6 cm before the entry
     assert pos is not None and pos.region == "approach"
     slow = 0.048
     # free road ahead, below v_min: it speeds up to reach the entry at v_min at least
@@ -202,7 +202,7 @@ def test_that_a_car_at_rest_just_short_of_the_entry_goes_in_once_the_way_is_clea
     # a slow car; once that car had gone, no start from rest could reach v_min by the entry, so it
     # waited there for ever (all cars through: False). Waiting gives no more room: it goes in.
     cmap = load_map("merge")
-    pos = zone_pos(cmap, "main", ENTRY_MAIN_M - 0.002)
+    pos = road_place(cmap, "main", ENTRY_MAIN_M - 0.002)
     assert pos is not None and pos.region == "approach"
     assert BOUNDS.v_min_mps**2 / (2 * BOUNDS.u_max_mps2) > 0.002  # v_min is out of reach from rest
     mc = MergeController("b", cmap, "main", 0, params())

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from places import road_info
+
 from pi_runtime.config import config_from_dict
 from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
 from protocol import zenoh_v1 as z
@@ -106,7 +108,7 @@ def test_that_telemetry_reports_the_compute_time_percentiles_of_the_last_500_tic
 
 
 def _info(car: str, t: float, road: str, region: str, p: float, v: float = 0.2) -> z.InfoSet:
-    return z.InfoSet(car, t, road, 0, "merge1", region, p, v, 0, 0, 0.0, 0.0, 0.0, True)
+    return road_info(car, road, region, p, v, t_s=t, queue=(0, 0))
 
 
 def _fleet(t: float) -> list[z.InfoSet]:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from places import road_info, road_place
 from scipy.optimize import minimize
 
 from pi_runtime.merging import (
@@ -22,7 +23,6 @@ from pi_runtime.merging import (
     plan_profile,
     unconstrained_profile,
     within_bounds,
-    zone_pos,
 )
 from protocol.citymap import CityMap, ZonePos, load_map
 from protocol.zenoh_v1 import InfoSet, QueueEntry, QueueSnapshot
@@ -128,13 +128,13 @@ def params(controller: str = "optimal") -> MergeParams:
 
 
 def info(car: str, road: str, region: str, p: float, v: float, t_m: float = 0.0, t: float = 10.0) -> InfoSet:
-    return InfoSet(car, t, road, 0, "merge1", region, p, v, 1, 1, 0.0, t_m, 0.0)  # type: ignore[arg-type]
+    return road_info(car, road, region, p, v, t_m_s=t_m, t_s=t)
 
 
 def test_that_the_control_zone_without_a_queue_plans_to_stop_before_the_merging_zone() -> None:
     cmap = load_map("merge")
     mc = MergeController("a", cmap, "main", 0, params())
-    pos = zone_pos(cmap, "main", 0.6)  # p = 0.1 in the control zone
+    pos = road_place(cmap, "main", 0.6)  # p = 0.1 in the control zone
     assert pos is not None and pos.region == "control"
     out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, None, {})
     assert mc.state.mode == "wait_queue"
@@ -146,7 +146,7 @@ def test_that_the_control_zone_without_a_queue_plans_to_stop_before_the_merging_
 def test_that_the_first_car_in_the_queue_plans_a_cruise_and_publishes_t_m() -> None:
     cmap = load_map("merge")
     mc = MergeController("a", cmap, "main", 0, params())
-    pos = zone_pos(cmap, "main", 0.5)
+    pos = road_place(cmap, "main", 0.5)
     q = QueueSnapshot("merge1", 10.0, 1, (QueueEntry("a", 1, 1, "main", 10.0),))
     out = mc.step(10.0, pos, 0.2, 0.0, 0.2, q, {})
     assert mc.state.mode == "profile"
@@ -159,7 +159,7 @@ def test_that_the_first_car_in_the_queue_plans_a_cruise_and_publishes_t_m() -> N
 def test_that_a_follower_uses_its_predecessors_t_m_and_replans_when_it_changes() -> None:
     cmap = load_map("merge")
     mc = MergeController("b", cmap, "secondary", 0, params())
-    pos = zone_pos(cmap, "secondary", 3.3375 + 0.01)
+    pos = road_place(cmap, "secondary", 3.3375 + 0.01)
     assert pos is not None and pos.region == "control"
     q = QueueSnapshot("merge1", 10.0, 2, (QueueEntry("a", 1, 1, "main", 9.0), QueueEntry("b", 2, 2, "secondary", 10.0)))
     mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"a": info("a", "main", "control", 0.3, 0.2, t_m=14.0)})
@@ -172,7 +172,7 @@ def test_that_a_follower_uses_its_predecessors_t_m_and_replans_when_it_changes()
 def test_that_a_follower_waits_for_its_predecessors_information() -> None:
     cmap = load_map("merge")
     mc = MergeController("b", cmap, "main", 0, params())
-    pos = zone_pos(cmap, "main", 0.55)
+    pos = road_place(cmap, "main", 0.55)
     q = QueueSnapshot("merge1", 10.0, 2, (QueueEntry("a", 1, 1, "main", 9.0), QueueEntry("b", 2, 1, "main", 10.0)))
     out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {})
     assert mc.state.mode == "wait_pred" and out.u_mps2 < 0
@@ -181,7 +181,7 @@ def test_that_a_follower_waits_for_its_predecessors_information() -> None:
 def test_that_an_infeasible_car_says_so_in_its_information_set() -> None:
     cmap = load_map("merge")
     mc = MergeController("b", cmap, "main", 0, params())
-    pos = zone_pos(cmap, "main", 0.5)
+    pos = road_place(cmap, "main", 0.5)
     q = QueueSnapshot("merge1", 10.0, 2, (QueueEntry("a", 1, 2, "secondary", 9.0), QueueEntry("b", 2, 2, "main", 10.0)))
     mc.step(10.0, pos, 0.2, 0.0, 0.2, q, {"a": info("a", "secondary", "control", 0.0, 0.05, t_m=40.0)})
     y = mc.info(10.0, pos, 0.0, 0.2)
@@ -193,7 +193,7 @@ def test_that_an_infeasible_car_says_so_in_its_information_set() -> None:
 def test_that_the_rear_end_monitor_brakes_below_delta() -> None:
     cmap = load_map("merge")
     mc = MergeController("b", cmap, "main", 0, params())
-    pos = zone_pos(cmap, "main", 0.0)
+    pos = road_place(cmap, "main", 0.0)
     out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, None, {"a": info("a", "main", "approach", pos.p_m + 0.2, 0.0)})
     assert mc.state.mode == "brake" and out.u_mps2 == BOUNDS.u_min_mps2
 
@@ -212,23 +212,23 @@ def test_that_baseline_secondary_cars_yield_to_main_road_cars() -> None:
     assert not gap_accepted(0.5, 0.2, zone, [main_car], "main", 0.5)
     assert gap_accepted(0.5, 0.2, zone, [info("m1", "main", "control", 0.0, 0.05)], "main", 0.5)
     mc = MergeController("s1", cmap, "secondary", 0, params("baseline"))
-    pos = zone_pos(cmap, "secondary", 4.2)  # p = 0.86: close to the merge line
+    pos = road_place(cmap, "secondary", 4.2)  # p = 0.86: close to the merge line
     out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, None, {"m1": main_car})
     assert mc.state.mode == "yield" and out.u_mps2 < 0
     mc_main = MergeController("m2", cmap, "main", 0, params("baseline"))
-    out = mc_main.step(10.0, zone_pos(cmap, "main", 1.3), 0.15, 0.8, 0.15, None, {})
+    out = mc_main.step(10.0, road_place(cmap, "main", 1.3), 0.15, 0.8, 0.15, None, {})
     assert mc_main.state.mode == "follow" and out.u_mps2 > 0
 
 
 def test_that_zone_positions_cover_approach_control_merge_and_exit() -> None:
     cmap = load_map("merge")
-    assert zone_pos(cmap, "main", 0.4).region == "approach"
-    assert zone_pos(cmap, "main", 0.4).p_m == pytest.approx(-0.1)
-    assert zone_pos(cmap, "main", 1.0).region == "control"
-    assert zone_pos(cmap, "main", 1.6).region == "merge"
-    assert zone_pos(cmap, "main", 2.0).region == "exit"
-    assert zone_pos(cmap, "secondary", 0.1).region == "merge"
-    assert math.isclose(zone_pos(cmap, "secondary", 0.1).p_m, L + 0.1, abs_tol=1e-9)
+    assert road_place(cmap, "main", 0.4).region == "approach"
+    assert road_place(cmap, "main", 0.4).p_m == pytest.approx(-0.1)
+    assert road_place(cmap, "main", 1.0).region == "control"
+    assert road_place(cmap, "main", 1.6).region == "merge"
+    assert road_place(cmap, "main", 2.0).region == "exit"
+    assert road_place(cmap, "secondary", 0.1).region == "merge"
+    assert math.isclose(road_place(cmap, "secondary", 0.1).p_m, L + 0.1, abs_tol=1e-9)
 
 
 def test_that_the_separation_margin_widens_delta_for_both_roads() -> None:
@@ -242,7 +242,7 @@ def test_that_the_separation_margin_widens_delta_for_both_roads() -> None:
 
 
 def test_that_a_finished_profile_keeps_the_virtual_robot_moving_at_v_srz() -> None:
-    from pi_runtime.merging import MergeController, zone_pos
+    from pi_runtime.merging import MergeController
 
     cmap = load_map("merge")
     zone = cmap.merging_zones[0]
@@ -252,7 +252,7 @@ def test_that_a_finished_profile_keeps_the_virtual_robot_moving_at_v_srz() -> No
     s, v, t, dt = entry, 0.2, 0.0, 0.02
     ps = []
     for _ in range(1500):
-        pos = zone_pos(cmap, "main", s)
+        pos = road_place(cmap, "main", s)
         lon = ctl.step(t, pos, v, pos.p_m if pos else -1.0, v, queue, {})
         if lon.p_m is not None and pos is not None:
             s, v = s + max(lon.p_m - pos.p_m, 0.0), lon.v_mps
@@ -260,7 +260,7 @@ def test_that_a_finished_profile_keeps_the_virtual_robot_moving_at_v_srz() -> No
             v = v + lon.u_mps2 * dt
             s += v * dt
         t += dt
-        ps.append(zone_pos(cmap, "main", s))
+        ps.append(road_place(cmap, "main", s))
     regions = [p.region if p else None for p in ps]
     assert "merge" in regions  # it crossed into the merging zone ...
     assert regions[-1] not in ("control", "merge")  # ... and out of it
@@ -290,7 +290,7 @@ def test_that_the_safe_gap_is_delta_at_equal_speeds_and_grows_with_the_closing_d
 def test_that_the_rear_end_monitor_brakes_early_for_a_stopped_car_ahead() -> None:
     cmap = load_map("merge")
     mc = MergeController("b", cmap, "main", 0, params())
-    pos = zone_pos(cmap, "main", 0.0)
+    pos = road_place(cmap, "main", 0.0)
     # 0.4 m ahead is more than delta, but closing at 0.3 m/s on a stopped car needs 0.3 + 0.15 + 0.018 m
     out = mc.step(10.0, pos, 0.3, pos.p_m, 0.3, None, {"a": info("a", "main", "approach", pos.p_m + 0.4, 0.0)})
     assert mc.state.mode == "brake" and out.u_mps2 == BOUNDS.u_min_mps2
@@ -304,7 +304,7 @@ def test_that_a_car_holds_before_the_zone_while_a_stopped_car_of_the_other_road_
     cmap = load_map("merge")
     mc = MergeController("s1", cmap, "secondary", 0, params())
     entry = cmap.merging_zones[0].entry_for("secondary").merge_start_m
-    pos = zone_pos(cmap, "secondary", entry - 0.08)  # 8 cm before the merging zone, at 0.2 m/s
+    pos = road_place(cmap, "secondary", entry - 0.08)  # 8 cm before the merging zone, at 0.2 m/s
     q = QueueSnapshot("merge1", 10.0, 2,
                       (QueueEntry("m1", 1, 1, "main", 9.0), QueueEntry("s1", 2, 2, "secondary", 9.5)))
     stopped_inside = info("m1", "main", "merge", L + 0.35, 0.0, t_m=8.0)  # (beyond the rear-end gap)
@@ -321,7 +321,7 @@ def test_that_a_car_holds_before_the_zone_while_a_stopped_car_of_the_other_road_
 def test_that_a_car_too_close_to_reach_v_srz_proceeds_once_its_separation_allows_and_announces_its_exit() -> None:
     cmap = load_map("merge")
     mc = MergeController("m2", cmap, "main", 0, params())
-    pos = zone_pos(cmap, "main", 0.5 + L - 0.05)  # at rest 5 cm before the merging zone: no arc reaches v_srz
+    pos = road_place(cmap, "main", 0.5 + L - 0.05)  # at rest 5 cm before the merging zone: no arc reaches v_srz
     q = QueueSnapshot("merge1", 10.0, 2,
                       (QueueEntry("s1", 1, 2, "secondary", 9.0), QueueEntry("m2", 2, 2, "main", 9.5)))
     pred = info("s1", "secondary", "control", 0.5, 0.2, t_m=12.0)  # its separation: t >= 12 + S/v_srz + margin
@@ -350,7 +350,7 @@ def test_that_a_car_started_inside_the_merging_zone_announces_t_m_so_its_followe
     zone = cmap.merging_zones[0]
     q = QueueSnapshot("merge1", 1.0, 1, (QueueEntry("a", 1, 1, "main", 1.0), QueueEntry("b", 2, 1, "main", 1.0)))
     inside = MergeController("a", cmap, "main", 0, params())
-    pos_a = zone_pos(cmap, "main", zone.entry_for("main").merge_start_m + 0.1)
+    pos_a = road_place(cmap, "main", zone.entry_for("main").merge_start_m + 0.1)
     assert pos_a is not None and pos_a.region == "merge"
     inside.step(1.0, pos_a, 0.0, pos_a.p_m, 0.0, q, {})
     y_a = inside.info(1.0, pos_a, pos_a.p_m, 0.0)
@@ -358,7 +358,7 @@ def test_that_a_car_started_inside_the_merging_zone_announces_t_m_so_its_followe
     assert y_a.t_f_s > 1.0 + (S - 0.1) / V_SRZ  # from rest it crosses slower than v_srz, and says so
     assert y_a.feasible is False
     follower = MergeController("b", cmap, "main", 0, params())
-    pos_b = zone_pos(cmap, "main", 0.5 + 0.2)
+    pos_b = road_place(cmap, "main", 0.5 + 0.2)
     follower.step(1.02, pos_b, 0.2, pos_b.p_m, 0.2, q, {"a": y_a})
     assert follower.state.mode == "profile"
     assert follower.state.t_m_s >= y_a.t_m_s + DELTA / V_SRZ - 1e-9
@@ -398,7 +398,7 @@ def test_that_delta_following_keeps_a_platoon_at_delta_moving_where_idm_brakes()
 
 def test_that_an_optimal_car_opted_in_follows_at_delta_on_the_road_and_by_default_keeps_idm() -> None:
     cmap = load_map("merge")
-    pos = zone_pos(cmap, "main", 0.0)  # approach, 0.5 m before the control zone
+    pos = road_place(cmap, "main", 0.0)  # approach, 0.5 m before the control zone
     ahead = {"a": info("a", "main", "approach", pos.p_m + DELTA + 0.03, 0.2)}
     opt = MergeController("b", cmap, "main", 0, opted_in())
     assert opt.step(10.0, pos, 0.2, pos.p_m, 0.2, None, ahead).u_mps2 == pytest.approx(0.0, abs=1e-9)
@@ -413,7 +413,7 @@ def test_that_an_optimal_car_opted_in_follows_at_delta_on_the_road_and_by_defaul
 
 def _at_entry(cmap: CityMap, road: str, before_m: float) -> ZonePos:
     zone = cmap.merging_zones[0]
-    return zone_pos(cmap, road, zone.entry_for(road).merge_start_m - L - before_m)
+    return road_place(cmap, road, zone.entry_for(road).merge_start_m - L - before_m)
 
 
 def test_that_a_car_waits_before_the_control_zone_until_the_last_car_in_the_queue_has_announced_t_m() -> None:
@@ -479,11 +479,11 @@ def test_that_a_car_held_for_a_car_in_the_zone_stays_held_until_that_car_has_lef
     q = QueueSnapshot("merge1", 10.0, 2,
                       (QueueEntry("m1", 1, 1, "main", 9.0), QueueEntry("s1", 2, 2, "secondary", 9.5)))
     mc = MergeController("s1", cmap, "secondary", 0, params())
-    pos = zone_pos(cmap, "secondary", entry - 0.08)
+    pos = road_place(cmap, "secondary", entry - 0.08)
     mc.step(10.0, pos, 0.2, pos.p_m, 0.2, q, {"m1": info("m1", "main", "merge", L + 0.35, 0.0, t_m=8.0)})
     assert mc.state.mode == "hold_lateral"
     # next tick the occupant moves at v_srz, 2 cm from its exit: a fresh car would not hold for it
-    pos = zone_pos(cmap, "secondary", entry - 0.075)
+    pos = road_place(cmap, "secondary", entry - 0.075)
     leaving = info("m1", "main", "merge", L + S - 0.02, V_SRZ, t_m=8.0)
     out = mc.step(10.02, pos, 0.15, pos.p_m, 0.15, q, {"m1": leaving})
     assert mc.state.mode == "hold_lateral" and out.u_mps2 <= 0

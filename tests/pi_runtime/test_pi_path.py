@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pi_runtime.config import config_from_dict
-from pi_runtime.merging import MergeController, active_pass, merge_params
-from pi_runtime.path import LEAVE_M, Path, has_left
+from pi_runtime.merging import MergeController, merge_params
+from pi_runtime.path import LEAVE_M, Path, active_pass, has_left
 from protocol.citymap import load_map
 from protocol.zenoh_v1 import InfoSet
 

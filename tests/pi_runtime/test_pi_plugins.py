@@ -4,11 +4,11 @@ safety layer no plugin can switch off."""
 from __future__ import annotations
 
 import dataclasses
-import math
 import textwrap
 from pathlib import Path
 
 import pytest
+from places import road_info, road_place
 
 from pi_runtime.config import ConfigError, config_from_dict, load_config
 from pi_runtime.controller import CarController, CarInputs, FirmwareStatus
@@ -18,7 +18,7 @@ from pi_runtime.controllers.baseline import BaselineController
 from pi_runtime.controllers.cli import main as controllers_main
 from pi_runtime.controllers.optimal import OptimalController
 from pi_runtime.controllers.time_optimal import TimeOptimalController, TimeOptimalParams
-from pi_runtime.merging import Bounds, IdmParams, MergeController, MergeParams, merge_params, zone_pos
+from pi_runtime.merging import Bounds, IdmParams, MergeController, MergeParams, merge_params
 from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
 from protocol.serial_messages import Telemetry
@@ -32,7 +32,7 @@ def params(**kw: object) -> MergeParams:
 
 
 def info(car: str, road: str, region: str, p: float, v: float, t_m: float = 0.0, t: float = 10.0) -> z.InfoSet:
-    return z.InfoSet(car, t, road, 0, "merge1", region, p, v, 1, 1, 0.0, t_m, 0.0)  # type: ignore[arg-type]
+    return road_info(car, road, region, p, v, t_m_s=t_m, t_s=t)
 
 
 # ------------------------------------------------------------------ the registry
@@ -133,7 +133,7 @@ class Rogue(ZoneController):
 
     def __init__(self, command: Decision | None = None) -> None:
         super().__init__()
-        self.command = command or Decision(5.0)
+        self.command = command or Decision(0.3)  # u_max (beyond it is a fault: test_pi_sandbox)
         self.calls = 0
         self.interrupts = 0
         self.tamper: list[str] = []
@@ -161,7 +161,7 @@ def _queue(*cars: tuple[str, int, str]) -> z.QueueSnapshot:
 def test_that_a_plugin_cannot_switch_off_the_rear_end_monitor() -> None:
     rogue = Rogue()
     mc = MergeController("b", CMAP, "main", 0, params(), controller=rogue)
-    pos = zone_pos(CMAP, "main", 0.8)  # p = 0.3 in the control zone
+    pos = road_place(CMAP, "main", 0.8)  # p = 0.3 in the control zone
     assert pos is not None and pos.region == "control"
     q = _queue(("a", 1, "main"), ("b", 1, "main"))
     stopped_ahead = {"a": info("a", "main", "control", pos.p_m + 0.35, 0.0, t_m=20.0)}
@@ -180,23 +180,19 @@ def test_that_a_plugin_cannot_switch_off_the_lateral_monitor() -> None:
     rogue = Rogue()
     mc = MergeController("s1", CMAP, "secondary", 0, params(), controller=rogue)
     entry = CMAP.merging_zones[0].entry_for("secondary").merge_start_m
-    pos = zone_pos(CMAP, "secondary", entry - 0.08)
+    pos = road_place(CMAP, "secondary", entry - 0.08)
     inside = {"m1": info("m1", "main", "merge", 1.0 + 0.35, 0.0, t_m=8.0)}  # stopped in the merging zone
     out = mc.step(10.0, pos, 0.2, pos.p_m, 0.2, _queue(("m1", 1, "main"), ("s1", 2, "secondary")), inside)
     assert mc.state.mode == "hold_lateral" and out.u_mps2 < 0 and rogue.calls == 0 and rogue.interrupts == 1
     assert pos.p_m + 0.2**2 / (2 * -out.u_mps2) <= 1.0  # it stops before the merging zone
 
 
-@pytest.mark.parametrize(("command", "why"), [
-    (Decision(math.nan), "not a finite number"),
-    (Decision(0.1, p_m=math.inf, v_mps=0.2), "not a finite number"),
-    (Decision(0.0, p_m=0.8, v_mps=0.2), "ahead of the car in one tick"),  # a 0.5 m jump of the reference
-    (Decision(0.0, p_m=0.31), "p without v"),
-])
-def test_that_a_command_the_car_cannot_drive_is_refused_with_a_brake(command: Decision, why: str) -> None:
+def test_that_a_reference_jumping_ahead_of_the_car_is_refused_with_a_brake() -> None:
+    """(A command that is no command at all, NaN or out of range, is a plugin fault: test_pi_sandbox.)"""
+    command, why = Decision(0.0, p_m=0.8, v_mps=0.2), "ahead of the car in one tick"  # a 0.5 m jump
     rogue = Rogue(command)
     mc = MergeController("b", CMAP, "main", 0, params(), controller=rogue)
-    pos = zone_pos(CMAP, "main", 0.8)
+    pos = road_place(CMAP, "main", 0.8)
     out = mc.step(10.02, pos, 0.2, pos.p_m, 0.2, _queue(("b", 1, "main")), {}, ref_t_s=10.0)
     assert out.u_mps2 == BOUNDS.u_min_mps2 and out.p_m is None
     assert mc.state.mode == "rejected" and why in mc.state.reason and rogue.interrupts == 1
@@ -221,7 +217,7 @@ def test_that_a_stopping_car_never_asks_its_plugin() -> None:
     for _ in range(5):
         t += 0.02
         car.tick(CarInputs(t, link, poses=[pose(t)]))
-    assert rogue.calls == 6 and car.vr.v_mps > 0  # full throttle, clamped
+    assert rogue.calls == 6 and car.vr.v_mps > 0  # full throttle
     car.tick(CarInputs(t + 0.02, link, poses=[pose(t + 0.02)], fleet=[z.FleetCommand("estop", t, "test")]))
     v = car.vr.v_mps
     for k in range(2, 60):

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from places import road_info, road_place
 
 from pi_runtime.merging import (
     Bounds,
@@ -16,7 +17,6 @@ from pi_runtime.merging import (
     safe_gap_m,
     unconstrained_profile,
     within_bounds,
-    zone_pos,
 )
 from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
@@ -39,10 +39,10 @@ def queue(*cars: tuple[str, int, str]) -> z.QueueSnapshot:
 
 
 def info(car_id: str, road: str, p: float, v: float, t_m: float) -> z.InfoSet:
-    return z.InfoSet(car_id, 10.0, road, 0, "merge1", "control", p, v, 1, 1, 9.0, t_m, 0.0)
+    return road_info(car_id, road, "control", p, v, t_m_s=t_m, t0_s=9.0)
 
 
-ENTRY = zone_pos(CMAP, "main", 0.5)  # p = 0: the control-zone entry of the main road
+ENTRY = road_place(CMAP, "main", 0.5)  # p = 0: the control-zone entry of the main road
 
 
 def test_that_a_car_entering_slowly_is_not_held_to_its_entry_speed() -> None:
@@ -98,7 +98,7 @@ def test_that_a_plan_is_kept_until_the_predecessor_re_times(controller: str) -> 
     mc.step(10.0, ENTRY, 0.2, 0.0, 0.2, q, {"s1": info("s1", "secondary", 0.5, 0.2, t_m=14.0)})
     first = mc.state.t_m_s
     assert first == pytest.approx(14.0 + S / V_SRZ)  # both: the separation is the latest term here
-    pos = zone_pos(CMAP, "main", 0.52)
+    pos = road_place(CMAP, "main", 0.52)
     mc.step(10.1, pos, 0.2, pos.p_m, 0.2, q, {"s1": info("s1", "secondary", 0.52, 0.2, t_m=14.0)})
     assert mc.state.t_m_s == first and mc.state.counters["plans"] == 1
     mc.step(10.2, pos, 0.2, pos.p_m, 0.2, q, {"s1": info("s1", "secondary", 0.54, 0.2, t_m=15.0)})

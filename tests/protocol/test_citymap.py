@@ -66,7 +66,8 @@ def test_the_merge_map_matches_the_seed_experiment() -> None:
     # the stations the scenario and the tests rely on: main zone at 1.5 m, secondary control zone at 3.3375 m
     assert zone.entry_for("main").merge_start_m == 1.5
     assert sec.length_m == pytest.approx(4.3375, abs=1e-9)
-    assert MERGE.first_entry_station("secondary", 0.0) == pytest.approx(3.3375, abs=1e-9)
+    assert MERGE.zone_passes(MERGE.road_route("secondary"))[0].control_start_m % sec.length_m == pytest.approx(
+        3.3375, abs=1e-9)
 
 
 def test_the_generator_is_the_one_source_of_merge_json() -> None:
@@ -204,17 +205,33 @@ def test_that_the_windowed_projection_is_exactly_its_definition(road_id, x, y, h
         road, x, y, heading, near_s, window_m)
 
 
-def test_zone_position_reports_control_and_merge_regions() -> None:
+def test_a_roads_own_route_places_the_control_and_merge_regions() -> None:
     entry = MERGE.merging_zones[0].entry_for("main").merge_start_m
-    assert MERGE.zone_position("main", entry - 1.5) is None
-    _, region, p = MERGE.zone_position("main", entry - 0.25)
-    assert region == "control" and p == pytest.approx(0.75)
-    _, region, p = MERGE.zone_position("main", entry + 0.1)
-    assert region == "merge" and p == pytest.approx(1.1)
-    assert MERGE.zone_position("main", entry + 0.4 + 1e-6) is None
+    main = MERGE.road_route("main")
+    assert [z.region for z in MERGE.route_zones(main, entry - 1.5)] == ["approach"]
+    (pos,) = MERGE.route_zones(main, entry - 0.25)
+    assert pos.region == "control" and pos.p_m == pytest.approx(0.75)
+    (pos,) = MERGE.route_zones(main, entry + 0.1)
+    assert pos.region == "merge" and pos.p_m == pytest.approx(1.1)
+    (pos,) = MERGE.route_zones(main, entry + 0.4 + 1e-6)
+    assert pos.region == "exit"
     # the secondary road's merging zone begins at its station 0 = its length (wrapping)
-    _, region, p = MERGE.zone_position("secondary", 0.2)
-    assert region == "merge" and p == pytest.approx(1.2)
+    (pos,) = MERGE.route_zones("secondary", 0.2)
+    assert pos.region == "merge" and pos.p_m == pytest.approx(1.2)
+
+
+def test_a_roads_id_names_its_own_route_and_a_route_may_not_take_a_roads_id() -> None:
+    route = MERGE.route("main")
+    assert route is MERGE.road_route("main") and route.closed and route.length_m == MERGE.road("main").length_m
+    assert MERGE.has_route("main") and not MERGE.has_route("nowhere")
+    with pytest.raises(citymap.RouteError, match="no route 'nowhere'"):
+        MERGE.route("nowhere")
+    with pytest.raises(citymap.RouteError, match="no lane 1"):
+        MERGE.road_route("main", 1)
+    data = json.loads(json.dumps(RAW))
+    data["routes"] = [{"id": "main", "legs": [{"road": "main"}]}]
+    with pytest.raises(citymap.RouteError, match="has the id of a road"):
+        citymap.parse_map(data)
 
 
 def test_a_gap_between_segments_is_rejected_naming_the_segment() -> None:

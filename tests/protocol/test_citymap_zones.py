@@ -286,14 +286,24 @@ def test_route_zones_wraps_on_a_closed_route() -> None:
 # --- the original map keeps its behaviour -----------------------------------------------------
 
 
-def test_zone_pos_of_merge_json_is_what_it_was_before_many_zones() -> None:
+def test_a_car_on_a_road_of_merge_json_is_placed_on_its_roads_own_route_as_before_many_zones() -> None:
+    """The road's own route (every car drives a route) places a car where the original one-road
+    geometry did: the same zone, region and p at every reference station (to the map's closure
+    slop: the secondary loop is 4.7e-13 m longer than its zone's start station), and the same first
+    control-zone entry ahead."""
     assert len(REFERENCE) > 200
     for ref in REFERENCE:
-        pos = MERGE.zone_pos(ref["road"], ref["s_m"])
-        assert (pos.zone.id, pos.region, pos.p_m) == (ref["zone"], ref["region"], ref["p_m"]), ref
-        zp = MERGE.zone_position(ref["road"], ref["s_m"])
-        assert (None if zp is None else [zp[0].id, zp[1], zp[2]]) == ref["zone_position"], ref
-        assert MERGE.first_entry_station(ref["road"], ref["s_m"]) == ref["first_entry_station"], ref
+        route = MERGE.road_route(ref["road"])
+        (pos,) = MERGE.route_zones(route, ref["s_m"])
+        zone = pos.zone
+        bounds = (0.0, zone.control_length_m, zone.control_length_m + zone.length_m)
+        on_a_boundary = any(abs(ref["p_m"] - b) < 1e-9 for b in bounds)  # a region's first point, by the slop
+        assert pos.zone.id == ref["zone"] and (on_a_boundary or pos.region == ref["region"]), ref
+        assert pos.p_m == pytest.approx(ref["p_m"], abs=1e-9), ref
+        assert route.id == ref["road"] and MERGE.route(ref["road"]) is route
+        (zp,) = MERGE.zone_passes(route)
+        k = math.ceil((ref["s_m"] - zp.control_start_m) / route.length_m)
+        assert zp.control_start_m + k * route.length_m == pytest.approx(ref["first_entry_station"], abs=1e-9), ref
 
 
 def test_merge_json_reads_as_one_zone_with_two_merging_approaches_and_no_routes() -> None:
@@ -556,28 +566,29 @@ def test_a_route_can_change_lanes_at_a_junction_and_is_checked_on_its_lanes() ->
     _raises(ClearanceError, "roads 'a' and 'b' come", data)
 
 
-def test_zone_pos_on_a_road_with_several_zones_gives_the_one_that_matters_most() -> None:
+def test_a_car_on_a_road_with_several_zones_is_placed_in_each_of_them_along_its_roads_own_route() -> None:
     off, on = CITY.zone("hw_off"), CITY.zone("hw_on")
     off_start, on_start = off.approach("hw_e").merge_start_m, on.approach("hw_e").merge_start_m
-    assert CITY.zone_pos("hw_e", 0.5).zone is off  # before both: the nearest ahead
-    assert CITY.zone_pos("hw_e", 0.5).region == "approach"
-    pos = CITY.zone_pos("hw_e", off_start + 0.1)
-    assert (pos.zone, pos.region) == (off, "merge")
-    # past the exit ramp's zone and in the entrance ramp's control zone: that control zone
-    pos = CITY.zone_pos("hw_e", on_start - 0.3)
-    assert (pos.zone, pos.region, pos.p_m) == (on, "control", pytest.approx(0.5))
-    pos = CITY.zone_pos("hw_e", on_start + 0.5 + on.span_m(on.approach("hw_e")))
-    assert (pos.zone, pos.region) == (on, "exit")
+    hw = CITY.road_route("hw_e")
+
+    def places(s: float) -> dict[str, tuple[str, float]]:
+        return {z.zone.id: (z.region, z.p_m) for z in CITY.route_zones(hw, s)}
+
+    assert places(0.5)["hw_off"][0] == "approach"  # before both: the nearest ahead
+    assert places(off_start + 0.1)["hw_off"][0] == "merge"
+    # past the exit ramp's zone and in the entrance ramp's control zone
+    assert places(on_start - 0.3)["hw_on"] == ("control", pytest.approx(0.5))
+    assert places(on_start + 0.5 + on.span_m(on.approach("hw_e")))["hw_on"][0] == "exit"
     # on the ring (six zones in 3.77 m) every station is in some zone's control zone, zone or exit
-    # region, and in a zone wherever one is
+    # region, and in the merging zone of exactly the zones whose span holds it
     ring = CITY.road("ring")
     for k in range(200):
         s = ring.length_m * k / 200
-        pos = CITY.zone_pos("ring", s)
-        assert pos.region != "approach"
-        inside = [z for z in CITY.merging_zones for e in z.approaches if e.road == "ring"
-                  and ring.advance(e.merge_start_m, s) < z.span_m(e)]
-        assert (pos.region == "merge") == bool(inside) and (not inside or pos.zone in inside)
+        got = CITY.route_zones(CITY.road_route("ring"), s)
+        assert any(z.region != "approach" for z in got)
+        inside = {z.id for z in CITY.merging_zones for e in z.approaches if e.road == "ring"
+                  and ring.advance(e.merge_start_m, s) < z.span_m(e)}
+        assert {z.zone.id for z in got if z.region == "merge"} == inside
 
 
 def test_a_zone_across_the_start_of_a_closed_route_is_one_passage() -> None:

@@ -188,11 +188,16 @@ def test_the_merge_maps_one_zone_agrees_with_the_top_level_fields() -> None:
 
 
 def test_the_closed_route_rule_is_the_merge_reports_first_pass() -> None:
+    """The first pass of a loop is the first control-zone entry at or after the start, on the road's
+    stations: its zone's merge start - L, plus the laps to reach s0."""
+    (zone,) = MERGE.merging_zones
     for road in ("main", "secondary"):
         route = MERGE.road_route(road)
+        start = zone.entry_for(road).merge_start_m - zone.control_length_m
         for s0 in np.linspace(0.0, route.length_m, 37, endpoint=False):
             (cp,) = car_passes(MERGE, route, float(s0))
-            assert cp.control_start_m == pytest.approx(MERGE.first_entry_station(road, float(s0)), abs=1e-9)
+            first = start + math.ceil((s0 - start) / route.length_m) * route.length_m
+            assert cp.control_start_m == pytest.approx(first, abs=1e-9)
             assert math.isfinite(cp.exit_m)
 
 

@@ -84,7 +84,7 @@ def test_that_every_generated_scenario_validates_and_stays_within_the_ranges(ran
             assert all(g >= delta - 1e-9 for g in gaps), (d.run, gaps)
             assert all(abs(g - d.spacing_m) <= d.jitter_m + 1e-4 for g in gaps), (d.run, gaps)
             for s in st:  # every car starts on the approach: not in a zone, not in the exit region
-                assert city.zone_pos(group.road, s).region == "approach", (d.run, group.road, s)
+                assert {z.region for z in city.route_zones(group.road, s)} == {"approach"}, (d.run, group.road, s)
     totals = [d.cars for d in draws]
     assert min(totals) <= 5 and max(totals) >= 27  # the whole range is drawn (up to 22 + 7), not a corner of it
     assert len({d.scenario.main.cars for d in draws}) > 12

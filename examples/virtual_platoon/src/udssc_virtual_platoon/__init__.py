@@ -77,7 +77,8 @@ class VirtualPlatoonController(ZoneController):
         wanted = S + par.lateral_margin_m if merging else prm.delta_m
         idm = IdmParams(par.a_max_mps2, par.b_mps2, par.headway_s, par.s0_m)
         gap = p_pred - p - wanted + par.s0_m  # IDM's bumper gap: s0 when the virtual gap is the wanted one
-        u = min(u_phys, idm_accel(v, v_want, gap, v - info.v_mps, idm))
+        # IDM brakes without bound on a virtual gap below s0; the car takes [u_min, u_max] only
+        u = max(min(u_phys, idm_accel(v, v_want, gap, v - info.v_mps, idm)), prm.bounds.u_min_mps2)
         if merging and p_pred < L + S + par.lateral_margin_m and stop_line > 0:
             # the leader of the other road has not left the merging zone: hold before it
             u = min(u, follow_accel(prm, v, v_want, None, stop_line))
