@@ -23,6 +23,26 @@ and exits with 130 (3: a run failed; 0: none did).
 local one). Dask rather than Ray: Dask and ``distributed`` are pure Python wheels (nothing to
 build, nothing to pin against our numpy), and ``distributed`` gives both a ``LocalCluster`` on
 one machine and a scheduler address that workers on many machines join, with the same API.
+
+What fails a run (:func:`failure_reasons`, each reason named in its failure file): an error, a
+collision, a near miss, a delta breach, a lateral conflict, a stall, a car that did not merge, and
+bound violations of a controller that promises the bounds.
+
+A *delta breach* is a follower closer than the scenario's delta (``params.delta``, less
+:data:`DELTA_TOL_M`) centre to centre, along its lane, behind a car in that lane, while the follower
+is in a control or merging zone: the seed's rear-end constraint. It is measured by :func:`lane_gap_m`
+(column ``min_lane_gap_m``) from the report's per-zone passes, not from the report's
+``min_rear_gap_m``: that one also takes a car of the *other* road inside the merging zone as ahead by
+p while the follower is still on its own road before the zone, so a secondary car waiting at the
+baseline's stop line 0.15 m before the zone reads 0.15 m behind every main car that passes (the
+baseline's whole 0.150 m on the ten-car demo, whose gaps in a lane stay at 0.298 m and above). Who
+enters the zone first is the lateral rule's business (``lateral_conflicts``), not a rear-end gap.
+Here a car ahead is one on the same approach of the zone, or, once the follower itself is inside
+the merging zone, a car of a ``merging`` approach inside it too (there the two roads are one lane).
+``min_rear_gap_m`` stays in the table as the report gives it.
+
+The plugin counters of every car (``plugin_errors``, ``plugin_overruns``, ``fallbacks``,
+``share_corrected``, ``shield_interventions``) are summed per run into columns of the same names.
 """
 
 from __future__ import annotations
@@ -48,7 +68,7 @@ from pathlib import Path
 from typing import Any
 
 from pi_runtime.controllers import UnknownController, controller_names, load_controller
-from protocol.citymap import EXIT_LENGTH_M, ZonePass
+from protocol.citymap import EXIT_LENGTH_M, CityMap, ZonePass
 from sim_harness.scenario import (
     MAX_CARS,
     RoadGroup,
@@ -67,10 +87,18 @@ BASELINE = "baseline"  # what every other controller's saving is measured agains
 DEFAULT_ENGINE = "fast"
 SEED_SAVING = 0.187  # the seed's measured travel-time saving on real cars (16.5 s vs 20.3 s)
 MAX_ATTEMPTS = 1000  # re-draws of one scenario before the ranges are declared unsatisfiable
+# the per-car counters of the report (sim_harness/report.py CAR_COUNTERS) a row sums over the run's cars
+PLUGIN_COUNTERS = ("plugin_errors", "plugin_overruns", "fallbacks", "share_corrected", "shield_interventions")
 COLUMNS = ("run", "controller", "cars", "cars_main", "cars_secondary", "spacing_m", "jitter_m", "v_cruise_mps",
            "v_srz_mps", "seed", "merge_completion_s", "saving", "sum_u2", "battery_mAh", "collisions",
-           "near_misses", "lateral_conflicts", "min_rear_gap_m", "stalls", "bound_violations",
-           "zone_throughput_cps", "zone_throughput_bound_cps", "all_merged", "wall_s", "error")
+           "near_misses", "lateral_conflicts", "min_rear_gap_m", "delta_m", "min_lane_gap_m", "stalls",
+           "bound_violations", "zone_throughput_cps", "zone_throughput_bound_cps", "all_merged",
+           *PLUGIN_COUNTERS, "wall_s", "error")
+# a lane gap this far below delta is still delta: car following holds delta on the car's estimate,
+# which ground truth may undershoot by one 20 ms tick of the car ahead at v_max (0.4 m/s: 8 mm) plus
+# the motion capture's 1 mm (the baseline follows at 0.297-0.298 m); a breach that matters is
+# centimetres (a car behind closing on one that stopped)
+DELTA_TOL_M = 0.01
 
 
 class SweepError(ValueError):
@@ -497,18 +525,75 @@ def _count(v: Any) -> int | None:
     return None
 
 
-def report_metrics(rep: dict) -> dict[str, Any]:
-    """The row's result columns from a report (fields a report lacks stay empty)."""
+def _pass_series(ps: dict) -> tuple[Any, Any]:
+    import numpy as np
+
+    m = ps.get("measured") or {}
+    return np.asarray(m.get("t") or [], dtype=float), np.asarray(m.get("p") or [], dtype=float)
+
+
+def lane_gap_m(rep: dict, city: CityMap) -> float | None:
+    """The smallest centre-to-centre gap along the lane from a follower in a control or merging zone
+    to a car ahead of it in its lane (module docstring: what a delta breach is), from the report's
+    ``zones`` (each pass's measured p, 10 Hz, from its control-zone entry to its merging-zone exit; a
+    leader's samples are interpolated to the follower's times). None: no car was ever behind another.
+
+    Ahead in the lane: a pass of the same approach with p >= the follower's, or, while the follower
+    is inside the merging zone, a pass of a ``merging`` approach inside it too. A crossing car is
+    never ahead (the lateral rule counts it); a leader past its exit is no longer in its pass."""
+    import numpy as np
+
+    best = math.inf
+    for zid, zr in (rep.get("zones") or {}).items():
+        zone = city.zone(zid)
+        big_l = float(zr["L"])
+        passes = [(ps, *_pass_series(ps)) for ps in zr.get("passes") or []]
+        for f, ft, fp in passes:
+            if len(ft) == 0:
+                continue
+            f_in = (fp >= 0.0) & (fp < big_l + float(f["S"]))
+            f_merge = f_in & (fp >= big_l)
+            for lead, lt, lp in passes:
+                if lead["car"] == f["car"] or len(lt) < 2:
+                    continue
+                rel = zone.conflict(f["approach"], lead["approach"])
+                if rel not in ("same_lane", "merging"):
+                    continue
+                during = (ft >= lt[0]) & (ft <= lt[-1])
+                at = np.interp(ft, lt, lp)  # the leader at the follower's sample times
+                gap = at - fp
+                ok = during & (gap >= 0.0)
+                if rel == "same_lane":
+                    ok &= f_in
+                else:  # one lane only inside the zone, both cars in it
+                    ok &= f_merge & (at >= big_l) & (at < big_l + float(lead["S"]))
+                if ok.any():
+                    best = min(best, float(gap[ok].min()))
+    return None if math.isinf(best) else best
+
+
+def _car_sums(rep: dict) -> dict[str, int | None]:
+    """Each plugin counter summed over the run's cars (None: the report's cars do not carry it)."""
+    cars = rep.get("vehicles") or []
+    return {name: (sum(int(v.get(name) or 0) for v in cars) if any(name in v for v in cars) else None)
+            for name in PLUGIN_COUNTERS}
+
+
+def report_metrics(rep: dict, city: CityMap | None = None) -> dict[str, Any]:
+    """The row's result columns from a report (fields a report lacks stay empty). ``city`` is the
+    run's map: without it the lane gap (:func:`lane_gap_m`) stays empty."""
     energy = rep.get("energy") or {}
+    params = rep.get("params") or {}
     return {"merge_completion_s": rep.get("merge_completion_s"), "sum_u2": energy.get("sum_u2"),
             "battery_mAh": energy.get("battery_mAh"), "collisions": _count(rep.get("collisions")),
             "near_misses": _count(rep.get("near_misses")),
             "lateral_conflicts": _count(rep.get("lateral_conflicts")), "min_rear_gap_m": rep.get("min_rear_gap_m"),
+            "delta_m": params.get("delta"), "min_lane_gap_m": None if city is None else lane_gap_m(rep, city),
             "stalls": _count(rep.get("stalls")), "bound_violations": _count(rep.get("bound_violations")),
             "zone_throughput_cps": rep.get("zone_throughput_cps"),
             "zone_throughput_bound_cps": rep.get("zone_throughput_bound_cps"),
             # a route scenario: every car through every zone of its route
-            "all_merged": rep.get("all_through", rep.get("all_merged"))}
+            "all_merged": rep.get("all_through", rep.get("all_merged")), **_car_sums(rep)}
 
 
 def run_task(task: Task) -> dict[str, Any]:
@@ -526,7 +611,7 @@ def run_task(task: Task) -> dict[str, Any]:
         with tempfile.TemporaryDirectory(prefix=f"udssc-sweep-{task.run}-") as tmp:
             rep = run_scenario(task.scenario, controller=task.controller, engine=task.engine, out_dir=Path(tmp),
                                duration_s=None, progress=False, record=False)
-        out["metrics"] = report_metrics(rep)
+        out["metrics"] = report_metrics(rep, task.scenario.city())
     except Exception as exc:
         out["error"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")[:500]
     finally:
@@ -633,13 +718,24 @@ def controller_order(names: Iterable[str]) -> list[str]:
     return sorted(set(names), key=lambda c: (rank.get(c, len(rank)), c))
 
 
+def delta_breach(row: dict[str, Any]) -> bool:
+    """Whether the run's lane gap fell below its delta (less :data:`DELTA_TOL_M`; module docstring)."""
+    gap, delta = row.get("min_lane_gap_m"), row.get("delta_m")
+    return gap is not None and delta is not None and gap < delta - DELTA_TOL_M
+
+
 def failure_reasons(row: dict[str, Any]) -> list[str]:
-    """Why a run counts as failed (empty: it passed). Bound violations count only for controllers
-    that promise to keep the bounds (``optimal``, ``time_optimal``): the baseline makes no such promise.
-    ``row["promises_bounds"]`` (set by :func:`build_rows`) saves looking the controller up."""
+    """Why a run counts as failed (empty: it passed), each rule by name: ``collisions``,
+    ``near_misses``, ``delta_breach``, ``lateral_conflicts``, ``stalls``, ``not all merged``,
+    ``bound_violations``. Bound violations count only for controllers that promise to keep the bounds
+    (``optimal``, ``time_optimal``): the baseline makes no such promise. ``row["promises_bounds"]``
+    (set by :func:`build_rows`) saves looking the controller up."""
     if row.get("error"):
         return ["error"]
-    why = [name for name in ("collisions", "lateral_conflicts", "stalls") if (row.get(name) or 0) > 0]
+    why = [name for name in ("collisions", "near_misses") if (row.get(name) or 0) > 0]
+    if delta_breach(row):
+        why.append("delta_breach")
+    why += [name for name in ("lateral_conflicts", "stalls") if (row.get(name) or 0) > 0]
     if row.get("all_merged") is not True:
         why.append("not all merged")
     promised = row.get("promises_bounds")
@@ -865,8 +961,8 @@ def summary(rows: Sequence[dict[str, Any]], wall_s: float, *, jobs: int, engine:
     n = len(rows)
     lines = [f"udssc sim sweep: {n} runs ({len({r['run'] for r in rows})} scenarios) in {wall_s:.1f} s wall, "
              f"{3600 * n / max(wall_s, 1e-9):.0f} runs/h (engine {engine}, backend {backend}, {jobs} jobs)"]
-    table = [("controller", "runs", "failures", "errors", "collisions", "lat.confl", "stalls", "violations",
-              "merged", "median merge s", "median saving")]
+    table = [("controller", "runs", "failures", "errors", "collisions", "near miss", "δ breach", "lat.confl",
+              "stalls", "violations", "merged", "fallbacks", "shield", "median merge s", "median saving")]
     for c in controller_order(r["controller"] for r in rows):
         rs = [r for r in rows if r["controller"] == c]
         times = sorted(r["merge_completion_s"] for r in rs if r["merge_completion_s"] is not None)
@@ -876,8 +972,10 @@ def summary(rows: Sequence[dict[str, Any]], wall_s: float, *, jobs: int, engine:
             return str(sum(r.get(key) or 0 for r in rs))
 
         table.append((c, str(len(rs)), str(sum(bool(failure_reasons(r)) for r in rs)),
-                      str(sum(bool(r.get("error")) for r in rs)), total("collisions"), total("lateral_conflicts"),
-                      total("stalls"), total("bound_violations"), str(sum(r.get("all_merged") is True for r in rs)),
+                      str(sum(bool(r.get("error")) for r in rs)), total("collisions"), total("near_misses"),
+                      str(sum(delta_breach(r) for r in rs)), total("lateral_conflicts"), total("stalls"),
+                      total("bound_violations"), str(sum(r.get("all_merged") is True for r in rs)),
+                      total("fallbacks"), total("shield_interventions"),
                       f"{times[len(times) // 2]:.2f}" if times else "-",
                       f"{100 * savings[len(savings) // 2]:.1f} %" if savings else "-"))
     widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]

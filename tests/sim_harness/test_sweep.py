@@ -184,9 +184,12 @@ def test_that_the_table_has_its_columns_and_each_failure_reproduces_as_a_scenari
     assert base_b["error"] == "RuntimeError: boom" and base_b["merge_completion_s"] == ""
     assert opt_a["all_merged"] == "True" and float(opt_a["sum_u2"]) == 0.25
 
-    assert sorted(p.name for p in failures) == [f"run-{b.run}-baseline.toml", f"run-{b.run}-optimal.toml"]
+    # run a's optimal came near (a near miss fails a run), run b's collided or raised
+    assert sorted(p.name for p in failures) == sorted([f"run-{a.run}-optimal.toml", f"run-{b.run}-baseline.toml",
+                                                       f"run-{b.run}-optimal.toml"])
     for p in failures:
-        assert load_scenario(p) == b.scenario
+        assert load_scenario(p) == (a if p.name.startswith(f"run-{a.run}-") else b).scenario
+    assert "near_misses" in (tmp_path / "failures" / f"run-{a.run}-optimal.toml").read_text().splitlines()[0]
     text = (tmp_path / "failures" / f"run-{b.run}-optimal.toml").read_text()
     assert "collisions" in text.splitlines()[0]
     assert f"udssc sim merge --scenario {tmp_path}/failures/run-{b.run}-optimal.toml --controller optimal" in text
@@ -194,7 +197,7 @@ def test_that_the_table_has_its_columns_and_each_failure_reproduces_as_a_scenari
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # a second sweep into the same folder does not keep the first one's failures
-    write_outputs(tmp_path, [a], results[:2], engine="fast")
+    write_outputs(tmp_path, [a], results[:1], engine="fast")
     assert not list((tmp_path / "failures").glob("*.toml"))
     assert len(rows) == 4
 
