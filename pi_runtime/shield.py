@@ -102,6 +102,10 @@ class Shield:
         enough to its path that its footprint reaches into this car's (a car stopped at an angle in
         a zone); None if it is not (behind, farther, off the lane)."""
         prm = self.params
+        x, y, heading, _ = self.lane.point(d_m)
+        dx, dy = o.x_m - x, o.y_m - y
+        if dx * math.cos(heading) + dy * math.sin(heading) < -self.car_length_m:
+            return None  # behind (a car ahead along a curve of the reach is never this far back)
         d_o, lateral, heading_err = self.lane.project(o.x_m, o.y_m, o.yaw_rad, near_s_m=d_m,
                                                      window_m=prm.reach_m)
         beside = self.car_width_m if o.v_mps >= prm.stalled_mps else self._reach_m + self.car_width_m / 2

@@ -583,6 +583,14 @@ class CityMap:
         two of its roads touch at a junction, the car stays on the leg it is driving. This is how a
         car that turns from road to road tracks its place: project, then ``route_zones``."""
         r = self.route(route)
+        if near_m is not None and len(r.legs) == 1:
+            leg = r.legs[0]
+            road = self.roads[leg.road]
+            if leg.from_m == 0.0 and leg.to_m == road.length_m:
+                # a road's own route: the road's projection near the last place (what a car on one road
+                # does; the whole-road search below finds the same point at many times the cost)
+                proj = road.project(x_m, y_m, heading_rad, near_s=road.normalize(near_m), window_m=window_m)
+                return proj.station_m, leg.road, proj
         best: tuple[float, float, str, Projection] | None = None
         closed = r.closed
         for leg, d0 in zip(r.legs, r.leg_starts, strict=True):
