@@ -14,7 +14,8 @@ The measurement update is filterpy's (``filterpy.kalman.update``, Joseph form), 
 closed form on Python floats (:func:`_update_pose`, :func:`_update_odom`) — filterpy stays the
 oracle: a property test checks the closed form against ``filterpy.kalman.update`` on random
 states, covariances and measurements. A covariance that is not positive definite (a broken
-filter) gates a pose out, as before, and hands an odometry update to filterpy itself. Why not
+filter) gates a pose out, and an odometry update gets filterpy's general form written out in numpy
+(filterpy is the tests' oracle, not a car's dependency: it pulls in scipy and matplotlib). Why not
 filterpy's call at run time: on a 5-state filter its numpy work (``inv``, ``eye``, eight small
 ``dot`` s, shape checks) costs ~20 µs per update alone and several times that amid a running
 fleet, three updates per tick: a third of the in-process engine's time (the closed form: ~2.5 µs
@@ -136,16 +137,21 @@ def _update_pose(x: State, p: Cov, y: tuple[float, float, float], r: tuple[float
 def _update_odom(x: State, p: Cov, zv: float, zw: float, r: tuple[float, float]) -> tuple[State, Cov]:
     """Odometry update (H selects v and omega, R = diag(r)): filterpy's update in closed form, as
     :func:`_update_pose` with the 2x2 Cholesky of S = P[3:, 3:] + R and U = P[:, 3:]. A covariance
-    whose S is not positive definite goes through filterpy itself (it inverts what it is given)."""
+    whose S is not positive definite gets filterpy's general update (the gain from S's inverse, the
+    Joseph form), written out in numpy: filterpy is not installed on a car (udssc[car])."""
     p00, p01, p02, p03, p04, p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = p
     s00 = p33 + r[0]
     d11 = p44 + r[1] - (p34 * p34 / s00 if s00 > 0.0 else 0.0)
     if not (s00 > 0.0 and d11 > 0.0):
-        # imported here: filterpy imports scipy.stats, seconds of a Pi 3's start-up and tens of MB, for
-        # a fallback a sound filter never takes
-        from filterpy.kalman import update as kf_update
-
-        xa, pa = kf_update(np.array(x).reshape(5, 1), cov_to_array(p), np.array([[zv], [zw]]), np.diag(r), _H_ODOM)
+        xa, pa, rr = np.array(x).reshape(5, 1), cov_to_array(p), np.diag(r)
+        s = _H_ODOM @ pa @ _H_ODOM.T + rr
+        try:
+            k = pa @ _H_ODOM.T @ np.linalg.inv(s)
+        except np.linalg.LinAlgError:  # S singular: no information in this measurement
+            return x, p
+        xa = xa + k @ (np.array([[zv], [zw]]) - _H_ODOM @ xa)
+        i_kh = np.eye(5) - k @ _H_ODOM
+        pa = i_kh @ pa @ i_kh.T + k @ rr @ k.T
         return tuple(xa[:, 0].tolist()), cov_from_array(pa)
     i00 = 1.0 / math.sqrt(s00)
     i11 = 1.0 / math.sqrt(d11)

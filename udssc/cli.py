@@ -27,6 +27,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# the install (pyproject's extras) each command needs beyond the base; a car installs only udssc[car]
+ROLE_OF = {"car": "car", "flash": "car", "calibrate": "car", "fleet": "car", "mainframe": "mainframe",
+           "estop": "mainframe", "record": "mainframe", "replay": "mainframe", "pki": "mainframe", "sim": "sim",
+           "map": "sim", "ros2": "ros2", "controllers": "car"}
+OWN_PACKAGES = frozenset({"protocol", "pi_runtime", "mainframe", "sim_harness", "udssc"})
+
+
 def _usage() -> str:
     lines = ["usage: udssc <command> [options]", "", "commands:"]
     width = max(map(len, COMMANDS))
@@ -44,8 +51,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"udssc: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, func_name = COMMANDS[name][0].split(":")
-    func = getattr(importlib.import_module(module_name), func_name)
-    return int(func(rest) or 0)
+    try:  # (the commands import what they need lazily: a missing package shows up in the call too)
+        return int(getattr(importlib.import_module(module_name), func_name)(rest) or 0)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if not missing or missing in OWN_PACKAGES:
+            raise
+        role = ROLE_OF.get(name, "dev")
+        print(f"udssc {name}: needs the Python package {missing!r}, which this install does not have: "
+              f"pip install 'udssc[{role}]' (a car installs udssc[car] only)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
