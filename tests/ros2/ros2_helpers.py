@@ -70,3 +70,16 @@ class RosProbe:
         self.node.destroy_node()
         self.context.shutdown()
         self._thread.join(timeout=5.0)
+
+
+def call_trigger(client: Any, request: Any, attempts: int = 3, timeout_s: float = 15.0) -> Any:
+    """A service call's response, asking again when none comes: a response the server sends before the
+    client's reply reader has been matched is lost (a discovery race of DDS services that
+    ``wait_for_service`` does not cover). For idempotent calls (start, stop, estop) only."""
+    for _ in range(attempts):
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda _f, done=done: done.set())
+        if done.wait(timeout_s):
+            return future.result()
+    raise AssertionError(f"no response to {attempts} calls of {timeout_s} s each")

@@ -12,7 +12,7 @@ from typing import Any
 import zenoh
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from ros2_helpers import SIM_CARS
+from ros2_helpers import SIM_CARS, call_trigger
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -120,11 +120,7 @@ def test_trigger_service_stops_the_fleet(sim_with_bridge: dict, probe: Any) -> N
             probe.subscribe(names.topic_speed(car), TwistStamped, RELIABLE)
         client = probe.node.create_client(Trigger, names.service_fleet("stop"))
         assert client.wait_for_service(timeout_sec=30)
-        done = threading.Event()
-        future = client.call_async(Trigger.Request())
-        future.add_done_callback(lambda _f: done.set())
-        assert done.wait(30)
-        response = future.result()
+        response = call_trigger(client, Trigger.Request())
         assert response.success, response.message
         assert z.key_fleet_cmd(None) in response.message
         with cond:

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from ros2_helpers import free_port
+from ros2_helpers import call_trigger, free_port
 from std_srvs.srv import Trigger
 
 from mainframe.config import RouterConfig
@@ -45,10 +45,8 @@ def test_bridge_estop_as_operator_under_mtls(tmp_path: Path, probe: Any) -> None
             with Ros2Bridge(operator, load_map("merge")):
                 client = probe.node.create_client(Trigger, names.service_fleet("estop"))
                 assert client.wait_for_service(timeout_sec=30)
-                done = threading.Event()
-                future = client.call_async(Trigger.Request())
-                future.add_done_callback(lambda _f: done.set())
-                assert done.wait(30) and future.result().success, future.result()
+                response = call_trigger(client, Trigger.Request())
+                assert response.success, response.message
                 with cond:
                     assert cond.wait_for(lambda: any(c.cmd == "estop" for c in got), 10), got
             sub.undeclare()
