@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
@@ -24,18 +23,17 @@ from pathlib import Path
 from typing import Any
 
 from mainframe.config import DEV_ENDPOINT, ConfigError, MainframeConfig, load_config
+from udssc.stopping import MAINFRAME_STOP_GRACE_S, StopSignals
 
 FLEET_SUBCOMMANDS = ("start", "stop", "estop", "status")
 
 
-def install_stop_handlers(stop: Any) -> None:
-    """SIGINT/SIGTERM end the command cleanly (recordings are finished, sessions closed)."""
-    def handler(signum: int, _frame: Any) -> None:
-        stop()
-
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set ``stop``: the command ends cleanly (recordings are finished, sessions
+    closed), and in any case within ``MAINFRAME_STOP_GRACE_S`` (exit 128 + the signal, every thread's
+    traceback on stderr: a stuck stop never leaves a router or a recorder behind)."""
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
+        StopSignals(stop, MAINFRAME_STOP_GRACE_S).install()
 
 
 # ---------------------------------------------------------------------------- mainframe
@@ -86,7 +84,7 @@ def mainframe_run(config: MainframeConfig, *, stop: threading.Event | None = Non
                 announce("operator page", views[-1].url)
         except Exception as exc:  # LiveViewError / PageError: a port in use, a LAN address without TLS
             raise RouterOpenError(str(exc)) from exc
-        install_stop_handlers(stop.set)
+        install_stop_handlers(stop)
         print(f"mainframe listening on {', '.join(config.router.listen)} (poses: {config.poses.source}, "
               f"clock: {config.clock})", flush=True)
         while not stop.wait(0.5):
@@ -312,7 +310,7 @@ def record_main(argv: list[str]) -> int:
     p.add_argument("--progress", type=float, default=0.0, help="print the received count every S seconds")
     a = p.parse_args(argv)
     stop = threading.Event()
-    install_stop_handlers(stop.set)
+    install_stop_handlers(stop)
     try:
         stats = record_run(a.output, connect=a.connect or [DEV_ENDPOINT], duration_s=a.duration, stop=stop,
                            progress_s=a.progress)
@@ -339,7 +337,7 @@ def replay_main(argv: list[str]) -> int:
         print("udssc replay: --speed must be > 0", file=sys.stderr)
         return 2
     stop = threading.Event()
-    install_stop_handlers(stop.set)
+    install_stop_handlers(stop)
     try:
         with open_client(a.connect or [DEV_ENDPOINT]) as session:
             st = replay(session, a.recording, speed=a.speed, as_mocap=a.as_mocap, restamp=not a.no_restamp, stop=stop)

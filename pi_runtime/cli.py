@@ -20,9 +20,10 @@ from pi_runtime.calibrate import CalibratedService
 from pi_runtime.config import CarConfig, ConfigError, load_config
 from pi_runtime.link import FirmwareLink, LinkParams, PortOpener, wheels_message
 from pi_runtime.sdnotify import notify
-from pi_runtime.service import CAR_ZENOH_RUNTIME, StopSignals, ZenohIO, build_id_of
+from pi_runtime.service import CAR_ZENOH_RUNTIME, ZenohIO, build_id_of
 from protocol import zenoh_v1 as z
 from protocol.citymap import load_map
+from udssc.stopping import CAR_STOP_GRACE_S, StopSignals
 
 log = logging.getLogger("udssc.car")
 
@@ -303,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"udssc car: invalid configuration: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    StopSignals(stop).install()  # (service.StopSignals: the process ends within its grace in every state)
+    StopSignals(stop, CAR_STOP_GRACE_S).on_stop(lambda: notify("STOPPING=1")).install()
     return run(cfg, stop)
 
 

@@ -23,14 +23,9 @@ with a fresh pose and link resumes.
 from __future__ import annotations
 
 import contextlib
-import faulthandler
 import logging
 import math
-import os
 import queue
-import select
-import signal
-import sys
 import threading
 import time
 from collections import Counter, deque
@@ -574,110 +569,6 @@ class Service:
         self.controller.shutdown()
         log.info("shutdown: stop %s", "acked" if acked else "not acked (the firmware watchdog stops the motors)")
         return acked
-
-
-# how long the stop after SIGTERM/SIGINT may take before the process ends without finishing it: the
-# Stop's ack (0.3 s) and the sessions' close take well under it; systemd's stop never waits out
-# TimeoutStopSec, and a car whose stop is stuck cannot keep its port (or re-open a reused one)
-STOP_GRACE_S = 1.5
-# faulthandler's own thread ends the process this much later if even the watcher thread cannot run
-# (the GIL held by a call that never returns); it writes every thread's traceback first
-STOP_BACKSTOP_S = 1.0
-
-
-class StopSignals:
-    """SIGTERM and SIGINT end the car promptly, whatever it is doing.
-
-    The first signal sets ``stop`` (the loop ends, Stop is sent and its ack awaited, the sessions
-    close) and calls the :meth:`on_stop` callbacks (the link halts: no port re-opened, no wait for the
-    firmware). A Python signal handler only runs once the main thread is back in Python, so the
-    signal is also heard by a watcher thread through the interpreter's wakeup descriptor: if the
-    process has not ended ``grace_s`` after the first signal it exits then with 128 + the signal's
-    number, naming where the main thread was, and at once on a second signal. Behind that,
-    faulthandler's native thread ends it ``STOP_BACKSTOP_S`` later, writing every thread's traceback.
-    """
-
-    def __init__(self, stop: threading.Event, grace_s: float = STOP_GRACE_S) -> None:
-        self.stop = stop
-        self.grace_s = grace_s
-        self.signum: int | None = None  # the first signal
-        self._callbacks: list[Callable[[], None]] = []
-        self._lock = threading.Lock()
-        self._rfd = -1
-
-    def on_stop(self, fn: Callable[[], None]) -> None:
-        """Call ``fn`` (once, on the thread that hears the signal) when the first signal comes."""
-        self._callbacks.append(fn)
-
-    def install(self) -> StopSignals:
-        """Take SIGTERM and SIGINT (from the main thread: Python's rule for signal handlers)."""
-        rfd, wfd = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
-        self._rfd = rfd
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, self._handler)
-        signal.set_wakeup_fd(wfd, warn_on_full_buffer=False)
-        threading.Thread(target=self._watch, name="stop-signals", daemon=True).start()
-        return self
-
-    def _handler(self, signum: int, _frame: object) -> None:
-        self.begin(signum)  # (the watcher counts the signals: it hears each one once)
-
-    def begin(self, signum: int) -> bool:
-        """Start the stop for ``signum``; False if it had started already."""
-        with self._lock:
-            if self.signum is not None:
-                return False
-            self.signum = signum
-        log.info("signal %d: stopping (the process ends within %.1f s)", signum, self.grace_s)
-        faulthandler.dump_traceback_later(self.grace_s + STOP_BACKSTOP_S, exit=True, file=sys.stderr)
-        self.stop.set()
-        notify("STOPPING=1")
-        for fn in self._callbacks:
-            try:
-                fn()
-            except Exception as exc:  # a callback must not keep the others (or the stop) from running
-                log.warning("stop callback %r failed: %s", fn, exc)
-        return True
-
-    def _watch(self) -> None:
-        deadline: float | None = None
-        while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            try:
-                ready = select.select([self._rfd], [], [], left)[0]
-                data = os.read(self._rfd, 64) if ready else b""
-            except (BlockingIOError, InterruptedError):
-                continue
-            for signum in data:
-                if signum not in (signal.SIGTERM, signal.SIGINT):
-                    continue
-                if deadline is None:
-                    self.begin(signum)
-                    deadline = time.monotonic() + self.grace_s
-                else:
-                    self._exit(signum, f"signal {signum} again while stopping: exiting now")
-            if deadline is not None and not data and time.monotonic() >= deadline:
-                self._exit(self.signum or signal.SIGTERM,
-                           f"still stopping {self.grace_s:.1f} s after signal {self.signum} (the main thread is "
-                           f"at {_main_thread_at()}): exiting now")
-
-    @staticmethod
-    def _exit(signum: int, why: str) -> None:
-        log.error("%s", why)
-        for h in logging.getLogger().handlers:
-            with contextlib.suppress(Exception):
-                h.flush()
-        os._exit(128 + signum)
-
-
-def _main_thread_at(depth: int = 4) -> str:
-    """Where the main thread is: its innermost frames (file:line in function), callers after."""
-    frame = sys._current_frames().get(threading.main_thread().ident or -1)
-    where: list[str] = []
-    while frame is not None and len(where) < depth:
-        where.append(f"{frame.f_code.co_filename}:{frame.f_lineno} in {frame.f_code.co_name}")
-        frame = frame.f_back
-    return ", called from ".join(where) or "an unknown place"
 
 
 # Zenoh's runtimes in a car process (the ZENOH_RUNTIME environment variable, read when the first session

@@ -36,7 +36,7 @@ def bridge_run(connect: Sequence[str] = (DEV_ENDPOINT,), *, city_name: str = "me
 
         tls = files_for(pki, cert_name)
     stop = stop or threading.Event()
-    install_stop_handlers(stop.set)
+    install_stop_handlers(stop)
     with open_client(list(connect), connect_timeout_ms=int(connect_timeout_s * 1000), tls=tls) as session, \
             Ros2Bridge(session, city, clock=clock, cars_hz=cars_hz, ros_args=ros_args) as bridge:
         print(f"ROS 2 bridge on {', '.join(connect)} (map {city_name}; rviz2 -d {RVIZ_CONFIG})", flush=True)

@@ -16,6 +16,7 @@ from mf_helpers import Collector, open_client, wait_router_sees_subscriber
 from mainframe.config import MainframeConfig, MocapConfig, PosesConfig, ReplaySourceConfig
 from mainframe.recorder import Recorder
 from protocol.zenoh_v1 import KEY_ALL_POSES, Pose, encode, key_pose
+from udssc.stopping import MAINFRAME_STOP_GRACE_S, STOP_BACKSTOP_S
 
 CONFIGS = Path(__file__).resolve().parents[2] / "mainframe" / "configs"
 UDSSC = [sys.executable, "-c", "import sys; from udssc.cli import main; sys.exit(main())"]
@@ -33,7 +34,9 @@ def test_that_udssc_mainframe_runs_with_a_config_and_stops_on_sigterm(endpoint: 
         st = status_run([endpoint])  # a client gets its FleetStatus: the router serves
         assert st is not None and st.cars == ()
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(10) == 0
+        # a stuck stop ends at the grace with 128 + 15 and every thread's traceback on stderr
+        _, err = proc.communicate(timeout=MAINFRAME_STOP_GRACE_S + STOP_BACKSTOP_S + 30)
+        assert proc.returncode == 0, err[-6000:]
     finally:
         proc.kill()
 

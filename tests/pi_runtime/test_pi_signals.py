@@ -17,9 +17,9 @@ import zenoh
 from fake_firmware import FakeFirmware
 from test_pi_lap import CAR, free_port, write_config
 
-from pi_runtime.service import STOP_GRACE_S
 from protocol import zenoh_v1 as z
 from sim_harness.firmware import EmulatedFirmware
+from udssc.stopping import CAR_STOP_GRACE_S as STOP_GRACE_S
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -122,7 +122,7 @@ def test_that_a_car_whose_port_is_gone_stops_at_once_and_never_takes_a_reused_pt
 _STUCK = textwrap.dedent("""
     import logging, sys, threading
     sys.path.insert(0, {root!r})
-    from pi_runtime.service import StopSignals
+    from udssc.stopping import StopSignals
     logging.basicConfig(level="INFO")
     stop = threading.Event()
     StopSignals(stop).install()
