@@ -26,7 +26,7 @@ from collections.abc import Callable
 from typing import Any
 
 from mainframe.config import MainframeConfig
-from mainframe.core import MainframeCore, Output
+from mainframe.core import CarCommand, MainframeCore, Output
 from mainframe.poses import MocapStream
 from mainframe.recorder import Pacer, iter_recorded_poses
 from mainframe.router import open_router
@@ -54,6 +54,7 @@ from protocol.zenoh_v1 import (
     SimReady,
     car_id_from_key,
     encode,
+    key_fleet_cmd,
     key_observed,
     key_pose,
     key_queue,
@@ -356,7 +357,10 @@ class Mainframe:
 
     def _step(self, now: float) -> None:
         for msg in self.core.step(now):
-            self._put(_key_of(msg), msg)
+            if isinstance(msg, CarCommand):
+                self._put(key_fleet_cmd(msg.car_id), msg.command)
+            else:
+                self._put(_key_of(msg), msg)
 
     def _put(self, key: str, payload: Any) -> None:
         pub = self._pubs.get(key)

@@ -164,19 +164,21 @@ class CoordinatorConfig:
 class SafetyConfig:
     """What counts as a collision or a near miss: the cars' footprints, oriented
     ``car_length_m`` x ``car_width_m`` rectangles at their poses, overlapping, or closer than
-    ``near_miss_m`` apart (the simulation report's rules, :mod:`sim_harness.report`).
-
-    Centre distances (0.10 m a collision, 0.15 m a near miss, until 2026-12) counted a car driving
-    1 cm into the one ahead as no collision, and two cars passing on the city's two-way roads
-    (lanes 0.1524 m apart) as near misses. The footprint is the vehicle model's
+    ``near_miss_m`` apart (the simulation report's rules, :mod:`sim_harness.report`): footprints,
+    not centre distances, so a car driving 1 cm into the one ahead is a collision and two cars
+    passing on the city's two-way roads (lanes 0.1524 m apart) are not near misses. The footprint is the vehicle model's
     (``sim_harness/vehicle_model.toml``, body_length_m x body_width_m: a test keeps them equal)."""
 
     near_miss_m: float = 0.02
     clear_margin_m: float = 0.01  # an episode ends when the footprints are this much farther than near_miss_m
     car_length_m: float = 0.13
     car_width_m: float = 0.105
+    # the events that stop both cars concerned (a stop command to each, naming the other)
+    stop_cars_on: tuple[str, ...] = ("collision", "near_miss")
 
     def __post_init__(self) -> None:
+        _require(isinstance(self.stop_cars_on, tuple) and set(self.stop_cars_on) <= {"collision", "near_miss"},
+                 "safety.stop_cars_on", f"must list \"collision\" and/or \"near_miss\", got {self.stop_cars_on!r}")
         _finite_positive(self.near_miss_m, "safety.near_miss_m")
         _require(self.near_miss_m < 1, "safety.near_miss_m",
                  f"{self.near_miss_m} m between footprints: centimetres instead of metres?")

@@ -1,10 +1,11 @@
 """The coordinator of seed §III.B: unique identities (i, j) in FIFO order, nothing more.
 
 It never computes a merge time, a speed or an order of passage for a car: it watches poses,
-notices when a car enters a control zone, gives it the next place in that zone's FIFO queue
-and says whether its predecessor is on the same road (j = 1, L_i) or on the conflicting road
-(j = 2, C_i). The information sets Y_i travel car to car on ``udssc/v1/car/<id>/info`` through
-the router; the queue snapshot tells each car whose Y to read (its predecessor i − 1).
+notices when a car that shares its information set enters a control zone, gives it the next
+place in that zone's FIFO queue and says whether its predecessor is on the same road (j = 1,
+L_i) or on the conflicting road (j = 2, C_i). The information sets Y_i travel car to car on
+``udssc/v1/car/<id>/info`` through the router; the queue snapshot tells each car whose Y to
+read (its predecessor i − 1).
 
 Both classes here are pure (no I/O, time passed in) so the FIFO, uniqueness and tie-breaking
 rules can be property-tested.
@@ -126,6 +127,7 @@ class _Car:
     nearest_road: str | None = None
     station: dict[str, float] = field(default_factory=dict)  # last station per road (projection window)
     last_projection: tuple[str, float, float, float, float] | None = None  # road, x, y, yaw -> lateral
+    shares: bool = False  # it has published an information set: it takes part in the coordination
 
 
 class Coordinator:
@@ -168,7 +170,8 @@ class Coordinator:
 
     def set_info_road(self, car_id: str, road: str, route: str = "") -> bool:
         """The road (a car on a route: its approach) and route named by the car's InfoSet; an
-        unknown road or route is ignored (and counted)."""
+        unknown road or route is ignored (and counted). Either way the car shares (:meth:`note_sharing`)."""
+        self.note_sharing(car_id)
         if route:
             if not self.city.has_route(route):
                 self.rejected_roads += 1
@@ -182,6 +185,12 @@ class Coordinator:
             return False
         self._car(car_id).info_road = road
         return True
+
+    def note_sharing(self, car_id: str) -> None:
+        """The car has published an information set: it takes part in the coordination and gets
+        queue identities. A car that never shares (a human driver) gets none: the cars see it
+        through motion capture, and one queued behind it would wait for its t_m for good."""
+        self._car(car_id).shares = True
 
     def set_alive(self, car_id: str, alive: bool) -> list[str]:
         """Liveliness token appeared or vanished; a vanished car leaves every queue at once."""
@@ -269,7 +278,7 @@ class Coordinator:
             if car_id in q and zid not in inside and not any(
                     z.zone.id == zid and z.region == "approach" and z.p_m >= -margin for z in places):
                 exits[zid].append(car_id)
-        if self.config.require_liveliness and car_id not in self._alive:
+        if (self.config.require_liveliness and car_id not in self._alive) or not c.shares:
             return
         for zid, z in inside.items():
             if car_id not in self.queues[zid]:

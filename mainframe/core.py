@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 
 from mainframe.config import MainframeConfig
 from mainframe.coordinator import Coordinator
@@ -23,6 +24,7 @@ from mainframe.supervisor import Supervisor
 from protocol.citymap import CityMap
 from protocol.zenoh_v1 import (
     CarTelemetry,
+    FleetCommand,
     FleetStatus,
     InfoDigest,
     InfoSet,
@@ -32,7 +34,17 @@ from protocol.zenoh_v1 import (
     SafetyEvent,
 )
 
-Output = Pose | SafetyEvent | QueueSnapshot | FleetStatus | InfoDigest | Observed
+
+@dataclass(frozen=True)
+class CarCommand:
+    """A fleet command the mainframe sends to one car (on that car's fleet key): the safety stop of
+    the cars a collision or a near miss concerns."""
+
+    car_id: str
+    command: FleetCommand
+
+
+Output = Pose | SafetyEvent | QueueSnapshot | FleetStatus | InfoDigest | Observed | CarCommand
 
 # a car's information set is left out of the digest once this old (the cars forget it then too)
 DIGEST_FORGET_S = 30.0
@@ -54,6 +66,7 @@ class MainframeCore:
         self.mapper = MocapPoseMapper(config.poses.mocap, self.gates) if config.poses.source == "mocap" else None
         self.counters: Counter[str] = Counter()
         self._pending_poses: list[Pose] = []
+        self._stop_seq = 0
         self._changed: set[str] = set()
         self._latest: dict[str, Pose] = {}
         self._next_queue = 0.0
@@ -139,7 +152,9 @@ class MainframeCore:
         self.step_count += 1
         gate = self.gates.gate
         fresh = {c: (p.x_m, p.y_m, p.yaw_rad) for c, p in self._latest.items() if not gate(c).stale(now_s)}
-        out.extend(self.safety.step(now_s, fresh))
+        events = self.safety.step(now_s, fresh)
+        out.extend(events)
+        out.extend(self._safety_stops(now_s, events))
         measured = {c: m for c in fresh if (m := self.observer.state(c)) is not None}
         out.extend(self.supervisor.step(now_s, measured))
         if self.config.coordinator.observed_radius_m > 0:
@@ -154,6 +169,21 @@ class MainframeCore:
         out.extend(periodic)
         self.counters["queue_snapshots"] += snapshots + sum(isinstance(m, QueueSnapshot) for m in periodic)
         return out
+
+    def _safety_stops(self, now_s: float, events: Sequence[SafetyEvent]) -> list[CarCommand]:
+        """A stop for both cars of every event of a kind in ``safety.stop_cars_on``: cars that touched
+        or nearly did are not left to drive on as if nothing happened (an operator's start resumes
+        them). The rest of the fleet drives on: the cars behind see the stopped ones (their shields)."""
+        stops = []
+        for ev in events:
+            if ev.kind not in self.config.safety.stop_cars_on:
+                continue
+            for car, other in ((ev.car_a, ev.car_b), (ev.car_b, ev.car_a)):
+                why = f"{ev.kind.replace('_', ' ')} with {other} (mainframe safety stop)"
+                self._stop_seq += 1
+                stops.append(CarCommand(car, FleetCommand("stop", max(now_s, 0.0), why, "", self._stop_seq)))
+                self.counters["safety_stops"] += 1
+        return stops
 
     def _process_poses(self, now_s: float) -> list[Pose]:
         poses, self._pending_poses = self._pending_poses, []

@@ -287,6 +287,25 @@ class ShieldConfig:
 
 
 @dataclass(frozen=True)
+class DriverConfig:
+    """Who drives the car: the car's own stack (``automated``: it coordinates, shares its information
+    set, obeys its shield) or a model of a person (``human``, :mod:`pi_runtime.human`): it shares
+    nothing, takes no part in the zone protocol, follows the car it sees ahead (IDM with the
+    ``[idm]`` parameters) as it saw it ``reaction_s`` ago, and gives way at a merge only where its
+    approach is not the priority one (to a standing car for ``patience_s``)."""
+
+    kind: Literal["automated", "human"] = "automated"
+    reaction_s: float = 0.5  # a driver's perception-reaction time in traffic (0.5-1.5 s in the literature)
+    patience_s: float = 2.0  # how long it gives way to a car standing on the priority road
+
+    def __post_init__(self) -> None:
+        _req(math.isfinite(self.reaction_s) and 0 <= self.reaction_s <= 3, "driver.reaction_s",
+             f"must be in [0, 3] s, got {self.reaction_s}")
+        _req(math.isfinite(self.patience_s) and 0 <= self.patience_s <= 60, "driver.patience_s",
+             f"must be in [0, 60] s, got {self.patience_s}")
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     rate_hz: float = 50.0
     clock: Literal["wall", "sim"] = "wall"
@@ -405,6 +424,7 @@ class CarConfig:
     idm: IdmConfig = field(default_factory=IdmConfig)
     merging: MergingConfig = field(default_factory=MergingConfig)
     shield: ShieldConfig = field(default_factory=ShieldConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
     security: SecurityConfig = field(default_factory=SecurityConfig)
     # [controllers.<name>] tables: each controller's own parameters, as its Params dataclass

@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 
 from pi_runtime.config import CarConfig
 from pi_runtime.estimator import Estimate, PoseEstimator
+from pi_runtime.human import HumanDriver
 from pi_runtime.lane import LaneFieldParams, RouteLane, VirtualRobot, lane_follow
 from pi_runtime.merging import Longitudinal, MergeController, merge_params, stop_accel
 from pi_runtime.path import Path, has_left
@@ -133,6 +134,9 @@ class CarController:
         self.merge = MergeController(cfg.id, self.cmap, cfg.map.road, cfg.map.lane, self.params, path=self.path)
         self.shield = Shield(self.cmap, self.path, self.lane, self.bounds, cfg.shield, cfg.vehicle.length_m,
                              cfg.vehicle.width_m)
+        # a human-driven car: a driver model instead of the stack's decision; it shares nothing
+        self.driver = (HumanDriver(cfg.driver, self.params, self.shield, cfg.shield.lead_brake_mps2)
+                       if cfg.driver.kind == "human" else None)
         self.observed: z.Observed | None = None  # the newest measurement of the cars around
         self._shield_last_s = -math.inf  # when the shield last lowered the car's acceleration
         t = cfg.tracking
@@ -365,7 +369,11 @@ class CarController:
         s_est = self._station_of(est)
         pos_est = self.zone_at(s_est)  # once: merging and Y_i both use it
         others = self._fresh_infos(now_s)
-        if self.state == "running":
+        if self.state == "running" and self.driver is not None:
+            d, v = self._shield_place(est, s_est)
+            u = self.driver.accel(now_s, d, v, pos_est, self.observed.cars if self.observed is not None else ())
+            command = self._drive(dt, u, est)
+        elif self.state == "running":
             pos = self.zone_at(self.vr.s_m)
             if pos is not None and pos_est is not None and pos_est.zone.id != pos.zone.id:
                 pos_est = self._same_pass(pos, s_est)
@@ -373,18 +381,16 @@ class CarController:
             lc = self.merge.step(now_s, pos, self.vr.v_mps, _p(pos_est), est.v_mps, zone_queue,
                                  others, ref_t_s=now_s - dt, d_est_m=s_est)
             u = lc.u_mps2
-            u_safe = self._shield(now_s, est, s_est, u, pos_est)
+            u_safe = self._shield(now_s, est, s_est, u, pos_est, others)
             if u_safe < u:  # the shield overrides the plan: it brakes, the controller re-plans from there
                 u, lc = u_safe, Longitudinal(u_safe)
                 self.merge.interrupt()
             if lc.p_m is not None and pos is not None:
                 self.vr.set_state(max(lc.p_m - pos.p_m, 0.0), max(lc.v_mps or 0.0, 0.0))
+                self._u_ref = u
+                command = SetWheelSpeeds(*self._track(est))
             else:
-                if not self.route.closed:
-                    u = min(u, self._route_end_accel())
-                self.vr.step(dt, u, 0.0, max(self.bounds.v_max_mps, self.cfg.limits.v_srz_mps))
-            self._u_ref = u
-            command = SetWheelSpeeds(*self._track(est))
+                command = self._drive(dt, u, est)
         elif self.state == "stopping":
             self._u_ref = self.bounds.u_min_mps2
             self.vr.step(dt, self.bounds.u_min_mps2, 0.0)
@@ -415,20 +421,18 @@ class CarController:
 
     # ------------------------------------------------------------------ pieces of the tick
 
-    def _shield(self, now_s: float, est: Estimate, s_est: float, u_mps2: float, pos: ZonePos | None) -> float:
+    def _shield(self, now_s: float, est: Estimate, s_est: float, u_mps2: float, pos: ZonePos | None,
+                others: Mapping[str, z.InfoSet]) -> float:
         """The shield's limit on this tick's acceleration (pi_runtime.shield), from the car's place
-        (the virtual robot's when it is ahead: the car catches up with it) and the measurements."""
+        and the measurements; the cars whose information sets it holds, fresh and believed (a
+        silent car's kept copy is not news), are the coordinated ones."""
         obs = self.observed
         if obs is None:
             return u_mps2
-        d, v = self.vr.s_m, self.vr.v_mps
-        if est.initialized:
-            ahead = self.vr.s_m - s_est
-            if self.route.closed:
-                n = self.route.length_m
-                ahead = (ahead + n / 2) % n - n / 2
-            d, v = (self.vr.s_m if ahead > 0 else s_est), max(self.vr.v_mps, est.v_mps)
-        out = self.shield.limit(now_s, d, v, u_mps2, pos, obs.cars)
+        d, v = self._shield_place(est, s_est)
+        silent = self._silent_infos
+        coordinated = [c for c in others if c not in silent] if silent else others
+        out = self.shield.limit(now_s, d, v, u_mps2, pos, obs.cars, coordinated)
         if out.why:
             # one intervention: from the first tick it acts until it has let the car be for a while
             # (a car held at its limit is let go and held again tick after tick)
@@ -437,6 +441,26 @@ class CarController:
             self.counters["shield_ticks"] += 1
             self._shield_last_s = now_s
         return out.u_mps2
+
+    def _drive(self, dt: float, u: float, est: Estimate) -> SetWheelSpeeds:
+        """Move the virtual robot on at ``u`` (never past an open route's end) and track it."""
+        if not self.route.closed:
+            u = min(u, self._route_end_accel())
+        self.vr.step(dt, u, 0.0, max(self.bounds.v_max_mps, self.cfg.limits.v_srz_mps))
+        self._u_ref = u
+        return SetWheelSpeeds(*self._track(est))
+
+    def _shield_place(self, est: Estimate, s_est: float) -> tuple[float, float]:
+        """Where the car is and how fast, for what it must not hit: the virtual robot's place when
+        it is ahead of the estimate (the car catches up with it), the faster of the two speeds."""
+        d, v = self.vr.s_m, self.vr.v_mps
+        if est.initialized:
+            ahead = self.vr.s_m - s_est
+            if self.route.closed:
+                n = self.route.length_m
+                ahead = (ahead + n / 2) % n - n / 2
+            d, v = (self.vr.s_m if ahead > 0 else s_est), max(self.vr.v_mps, est.v_mps)
+        return d, v
 
     def zone_at(self, d_m: float) -> ZonePos | None:
         """The zone pass a route distance is in or approaching (:meth:`Path.zone_at`)."""
@@ -548,12 +572,15 @@ class CarController:
         delta plus what it can drive in one slow period; info_outside_hz elsewhere, and at once on
         every region change (``pos_est``: the estimate's place, as the tick computed it).
 
-        Why (issue 11): the car behind reads this Y for its rear-end monitor and its car following,
+        Why: the car behind reads this Y for its rear-end monitor and its car following,
         as a position (it does not extrapolate). At 1 Hz that position was up to a second old
         (0.2-0.3 m at road speed): a car in the merging zone braked behind one that had just left
         it, a car entered the control zone below v_min behind a queue, and a platoon started from
         rest at delta moved one car a second (each follower braked for a gap it had not seen open).
-        Far from the zone with nobody close behind, 1 Hz is enough (the coordinator needs it)."""
+        Far from the zone with nobody close behind, 1 Hz is enough (the coordinator needs it).
+        A human-driven car shares nothing."""
+        if self.driver is not None:
+            return None
         cfg = self.cfg
         full_rate_before_m = 2.0  # how far before the control zone the approach is at the control rate
         in_zone = pos_est is not None and (pos_est.region in ("control", "merge", "exit")

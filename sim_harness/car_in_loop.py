@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import json
 import math
 import os
@@ -43,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from mainframe.config import config_from_dict as mainframe_config_from_dict
-from mainframe.core import MainframeCore
+from mainframe.core import CarCommand, MainframeCore
 from pi_runtime.controller import CarController
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
@@ -52,7 +51,7 @@ from sim_harness.fast import FastCar, MemoryLink, tick_cars
 from sim_harness.firmware import EmulatedFirmware
 from sim_harness.merge import SUBSTEP_S, SimError, _attach_reference, _mainframe_config, _record, free_port, write_toml
 from sim_harness.report import CarTrace, build_report
-from sim_harness.scenario import Scenario, deep_merge, load_scenario
+from sim_harness.scenario import Scenario, load_scenario
 from sim_harness.stepper import FleetStepper
 from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
@@ -233,7 +232,7 @@ def _car_toml(sc: Scenario, car: ExternalCar, controller: str, endpoint: str, pr
         "service": {"clock": "wall", "controller": controller, "rate_hz": sc.control_hz, "profile_cpu": profile_cpu},
     }
     sc.car_config(car.car_id, **own)  # refuse a bad configuration here, not in the car process
-    return deep_merge(copy.deepcopy(sc.car), {"id": car.car_id, **own})
+    return sc.car_table(car.car_id, own)
 
 
 def run_car_in_loop(sc: Scenario, *, car_id: str, controller: str, out_dir: Path, duration_s: float,
@@ -406,6 +405,11 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], ext: ExternalCar, or
                     put(z.key_observed(msg.car_id), shift_times(msg, offset))
                 elif msg.car_id in by_id:
                     by_id[msg.car_id].inbox_observed.append(msg)
+            elif isinstance(msg, CarCommand):
+                if msg.car_id == ext.car_id:
+                    put(z.key_fleet_cmd(msg.car_id), shift_times(msg.command, offset))
+                elif msg.car_id in by_id:
+                    by_id[msg.car_id].inbox_fleet.append(msg.command)
         # the start: after settling, once the real car is up (fresh pose, firmware linked)
         fleet: tuple[z.FleetCommand, ...] = ()
         tel = inbox.last_telemetry

@@ -39,6 +39,9 @@ def _merge_parser() -> argparse.ArgumentParser:
                    help="distance between consecutive cars on each road (default: scenario; scaling runs)")
     p.add_argument("--lead-stations", type=float, nargs=2, metavar=("MAIN", "SECONDARY"),
                    help="station of the lead car on each road (default: scenario)")
+    p.add_argument("--human-driven", metavar="IDS",
+                   help="comma-separated cars driven by a model of a person: they share nothing and ignore the "
+                        "zone protocol (default: the scenario's human_driven)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault (repeatable, full engine): serial-errors,car=ID,rate=R | "
                         "mocap-loss,car=ID,at=T,for=D | kill-car,car=ID,at=T[,down=D] | kill-mainframe,at=T | "
@@ -77,6 +80,8 @@ def merge_main(argv: list[str]) -> int:
             sc = sc.with_spacing(args.spacing)
         if args.max_duration is not None:
             sc = dataclasses.replace(sc, max_duration_s=args.max_duration)
+        if args.human_driven is not None:
+            sc = dataclasses.replace(sc, human_driven=tuple(c for c in args.human_driven.split(",") if c))
         if args.lead_stations is not None:
             sc = dataclasses.replace(
                 sc, main=dataclasses.replace(sc.main, lead_station_m=args.lead_stations[0], stations_m=None),

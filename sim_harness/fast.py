@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from mainframe.config import config_from_dict as mainframe_config_from_dict
-from mainframe.core import MainframeCore
+from mainframe.core import CarCommand, MainframeCore
 from mainframe.supervisor import EVENT_KINDS as SUPERVISOR_EVENTS
 from mainframe.supervisor import event_record
 from pi_runtime.config import CarConfig
@@ -199,6 +199,7 @@ class FastCar:
     last_station: float = 0.0
     inbox_poses: list[z.Pose] = field(default_factory=list)
     inbox_observed: list[z.Observed] = field(default_factory=list)
+    inbox_fleet: list[z.FleetCommand] = field(default_factory=list)  # the mainframe's commands to this car
     published: list[z.InfoSet] = field(default_factory=list)
     last_ping_t: float = -1e9
 
@@ -248,6 +249,7 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
     for c in cars:
         _attach_reference(c, c.published)  # type: ignore[arg-type]
         c.trace.car_counters = car_counters(c.controller.telemetry(result["t_end"]).counters)
+        c.trace.stop_reason = c.controller.stop_reason
     return build_report(
         controller=controller, seed=sc.seed, firmware="emulator", params=sc.report_params(),
         traces=[c.trace for c in cars], city=city,
@@ -279,7 +281,8 @@ def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSe
                                   link.fw_version)
         if target_ms > 0 and not fresh and c.controller.state != "fault":
             link.send(c.controller.fault(f"firmware time did not reach {target_ms} ms"))
-        inputs = _car_inputs(t, status, c.inbox_poses, infos, queues, fleet, digests, c.inbox_observed)
+        own = (*fleet, *c.inbox_fleet) if c.inbox_fleet else fleet
+        inputs = _car_inputs(t, status, c.inbox_poses, infos, queues, own, digests, c.inbox_observed)
         if cpu is None:
             out = c.controller.tick(inputs)
         else:
@@ -288,6 +291,7 @@ def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSe
             cpu["controller_s"] = cpu.get("controller_s", 0.0) + time.thread_time() - c0
         c.inbox_poses = []
         c.inbox_observed = []
+        c.inbox_fleet = []
         if connected:
             if out.command is not None:
                 link.send(out.command)
@@ -365,6 +369,10 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
                 target = by_id.get(msg.car_id)
                 if target is not None:
                     target.inbox_observed.append(msg)
+            elif isinstance(msg, CarCommand):
+                target = by_id.get(msg.car_id)
+                if target is not None:
+                    target.inbox_fleet.append(msg.command)
             elif isinstance(msg, z.SafetyEvent) and msg.kind in SUPERVISOR_EVENTS:
                 supervisor.append(event_record(msg))
         fleet = (z.FleetCommand("start", t, "scenario start", sc.name),) if step == start_step else ()

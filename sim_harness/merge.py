@@ -15,7 +15,6 @@ A step proceeds only when its inputs have arrived, so a seed fixes the whole run
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
@@ -50,7 +49,7 @@ from sim_harness.report import (
     first_entry_m,
     zones_goal_m,
 )
-from sim_harness.scenario import Placement, Scenario, deep_merge
+from sim_harness.scenario import Placement, Scenario
 from sim_harness.vehicle_model import load_vehicle_model
 from sim_harness.world import Battery, BatteryParams, Body, MocapParams, VirtualMocap
 
@@ -315,8 +314,9 @@ def _car_config(sc: Scenario, car: SimCar, controller: str, endpoint: str, pki: 
     f = _tls_of(pki, car.car_id)
     if f is not None:
         own["security"] = {"ca": f.ca, "cert": f.cert, "key": f.key}
+    table = sc.car_table(car.car_id, own)
     sc.car_config(car.car_id, **own)  # fail here, with the key, rather than in a car process
-    return deep_merge(copy.deepcopy(sc.car), {"id": car.car_id, **own})
+    return table
 
 
 def _mainframe_config(sc: Scenario, endpoint: str, car_roads: dict[str, str], pki: Path | None = None) -> dict:
@@ -508,6 +508,7 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
         _attach_reference(c, infos.take(c.car_id))
         tel = telemetry.latest.get(c.car_id)  # (its last telemetry: at most a telemetry period old)
         c.trace.car_counters = car_counters(tel.counters if tel is not None else {})
+        c.trace.stop_reason = tel.stop_reason if tel is not None else "no telemetry"
     report = build_report(
         controller=controller, seed=sc.seed, firmware=firmware, params=sc.report_params(),
         traces=[c.trace for c in cars], city=city, realtime_factor=result["t_end"] / max(result["loop_wall_s"], 1e-9),

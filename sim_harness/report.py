@@ -110,6 +110,7 @@ class CarTrace:
     left_s: float | None = None  # when it left the table at the end of its open route (samples from then on
     # are not in the world: no collisions, conflicts or gaps)
     car_counters: dict[str, int] = field(default_factory=dict)  # what the car counted (CAR_COUNTERS)
+    stop_reason: str = ""  # why the car was not driving when the run ended ("" : it was)
 
 
 def _crossing(t: np.ndarray, p: np.ndarray, level: float) -> float | None:
@@ -764,6 +765,7 @@ def build_report(*, controller: str, seed: int, firmware: str, params: dict, tra
             "reference": reference, "measured": measured,
             "soc": _soc_series(r.trace),
             **{name: r.trace.car_counters.get(name, 0) for name in CAR_COUNTERS},
+            "stop_reason": r.trace.stop_reason,
         })
     report = {
         "schema": REPORT_SCHEMA,

@@ -185,6 +185,7 @@ class Scenario:
     car: dict[str, Any] = field(default_factory=dict)  # CarConfig sections applied to every car
     controller: str = "optimal"  # the controller plugin run when the command line names none
     groups: tuple[RouteGroup, ...] = ()  # [[group]] tables: cars on routes
+    human_driven: tuple[str, ...] = ()  # cars driven by a model of a person ([driver] kind = "human")
 
     def city(self) -> CityMap:
         """The scenario's map (loaded once per Scenario: a city map's checks take tens of ms)."""
@@ -195,15 +196,23 @@ class Scenario:
         return load_map(self.map_name)
 
     def car_config(self, car_id: str = "m1", **overrides: Any) -> CarConfig:
-        """The validated configuration of one car: the scenario's ``[car]``, the car's ``[map]`` from
-        its placement (a car of the scenario: its road or route, start, lane), then ``overrides``."""
-        placement = self.placement_of(car_id)
-        place = {} if placement is None else {"map": placement.map_section(self.map_name)}
-        return self._config(car_id, deep_merge(place, overrides))
+        """The validated configuration of one car (:meth:`car_table`)."""
+        return self._config(self.car_table(car_id, overrides))
 
-    def _config(self, car_id: str, overrides: dict[str, Any]) -> CarConfig:
-        data = deep_merge(copy.deepcopy(self.car), overrides)
+    def car_table(self, car_id: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+        """One car's configuration as TOML tables: the scenario's ``[car]``, the car's ``[map]`` from
+        its placement (a car of the scenario: its road or route, start, lane) and its ``[driver]``
+        (human-driven or not), then ``overrides``."""
+        placement = self.placement_of(car_id)
+        own: dict[str, Any] = {} if placement is None else {"map": placement.map_section(self.map_name)}
+        if car_id in self.human_driven:
+            own["driver"] = {"kind": "human"}
+        data = deep_merge(deep_merge(copy.deepcopy(self.car), own), overrides or {})
         data["id"] = car_id
+        return data
+
+    @staticmethod
+    def _config(data: dict[str, Any]) -> CarConfig:
         try:
             return config_from_dict(data)
         except ConfigError as exc:
@@ -211,7 +220,7 @@ class Scenario:
 
     @property
     def limits(self) -> LimitsConfig:
-        return self._config("m1", {}).limits  # the same for every car (no placement needed)
+        return self._config({**copy.deepcopy(self.car), "id": "m1"}).limits  # the same for every car
 
     def placement_of(self, car_id: str) -> Placement | None:
         """The car's placement, None if the scenario has no such car."""
@@ -302,6 +311,10 @@ class Scenario:
                                     f"= {lim.delta_m} m")
         self._check_groups(city, lim.delta_m)
         self._check_no_overlap(city)
+        ids = {p.car_id for p in self.car_placements()}
+        unknown = [c for c in self.human_driven if c not in ids]
+        if unknown:
+            raise ScenarioError(f"human_driven: no car {unknown[0]!r} in the scenario (cars: {', '.join(sorted(ids))})")
 
     def _check_groups(self, city: CityMap, delta_m: float) -> None:
         """The [[group]] tables against the map: known routes, distances on them, spacing, unique ids."""
@@ -401,6 +414,8 @@ class Scenario:
                 del out[road]
         if self.groups:
             out["group"] = [g.to_toml_dict() for g in self.groups]
+        if self.human_driven:
+            out["human_driven"] = list(self.human_driven)
         return out
 
 
@@ -452,7 +467,7 @@ def scenario_from_dict(d: dict[str, Any], where: Path | str = "scenario") -> Sce
             mocap_rate_hz=float(mocap["rate_hz"]), mocap_noise_pos_m=float(mocap["noise_pos_m"]),
             mocap_noise_yaw_rad=math.radians(float(mocap["noise_yaw_deg"])),
             mocap_latency_s=float(mocap["latency_s"]), controller=str(d.get("controller", "optimal")),
-            groups=_route_groups(d.get("group", []), where),
+            groups=_route_groups(d.get("group", []), where), human_driven=_car_ids(d.get("human_driven", []), where),
         )
     except KeyError as exc:
         raise ScenarioError(f"{where}: missing key {exc}") from None
@@ -462,6 +477,12 @@ def scenario_from_dict(d: dict[str, Any], where: Path | str = "scenario") -> Sce
         raise ScenarioError(f"{where}: {exc}") from None
     sc.validate()
     return sc
+
+
+def _car_ids(raw: Any, where: Path) -> tuple[str, ...]:
+    if not isinstance(raw, list) or not all(isinstance(c, str) for c in raw):
+        raise ScenarioError(f"{where}: human_driven must be a list of car ids")
+    return tuple(raw)
 
 
 def _route_groups(raw: Any, where: Path) -> tuple[RouteGroup, ...]:

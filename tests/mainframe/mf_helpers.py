@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import socket
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -88,3 +89,20 @@ def zone_pose(car: str, road: str, p: float, t: float) -> Pose:
     assert entry is not None
     pt = CITY.road(road).point_at(entry.merge_start_m - ZONE.control_length_m + p)
     return Pose(car, t, pt.x_m, pt.y_m, math.atan2(math.sin(pt.heading_rad), math.cos(pt.heading_rad)))
+
+
+def share_info(session: Any, mainframe: Any, car_id: str, road: str, timeout_s: float = 5.0) -> bool:
+    """Publish an information set of ``car_id`` on ``road`` (a car that shares takes part in the
+    coordination: only such a car gets queue identities) and wait until the mainframe has it."""
+    from protocol.zenoh_v1 import InfoSet, encode, key_info
+
+    info = InfoSet(car_id, 0.0, road, 0, CITY.merging_zones[0].id, "approach", -1.0, 0.0, 0, 0, 0.0, 0.0, 0.0, True)
+    pause = threading.Event()  # never set: paces the retries
+    coordinator = mainframe.core.coordinator
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        session.put(key_info(car_id), encode(info))
+        if coordinator.road_of(car_id) == road:
+            return True
+        pause.wait(0.05)
+    return coordinator.road_of(car_id) == road

@@ -30,6 +30,7 @@ def make(**kw: object) -> Coordinator:
 
 def drive(c: Coordinator, t: float, cars: dict[str, tuple[str, float]]) -> list[str]:
     for car, (road, p) in cars.items():
+        c.note_sharing(car)  # every car here publishes its information set
         c.update_pose(car, *at(road, p))
     return c.step(t)
 
@@ -146,3 +147,19 @@ def test_that_a_car_on_a_route_joins_each_zone_it_passes_under_its_approach() ->
         c.step(3.0 + d)
     assert "w" not in c.queues["x"] and "w" in c.queues["o_w_in"]
     assert not c.set_info_road("w", "st_e", "no-such-route") and c.rejected_roads == 1
+
+
+def test_that_a_car_that_never_shares_gets_no_identity() -> None:
+    """A human-driven car (no information set) is seen, never queued: a car queued behind it would
+    wait for its t_m for good; the cars see it through motion capture."""
+    c = make(require_liveliness=False)
+    c.update_pose("h1", *at("main", 0.02))
+    c.note_sharing("m1")
+    c.update_pose("m1", *at("secondary", 0.05))
+    assert c.step(0.1) == [ZONE.id]
+    assert [e.car_id for e in c.queues[ZONE.id].entries()] == ["m1"]
+    c.set_info_road("h1", "main")  # its first information set: from now on it takes part
+    c.update_pose("h1", *at("main", 0.03))
+    c.update_pose("m1", *at("secondary", 0.06))
+    c.step(0.2)
+    assert [e.car_id for e in c.queues[ZONE.id].entries()] == ["m1", "h1"]

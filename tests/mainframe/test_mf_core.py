@@ -7,7 +7,7 @@ import math
 import random
 
 from mainframe.config import config_from_dict
-from mainframe.core import MainframeCore, _stamped
+from mainframe.core import CarCommand, MainframeCore, _stamped
 from protocol.citymap import load_map
 from protocol.zenoh_v1 import Pose
 
@@ -65,3 +65,40 @@ def test_that_a_steps_captures_handed_over_at_once_publish_what_each_body_publis
         assert a.step(t) == b.step(t)
     assert a.counters == b.counters
     assert a.counters["poses_flagged"] > 0 and a.counters["poses_in"] == 2 * 2 * 59
+
+
+def _core_with(**safety: object) -> MainframeCore:
+    cfg = config_from_dict({"map": "merge", "clock": "sim", "router": {"listen": ["tcp/127.0.0.1:0"]},
+                            "poses": {"source": "sim"}, "safety": safety,
+                            "coordinator": {"seed": 1, "roads": {"m1": "main", "m2": "main"}}})
+    return MainframeCore(cfg, load_map("merge"))
+
+
+def _commands_while_m2_drives_into_m1(core: MainframeCore) -> list[CarCommand]:
+    out: list[CarCommand] = []
+    for step in range(1, 40):
+        t = round(step * 0.02, 9)
+        core.on_pose(Pose("m1", t - 0.005, 1.0, 0.1, 0.0, t_publish_s=t))
+        core.on_pose(Pose("m2", t - 0.005, 0.7 + 0.01 * step, 0.1, 0.0, t_publish_s=t))  # 1 cm a step
+        out.extend(m for m in core.step(t) if isinstance(m, CarCommand))
+    return out
+
+
+def test_that_a_collision_and_a_near_miss_stop_both_cars_naming_the_other() -> None:
+    got = _commands_while_m2_drives_into_m1(_core_with())
+    by_car: dict[str, list[str]] = {}
+    for c in got:
+        assert c.command.cmd == "stop"
+        by_car.setdefault(c.car_id, []).append(c.command.reason)
+    # one episode: the near miss, then the collision, each stopping both cars once
+    assert by_car == {"m1": ["near miss with m2 (mainframe safety stop)", "collision with m2 (mainframe safety stop)"],
+                      "m2": ["near miss with m1 (mainframe safety stop)", "collision with m1 (mainframe safety stop)"]}
+    assert len({c.command.seq for c in got}) == len(got)  # each its own command
+
+
+def test_that_the_stops_follow_the_configured_events_only() -> None:
+    only = _commands_while_m2_drives_into_m1(_core_with(stop_cars_on=["collision"]))
+    assert {c.command.reason.split(" with ")[0] for c in only} == {"collision"} and len(only) == 2
+    core = _core_with(stop_cars_on=[])
+    assert _commands_while_m2_drives_into_m1(core) == [] and core.counters["safety_stops"] == 0
+    assert any(e.kind == "collision" for e in core.safety.events)  # still seen and reported

@@ -11,7 +11,7 @@ import time
 from dataclasses import replace
 
 import pytest
-from mf_helpers import ZONE, Collector, open_client, wait_matching, wait_router_sees_subscriber, zone_pose
+from mf_helpers import ZONE, Collector, open_client, share_info, wait_matching, wait_router_sees_subscriber, zone_pose
 
 from mainframe.config import MainframeConfig, PosesConfig, RouterConfig
 from protocol.zenoh_v1 import QueueSnapshot, encode, key_queue, key_sim_pose_input
@@ -46,6 +46,7 @@ def test_that_a_dead_car_leaves_the_queue_within_the_lease(start_mainframe, endp
             assert wait_router_sees_subscriber(mf.session, key_queue(ZONE.id))
             pub = world.declare_publisher(key_sim_pose_input("k1"))
             assert wait_matching(pub)
+            assert share_info(world, mf, "k1", "main")
             deadline = time.monotonic() + 5
             while time.monotonic() < deadline and not snaps.wait_for(
                     lambda s: bool(s) and any(e.car_id == "k1" for e in s[-1].entries), 0.05):

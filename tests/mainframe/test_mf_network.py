@@ -8,7 +8,16 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from mf_helpers import ZONE, Collector, free_port, open_client, wait_matching, wait_router_sees_subscriber, zone_pose
+from mf_helpers import (
+    ZONE,
+    Collector,
+    free_port,
+    open_client,
+    share_info,
+    wait_matching,
+    wait_router_sees_subscriber,
+    zone_pose,
+)
 
 from mainframe.cli import estop_main
 from mainframe.cli import main as mainframe_main
@@ -100,11 +109,12 @@ def test_that_a_malformed_payload_is_rejected_and_counted_and_the_router_keeps_s
 
 
 def test_that_queue_snapshots_come_on_change_and_at_10_hz_at_least(start_mainframe, endpoint):
-    start_mainframe(MainframeConfig(poses=PosesConfig(source="sim")))
+    mf = start_mainframe(MainframeConfig(poses=PosesConfig(source="sim")))
     with open_client(endpoint) as c:
         snaps = Collector(QueueSnapshot)
         c.declare_subscriber(key_queue(ZONE.id), snaps)
         assert snaps.wait_for(lambda s: len(s) >= 1)  # periodic ones flow: our subscription is in place
+        assert share_info(c, mf, "m1", "main")
         token = c.liveliness().declare_token(key_liveliness("m1"))
         pub = c.declare_publisher(key_sim_pose_input("m1"))
         assert wait_matching(pub)
@@ -162,6 +172,7 @@ def test_that_in_lockstep_poses_and_queues_precede_sim_ready(start_mainframe, en
         frames = world.declare_publisher(KEY_SIM_MOCAP)
         assert all(wait_matching(p) for p in (clock, frames, *mocap.values()))
         assert wait_router_sees_subscriber(mf.session, key_pose("m1"))  # what the mainframe publishes reaches us
+        assert share_info(world, mf, "m1", "main") and share_info(world, mf, "s1", "secondary")
         dt = 0.05
         for k in range(6):
             t = 10.0 + k * dt

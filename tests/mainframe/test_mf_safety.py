@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from mainframe.config import ConfigError, SafetyConfig
+from mainframe.config import ConfigError, SafetyConfig, config_from_dict
 from mainframe.safety import SafetyMonitor
 from protocol.footprint import separation_m
 
@@ -123,3 +123,8 @@ def test_that_the_close_pairs_are_those_of_the_full_distance_matrix() -> None:
                     want[(ids[a], ids[b])] = d
         got = _close_pairs(ids, positions, 0.17)
         assert list(got.items()) == list(want.items())
+
+
+def test_that_stop_cars_on_names_only_events_the_monitor_reports() -> None:
+    with pytest.raises(ConfigError, match=r"safety\.stop_cars_on"):
+        config_from_dict({"safety": {"stop_cars_on": ["collision", "crash"]}})

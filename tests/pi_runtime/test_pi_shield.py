@@ -1,6 +1,7 @@
 """The safety shield (pi_runtime.shield, docs/safety.md): from motion capture alone, whatever the car
 ahead does and whatever the controller commands, the car keeps the ability to stop behind it, and
-it does not drive into a conflict area where a car has stalled."""
+it does not drive into a conflict area where a car has stalled, or where a car that shares nothing
+is or will be."""
 
 from __future__ import annotations
 
@@ -104,10 +105,61 @@ def test_that_a_car_stalled_in_the_conflict_area_stops_the_car_before_it_and_a_m
         assert separation_m((p.x_m, p.y_m, p.heading_rad), (stalled.x_m, stalled.y_m, stalled.yaw_rad),
                             LENGTH, WIDTH) > 0.02
     assert v == 0.0 and interventions > 0 and s < zone.entry_for("main").merge_start_m
-    # the same car moving through at road speed is the coordination's business: no intervention
+    # the same car moving through at road speed, taking part in the coordination, is the
+    # coordination's business: no intervention
     moving = observed("s1", "secondary", sec.merge_start_m + 0.05, 0.3, 0.0)
     pos = road_place(CMAP, "main", 1.2)
-    assert shield.limit(0.0, 1.2, 0.3, 0.3, pos, [moving]).why == ""
+    assert shield.limit(0.0, 1.2, 0.3, 0.3, pos, [moving], coordinated={"s1"}).why == ""
+
+
+def _drive_main_toward(other: ObservedCar, coordinated: set[str], *, gives_way: bool = False,
+                       ) -> tuple[float, float, int, bool]:
+    """The main road's car from its control-zone entry at full throttle through the shield, the other
+    car driving on at its measured speed along the secondary road; (closest footprints, the main
+    car's last station, interventions, whether the other car was into the merging zone first)."""
+    zone = CMAP.merging_zones[0]
+    main_in, other_in = zone.entry_for("main").merge_start_m, zone.entry_for("secondary").merge_start_m
+    first: str | None = None
+    shield = shield_on("main")
+    sec = CMAP.road("secondary")
+    s_o = sec.project(other.x_m, other.y_m, other.yaw_rad).station_m
+    s, v, t = 0.5, 0.2, 0.0
+    closest, interventions = math.inf, 0
+    while t < 12.0:
+        o = observed(other.car_id, "secondary", s_o, other.v_mps, t)
+        out = shield.limit(t, s, v, BOUNDS.u_max_mps2, road_place(CMAP, "main", s), [o], coordinated,
+                           gives_way=gives_way)
+        interventions += bool(out.why)
+        v_next = min(max(v + out.u_mps2 * DT, 0.0), BOUNDS.v_max_mps)
+        s += 0.5 * (v + v_next) * DT
+        v, t = v_next, t + DT
+        s_o += other.v_mps * DT
+        if first is None and (s >= main_in or s_o >= other_in):
+            first = "other" if s_o >= other_in else "main"
+        p = CMAP.road("main").point_at(s)
+        closest = min(closest, separation_m((p.x_m, p.y_m, p.heading_rad), (o.x_m, o.y_m, o.yaw_rad), LENGTH, WIDTH))
+    return closest, s, interventions, first == "other"
+
+
+def test_that_a_car_sharing_nothing_coming_to_the_conflict_area_is_let_through_first() -> None:
+    """A car of the secondary road that shares nothing (a human driver) comes at 0.2 m/s and will not
+    yield: the main road's car, commanded full throttle, waits for it before the area; the same car
+    taking part in the coordination is left to the coordination (the main car goes first)."""
+    sec = CMAP.merging_zones[0].entry_for("secondary")
+    coming = observed("h1", "secondary", sec.merge_start_m - 0.7, 0.2, 0.0)
+    closest, _, interventions, it_first = _drive_main_toward(coming, set())
+    assert closest > 0.02 and interventions >= 1 and it_first
+    _, _, _, it_first_coordinated = _drive_main_toward(coming, {"h1"})
+    assert not it_first_coordinated
+
+
+def test_that_a_car_sharing_nothing_standing_before_the_area_is_taken_to_wait_unless_this_car_gives_way() -> None:
+    sec = CMAP.merging_zones[0].entry_for("secondary")
+    standing = observed("h1", "secondary", sec.merge_start_m - 0.3, 0.0, 0.0)
+    _, s, interventions, _ = _drive_main_toward(standing, set())
+    assert interventions == 0 and s > CMAP.merging_zones[0].entry_for("main").merge_start_m + 0.5  # it went
+    _, s_yielding, held, _ = _drive_main_toward(standing, set(), gives_way=True)  # a driver at a yield sign
+    assert held >= 1 and s_yielding < CMAP.merging_zones[0].entry_for("main").merge_start_m
 
 
 def test_that_the_shield_keeps_out_of_what_it_does_not_see() -> None:

@@ -82,3 +82,4 @@ def test_that_no_plugin_can_make_its_car_collide_or_crash_the_run(tmp_path: Path
     total = {k: sum(v[k] for v in cars) for k in ("plugin_errors", "plugin_overruns", "fallbacks")}
     assert total["plugin_errors"] >= 5 and total["plugin_overruns"] >= 1 and total["fallbacks"] >= 6, total
     assert report["all_merged"], [(v["id"], v["tf"]) for v in cars]  # the fallback brought every car through
+

@@ -36,7 +36,8 @@ def test_that_a_duration_longer_than_the_give_up_time_is_run_to_its_end(tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("controller", "seed"), [("optimal", 1), ("optimal", 2), ("optimal", 3)])
+# (seed 1, the demo's own, runs in the full stack in test_merge_e2e; two more seeds here)
+@pytest.mark.parametrize(("controller", "seed"), [("optimal", 2), ("optimal", 3)])
 def test_that_both_engines_agree_on_the_demo_scenario(tmp_path: Path, controller: str, seed: int) -> None:
     sc = dataclasses.replace(load_scenario("merge"), seed=seed)
     full = run_scenario(sc, controller=controller, engine="full", out_dir=tmp_path / "full", record=False)

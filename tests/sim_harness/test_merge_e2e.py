@@ -16,15 +16,25 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def compare(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, dict]:
+def full_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """The ten-car run of the full stack (the reference engine), recorded."""
     out = tmp_path_factory.mktemp("merge")
-    assert merge_main(["--compare", "--out", str(out), "--no-progress"]) == 0
-    return out, json.loads((out / "report-optimal.json").read_text()), json.loads(
+    assert merge_main(["--out", str(out), "--no-progress"]) == 0
+    return out, json.loads((out / "report.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def compare(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict]:
+    """``--compare``: baseline and optimal with the same seed (the fast engine: the controllers are
+    compared here; that the engines agree is test_engines')."""
+    out = tmp_path_factory.mktemp("compare")
+    assert merge_main(["--compare", "--engine", "fast", "--out", str(out), "--no-progress"]) == 0
+    return json.loads((out / "report-optimal.json").read_text()), json.loads(
         (out / "report-baseline.json").read_text())
 
 
-def test_that_the_optimal_controller_merges_all_ten_cars_safely(compare) -> None:
-    _, opt, _ = compare
+def test_that_the_optimal_controller_merges_all_ten_cars_safely(full_run) -> None:
+    _, opt = full_run
     assert opt["schema"] == "udssc.merge.report/1" and opt["controller"] == "optimal"
     assert len(opt["vehicles"]) == 10
     assert sorted(v["road"] for v in opt["vehicles"]) == ["main"] * 5 + ["secondary"] * 5
@@ -47,7 +57,7 @@ def test_that_the_optimal_controller_merges_all_ten_cars_safely(compare) -> None
 
 
 def test_that_the_optimal_controller_beats_the_baseline(compare) -> None:
-    _, opt, base = compare
+    opt, base = compare
     assert base["all_merged"] and base["collisions"] == 0
     saving = 1 - opt["merge_completion_s"] / base["merge_completion_s"]
     assert saving >= 0.15  # the seed measured 18.7 % on real cars
@@ -55,11 +65,11 @@ def test_that_the_optimal_controller_beats_the_baseline(compare) -> None:
     assert opt["seed"] == base["seed"]
 
 
-def test_that_the_run_leaves_figures_and_a_readable_recording(compare) -> None:
-    out, opt, _ = compare
+def test_that_the_run_leaves_figures_and_a_readable_recording(full_run) -> None:
+    out, opt = full_run
     for name in ("trajectories.png", "soc.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    with (out / "run-optimal.mcap").open("rb") as f:
+    with (out / "run.mcap").open("rb") as f:
         topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
     assert "udssc/v1/pose/m1" in topics and "udssc/v1/coord/merge1/queue" in topics
     assert "udssc/v1/car/s5/info" in topics
