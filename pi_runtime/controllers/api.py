@@ -18,9 +18,14 @@ brake for, it calls::
 * the :class:`Decision`: an acceleration, or an exact (p, v) reference, plus the fields it shares
   in Y_i (:class:`Share`).
 
-Why the monitors stay outside: they are what makes a wrong plan harmless. The car clamps an
-acceleration to [u_min, u_max], brakes at u_min on a command that is not finite or jumps the
-reference ahead, and calls :meth:`ZoneController.interrupt` whenever it overrode the plan.
+Why the monitors stay outside: they are what makes a wrong plan harmless. Every call into the
+plugin is guarded (:mod:`pi_runtime.sandbox`): an exception, a call over its CPU budget, or an
+output that is not finite or outside [u_min, u_max] hands the rest of the pass to the built-in
+``baseline``. The car brakes at u_min on a reference that jumps ahead of what it can drive, and
+calls :meth:`ZoneController.interrupt` whenever it overrode the plan.
+
+The author's guide is ``docs/controllers.md``; :mod:`pi_runtime.controllers.testing` makes the
+context of one decision from a few numbers, to test a plugin without an engine.
 """
 
 from __future__ import annotations

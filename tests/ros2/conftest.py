@@ -5,7 +5,6 @@ cannot be imported; ``make test`` installs them), a plain rclpy node in its own 
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -19,7 +18,7 @@ pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs not built (python -m mainfr
 pytest.importorskip("mcap_ros2", reason="mcap-ros2-support of the ros2 extra is not installed")
 
 sys.path.insert(0, str(Path(__file__).parent))  # ros2_helpers, next to this file (tests/ is not a package)
-from ros2_helpers import RosProbe, free_port, wait_port
+from ros2_helpers import RosProbe, free_port, stop_process, wait_port
 
 
 @pytest.fixture
@@ -27,16 +26,6 @@ def probe() -> Iterator[RosProbe]:
     p = RosProbe()
     yield p
     p.close()
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +50,7 @@ def sim_with_bridge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[s
         yield {"endpoint": endpoint, "out": out, "sim": sim, "bridge": bridge}
     finally:
         for p in reversed(procs):
-            _stop(p)
+            stop_process(p)
         sim_log.close()
 
 
