@@ -89,8 +89,8 @@ SEED_SAVING = 0.187  # the seed's measured travel-time saving on real cars (16.5
 MAX_ATTEMPTS = 1000  # re-draws of one scenario before the ranges are declared unsatisfiable
 # the per-car counters of the report (sim_harness/report.py CAR_COUNTERS) a row sums over the run's cars
 PLUGIN_COUNTERS = ("plugin_errors", "plugin_overruns", "fallbacks", "share_corrected", "shield_interventions")
-COLUMNS = ("run", "controller", "cars", "cars_main", "cars_secondary", "spacing_m", "jitter_m", "v_cruise_mps",
-           "v_srz_mps", "seed", "merge_completion_s", "saving", "sum_u2", "battery_mAh", "collisions",
+COLUMNS = ("run", "controller", "cars", "cars_main", "cars_secondary", "human_driven", "spacing_m", "jitter_m",
+           "v_cruise_mps", "v_srz_mps", "seed", "merge_completion_s", "saving", "sum_u2", "battery_mAh", "collisions",
            "near_misses", "lateral_conflicts", "min_rear_gap_m", "delta_m", "min_lane_gap_m", "stalls",
            "bound_violations", "zone_throughput_cps", "zone_throughput_bound_cps", "all_merged",
            *PLUGIN_COUNTERS, "wall_s", "error")
@@ -128,13 +128,14 @@ class Ranges:
     duration_min_s: float
     duration_factor: float
     duration_per_car_s: float
+    human_driven: tuple[int, int] = (0, 0)  # cars of a scenario driven by a model of a person
 
     def to_toml_dict(self) -> dict[str, Any]:
         """The ranges as a TOML document (:func:`ranges_from_dict` reads it back)."""
         return {"schema": SWEEP_SCHEMA, "base": self.base, "master_seed": self.master_seed, "runs": self.runs,
                 "controllers": list(self.controllers),
                 "cars": {"total": list(self.cars_total), "main_min": self.main_min,
-                         "secondary_min": self.secondary_min},
+                         "secondary_min": self.secondary_min, "human_driven": list(self.human_driven)},
                 "placement": {"spacing_m": list(self.spacing_m), "jitter_m": list(self.jitter_m),
                               "lead_gap_m": list(self.lead_gap_m)},
                 "limits": {"v_cruise_mps": list(self.v_cruise_mps), "v_srz_mps": list(self.v_srz_mps)},
@@ -199,7 +200,8 @@ def ranges_from_dict(d: dict[str, Any], where: str = "ranges") -> Ranges:
     if spacing[1] <= 0:
         raise SweepError(f"{where}.placement.spacing_m must reach above 0, got {list(spacing)}")
     dur = d["duration"]
-    return Ranges(
+    human = _range(cars, "human_driven", f"{where}.cars", integer=True) if "human_driven" in cars else (0, 0)
+    return Ranges(human_driven=human,
         base=base, master_seed=d["master_seed"], runs=d["runs"], controllers=tuple(controllers),
         cars_total=total, main_min=mins[0], secondary_min=mins[1], spacing_m=spacing,
         jitter_m=_range(pl, "jitter_m", f"{where}.placement"),
@@ -259,7 +261,8 @@ class Draw:
         """The row's scenario columns."""
         sc = self.scenario
         return {"cars": self.cars, "cars_main": sc.main.cars, "cars_secondary": sc.secondary.cars,
-                "spacing_m": self.spacing_m, "jitter_m": self.jitter_m, "v_cruise_mps": self.v_cruise_mps,
+                "human_driven": len(sc.human_driven), "spacing_m": self.spacing_m, "jitter_m": self.jitter_m,
+                "v_cruise_mps": self.v_cruise_mps,
                 "v_srz_mps": self.v_srz_mps, "seed": sc.seed}
 
 
@@ -357,6 +360,12 @@ def _draw_once(r: Ranges, base: Scenario, ap: dict[str, _Approach], rng: _Rng, k
     sc = replace(base, name=f"sweep-{r.master_seed}-{k}", seed=seed, duration_s=0.0,
                  max_duration_s=round(max_dur, 1), main=groups[main], secondary=groups[sec])
     sc = sc.with_car("limits", v_cruise_mps=v_cruise, v_srz_mps=v_srz)
+    if r.human_driven[1] > 0:  # (drawn only when asked: a sweep without them keeps its draws)
+        ids = [p.car_id for p in sc.car_placements()]
+        humans: list[str] = []
+        for _ in range(min(rng.integer(*r.human_driven), len(ids))):
+            humans.append(ids.pop(rng.integer(0, len(ids) - 1)))
+        sc = replace(sc, human_driven=tuple(sorted(humans)))
     try:
         sc.validate()
     except ScenarioError:
@@ -727,15 +736,20 @@ def delta_breach(row: dict[str, Any]) -> bool:
 def failure_reasons(row: dict[str, Any]) -> list[str]:
     """Why a run counts as failed (empty: it passed), each rule by name: ``collisions``,
     ``near_misses``, ``delta_breach``, ``lateral_conflicts``, ``stalls``, ``not all merged``,
-    ``bound_violations``. Bound violations count only for controllers that promise to keep the bounds
+    ``bound_violations`` (``delta_breach`` and ``lateral_conflicts`` not in a run with human-driven
+    cars). Bound violations count only for controllers that promise to keep the bounds
     (``optimal``, ``time_optimal``): the baseline makes no such promise. ``row["promises_bounds"]``
     (set by :func:`build_rows`) saves looking the controller up."""
     if row.get("error"):
         return ["error"]
     why = [name for name in ("collisions", "near_misses") if (row.get(name) or 0) > 0]
-    if delta_breach(row):
+    # delta and the merging zone's one-road-at-a-time are the coordination's promises: a run with
+    # human-driven cars (which follow closer and merge when they judge it safe) is held to the rest
+    coordinated_only = not row.get("human_driven")
+    if coordinated_only and delta_breach(row):
         why.append("delta_breach")
-    why += [name for name in ("lateral_conflicts", "stalls") if (row.get(name) or 0) > 0]
+    why += [name for name in ("lateral_conflicts", "stalls")
+            if (row.get(name) or 0) > 0 and (coordinated_only or name == "stalls")]
     if row.get("all_merged") is not True:
         why.append("not all merged")
     promised = row.get("promises_bounds")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import importlib
 import inspect
 import logging
 import math
@@ -249,7 +250,6 @@ def test_that_the_share_table_and_the_constructors_shown_are_the_codes() -> None
 
 
 def test_that_every_name_of_the_import_table_imports_from_where_it_says() -> None:
-    import importlib
 
     rows = table_rows(section(guide_text(), "Where things come from"))
     assert rows
@@ -259,26 +259,32 @@ def test_that_every_name_of_the_import_table_imports_from_where_it_says() -> Non
             assert hasattr(module, name), f"{module.__name__}.{name}"
 
 
-def _params_of(sig_text: str) -> list[tuple[str, str, Any]]:
-    """(name, kind, default) of each parameter of a signature written as ``name(...)``."""
+def _params_of(sig_text: str, namespace: dict[str, Any] | None = None) -> list[tuple[str, str, Any]]:
+    """(name, kind, default) of each parameter of a signature written as ``name(...)``; defaults are
+    literals, or with ``namespace`` (a module's) its names too."""
     fn = ast.parse(f"def {sig_text}: pass").body[0]
     assert isinstance(fn, ast.FunctionDef)
+
+    def value(node: ast.expr) -> Any:
+        return ast.literal_eval(node) if namespace is None else eval(ast.unparse(node), dict(namespace))
+
     a = fn.args
     pos = [*a.posonlyargs, *a.args]
-    pos_defaults = [inspect.Parameter.empty] * (len(pos) - len(a.defaults)) + [ast.literal_eval(d) for d in a.defaults]
+    pos_defaults = [inspect.Parameter.empty] * (len(pos) - len(a.defaults)) + [value(d) for d in a.defaults]
     out = [(p.arg, "positional", d) for p, d in zip(pos, pos_defaults, strict=True)]
-    out += [(p.arg, "keyword", inspect.Parameter.empty if d is None else ast.literal_eval(d))
+    out += [(p.arg, "keyword", inspect.Parameter.empty if d is None else value(d))
             for p, d in zip(a.kwonlyargs, a.kw_defaults, strict=True)]
     return out
 
 
 def _real_params(fn: Callable[..., Any]) -> list[tuple[str, str, Any]]:
-    try:
-        sig = inspect.signature(fn)
-    except (TypeError, ValueError):
-        pytest.skip(f"{fn.__name__} has no signature to compare (a compiled build)")
-    return [(p.name, "keyword" if p.kind is inspect.Parameter.KEYWORD_ONLY else "positional", p.default)
-            for p in sig.parameters.values()]
+    """(name, kind, default) of each parameter of ``fn`` as its source declares it (read from the
+    module's ``.py`` file: a compiled build's functions report every parameter as positional)."""
+    source = GUIDE.parents[1] / Path(*fn.__module__.split(".")).with_suffix(".py")
+    tree = ast.parse(source.read_text())
+    node = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == fn.__name__)
+    return _params_of(ast.unparse(node).split("def ", 1)[1].split(") ->")[0] + ")",
+                      vars(importlib.import_module(fn.__module__)))
 
 
 def test_that_the_helper_signatures_of_the_guide_are_the_codes() -> None:

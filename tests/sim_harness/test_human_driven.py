@@ -43,3 +43,23 @@ def test_that_a_human_driven_car_must_be_a_car_of_the_scenario() -> None:
     back = sc.to_toml_dict()
     assert "human_driven" not in back
     assert dataclasses.replace(sc, human_driven=("s2",)).to_toml_dict()["human_driven"] == ["s2"]
+
+
+def test_that_a_sweep_draws_its_human_drivers_reproducibly_and_holds_them_to_no_coordination_rule() -> None:
+    from sim_harness.sweep import failure_reasons, generate_all, load_ranges
+
+    ranges = load_ranges()
+    assert ranges.human_driven == (0, 0) and all(not d.scenario.human_driven for d in generate_all(ranges, range(4)))
+    with_humans = dataclasses.replace(ranges, human_driven=(1, 3))
+    draws = generate_all(with_humans, range(12))
+    assert draws == generate_all(with_humans, range(12))  # a pure function of (master seed, k)
+    counts = {len(d.scenario.human_driven) for d in draws}
+    assert counts <= {1, 2, 3} and len(counts) > 1
+    for d in draws:
+        ids = {p.car_id for p in d.scenario.car_placements()}
+        assert set(d.scenario.human_driven) <= ids and d.params()["human_driven"] == len(d.scenario.human_driven)
+    row = {"controller": "optimal", "promises_bounds": True, "all_merged": True, "collisions": 0, "near_misses": 0,
+           "lateral_conflicts": 1, "stalls": 0, "bound_violations": 0, "min_lane_gap_m": 0.2, "delta_m": 0.3}
+    assert failure_reasons({**row, "human_driven": 0}) == ["delta_breach", "lateral_conflicts"]
+    assert failure_reasons({**row, "human_driven": 2}) == []  # a person's gaps are the person's
+    assert failure_reasons({**row, "human_driven": 2, "collisions": 1}) == ["collisions"]
