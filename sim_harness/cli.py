@@ -8,9 +8,13 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sim_harness.engines import ENGINES
 from sim_harness.report import WALL_CLOCK_FIELDS
+
+if TYPE_CHECKING:
+    from protocol.citymap import CityMap
 
 
 def _merge_parser() -> argparse.ArgumentParser:
@@ -138,23 +142,33 @@ def merge_main(argv: list[str]) -> int:
     print(summary_table(reports))
     print(f"outputs in {args.out}/ (reports, trajectories.png, soc.png, MCAP recordings); "
           f"fields that depend on the wall clock: {', '.join(WALL_CLOCK_FIELDS)}")
-    failures = [f"{r['controller']}: {why}" for r in reports for why in run_failures(r)]
+    failures = [f"{r['controller']}: {why}" for r in reports for why in run_failures(r, sc.city())]
     for line in failures:
         print(f"udssc sim merge: {line}", file=sys.stderr)
     return 3 if failures else 0
 
 
-def run_failures(report: dict) -> list[str]:
-    """What a run broke (empty: nothing): collisions, near misses, cars that never got through."""
-    out = []
-    if report["collisions"]:
-        out.append(f"{report['collisions']} collision(s)")
-    if report.get("near_misses"):
-        out.append(f"{report['near_misses']} near miss(es)")
+def run_failures(report: dict, city: CityMap) -> list[str]:
+    """What a run broke (empty: nothing), by the sweep's rules (:func:`sim_harness.sweep.failure_reasons`):
+    collisions, near misses, a delta breach, lateral conflicts, stalls, a car that never got
+    through, and bound violations of a controller that promises the bounds."""
+    from sim_harness.sweep import failure_reasons, promises_bounds, report_metrics
+
+    row = {**report_metrics(report, city), "controller": report["controller"], "error": "",
+           "human_driven": len(report.get("params", {}).get("human_driven", ())),
+           "promises_bounds": promises_bounds(report["controller"])}
     stuck = [v["id"] for v in report["vehicles"] if v["tf"] is None]
-    if not (report["all_merged"] and report.get("all_through", True)):
-        out.append("not every car got through its zones" + (f" ({', '.join(stuck)})" if stuck else ""))
-    return out
+    said = {
+        "collisions": f"{row['collisions']} collision(s)",
+        "near_misses": f"{row['near_misses']} near miss(es)",
+        "delta_breach": (f"a car {row['min_lane_gap_m']:.3f} m behind the car ahead in its lane in a zone "
+                         f"(delta {row['delta_m']} m)" if row["min_lane_gap_m"] is not None else "delta breach"),
+        "lateral_conflicts": f"{row['lateral_conflicts']} lateral conflict(s) in a merging zone",
+        "stalls": f"{row['stalls']} stall(s) (a car standing in a control or merging zone)",
+        "not all merged": "not every car got through its zones" + (f" ({', '.join(stuck)})" if stuck else ""),
+        "bound_violations": f"{row['bound_violations']} bound violation(s) (the controller promises the bounds)",
+    }
+    return [said[why] for why in failure_reasons(row)]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -242,12 +242,13 @@ class Scenario:
 
     def report_params(self) -> dict:
         """The report's ``params``: L, S, delta, v_srz, v_min, v_max, u_min, u_max, v_cruise (SI units) and
-        settle_s (when the start command comes: the report counts bound violations and stalls from then)."""
+        settle_s (when the start command comes: the report counts bound violations and stalls from then),
+        and the human-driven cars."""
         zone = self.city().merging_zones[0]
         p = self.limits
         return {"L": zone.control_length_m, "S": zone.length_m, "delta": p.delta_m, "v_srz": p.v_srz_mps,
                 "v_min": p.v_min_mps, "v_max": p.v_max_mps, "u_min": p.u_min_mps2, "u_max": p.u_max_mps2,
-                "v_cruise": p.v_cruise_mps, "settle_s": self.settle_s}
+                "v_cruise": p.v_cruise_mps, "settle_s": self.settle_s, "human_driven": list(self.human_driven)}
 
     def loop_capacity(self, road_id: str, v_srz_mps: float | None = None) -> int | None:
         """How many cars a loop through the merging zone carries without a stop inside the zones

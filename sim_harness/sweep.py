@@ -736,26 +736,32 @@ def delta_breach(row: dict[str, Any]) -> bool:
 def failure_reasons(row: dict[str, Any]) -> list[str]:
     """Why a run counts as failed (empty: it passed), each rule by name: ``collisions``,
     ``near_misses``, ``delta_breach``, ``lateral_conflicts``, ``stalls``, ``not all merged``,
-    ``bound_violations`` (``delta_breach`` and ``lateral_conflicts`` not in a run with human-driven
-    cars). Bound violations count only for controllers that promise to keep the bounds
-    (``optimal``, ``time_optimal``): the baseline makes no such promise. ``row["promises_bounds"]``
-    (set by :func:`build_rows`) saves looking the controller up."""
+    ``bound_violations`` (a run with human-driven cars: only collisions, near misses and merging).
+    Stalls and bound violations count only for controllers that promise to keep the bounds
+    (``optimal``, ``time_optimal``): the baseline makes no such promise. ``row["promises_bounds"]`` (set by
+    :func:`build_rows`) saves looking the controller up."""
     if row.get("error"):
         return ["error"]
     why = [name for name in ("collisions", "near_misses") if (row.get(name) or 0) > 0]
-    # delta and the merging zone's one-road-at-a-time are the coordination's promises: a run with
-    # human-driven cars (which follow closer and merge when they judge it safe) is held to the rest
-    coordinated_only = not row.get("human_driven")
-    if coordinated_only and delta_breach(row):
-        why.append("delta_breach")
-    why += [name for name in ("lateral_conflicts", "stalls")
-            if (row.get(name) or 0) > 0 and (coordinated_only or name == "stalls")]
-    if row.get("all_merged") is not True:
-        why.append("not all merged")
+    # delta, one road at a time in the zone, no standing in a zone and the bounds are the
+    # coordination's promises: among human-driven cars (which follow closer and merge when they
+    # judge it safe, and for which the automated cars stop, whatever their plans) a run is held to
+    # no collision, no near miss, and every car through
+    coordinated = not row.get("human_driven")
     promised = row.get("promises_bounds")
     if promised is None:
         promised = promises_bounds(row["controller"])
-    if promised and (row.get("bound_violations") or 0) > 0:
+    if coordinated and delta_breach(row):
+        why.append("delta_breach")
+    if coordinated and (row.get("lateral_conflicts") or 0) > 0:
+        why.append("lateral_conflicts")
+    # standing in a control zone is a speed below v_min held for seconds: a broken promise of a
+    # controller that keeps the bounds, the strategy of one that yields at its line (baseline)
+    if coordinated and promised and (row.get("stalls") or 0) > 0:
+        why.append("stalls")
+    if row.get("all_merged") is not True:
+        why.append("not all merged")
+    if coordinated and promised and (row.get("bound_violations") or 0) > 0:
         why.append("bound_violations")
     return why
 

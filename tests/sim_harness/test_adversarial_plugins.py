@@ -28,6 +28,8 @@ KINDS = ("raise", "nan", "t_m_1e9", "plus_50", "minus_50", "slow", "random")
 class Chaos(OptimalController):
     """Each car misbehaves its own way (by its id), once it is in the control zone."""
 
+    promises_bounds = False  # (it promises nothing)
+
     def __init__(self, params=None):
         super().__init__(params)
         self.rng = random.Random(7)
@@ -74,7 +76,10 @@ def test_that_no_plugin_can_make_its_car_collide_or_crash_the_run(tmp_path: Path
     run = subprocess.run([sys.executable, "-m", "udssc.cli", "sim", "merge", "--engine", engine, "--controller",
                           "chaos", "--max-duration", "90", "--out", str(out), "--no-progress"],
                          env=env, capture_output=True, text=True, timeout=280)
-    assert run.returncode == 0, run.stderr[-2000:]
+    # the cars its faults left standing in the zone (the fallback's stop) are named, and nothing else
+    named = [line for line in run.stderr.splitlines() if line.startswith("udssc sim merge: chaos:")]
+    assert all("stall" in line for line in named), run.stderr[-2000:]
+    assert run.returncode == (3 if named else 0), run.stderr[-2000:]
     assert "Traceback" not in run.stderr
     report = json.loads((out / "report.json").read_text())
     assert report["collisions"] == 0 and report["near_misses"] == 0, report["safety_events"]

@@ -59,7 +59,8 @@ def test_that_a_sweep_draws_its_human_drivers_reproducibly_and_holds_them_to_no_
         ids = {p.car_id for p in d.scenario.car_placements()}
         assert set(d.scenario.human_driven) <= ids and d.params()["human_driven"] == len(d.scenario.human_driven)
     row = {"controller": "optimal", "promises_bounds": True, "all_merged": True, "collisions": 0, "near_misses": 0,
-           "lateral_conflicts": 1, "stalls": 0, "bound_violations": 0, "min_lane_gap_m": 0.2, "delta_m": 0.3}
-    assert failure_reasons({**row, "human_driven": 0}) == ["delta_breach", "lateral_conflicts"]
+           "lateral_conflicts": 1, "stalls": 2, "bound_violations": 3, "min_lane_gap_m": 0.2, "delta_m": 0.3}
+    assert failure_reasons({**row, "human_driven": 0}) == ["delta_breach", "lateral_conflicts", "stalls",
+                                                           "bound_violations"]
     assert failure_reasons({**row, "human_driven": 2}) == []  # a person's gaps are the person's
     assert failure_reasons({**row, "human_driven": 2, "collisions": 1}) == ["collisions"]

@@ -211,6 +211,9 @@ def test_what_counts_as_a_failure() -> None:
     assert failure_reasons({**clean, "all_merged": False}) == ["not all merged"]
     assert failure_reasons({**clean, "bound_violations": 3}) == ["bound_violations"]
     assert failure_reasons({**clean, "controller": "baseline", "bound_violations": 3}) == []
+    assert failure_reasons({**clean, "stalls": 1}) == ["stalls"]
+    # the baseline stands at its line by design (a speed below v_min is no promise of it)
+    assert failure_reasons({**clean, "controller": "baseline", "stalls": 2}) == []
     assert failure_reasons({**clean, "error": "ValueError: x"}) == ["error"]
     rows = build_rows([generate(load_ranges(), 0)], [{"run": 0, "controller": "optimal", "error": "",
                                                      "wall_s": 2.0, "metrics": report_metrics(_report(None))}])
