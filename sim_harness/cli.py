@@ -6,7 +6,9 @@ import argparse
 import dataclasses
 import json
 import math
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -113,13 +115,17 @@ def merge_main(argv: list[str]) -> int:
     chosen = args.controller or sc.controller
     controllers = ["baseline", chosen if chosen != "baseline" else "optimal"] if args.compare else [chosen]
     reports = []
+    interrupt = Interrupt().install()
     for controller in controllers:
         try:
-            kw = {} if args.engine == "fast" else {"zenoh_listen": args.zenoh_listen, "realtime": args.realtime,
+            kw: dict = {"stop": interrupt.stop}
+            kw |= {} if args.engine == "fast" else {"zenoh_listen": args.zenoh_listen, "realtime": args.realtime,
                                                    "faults": faults,
                                                    "participant_timeout_s": args.participant_timeout,
                                                    "secure": args.secure, "foxglove": foxglove, "web": web}
             args.out.mkdir(parents=True, exist_ok=True)
+            print(f"{controller}: scenario {sc.name}, {len(sc.car_placements())} cars, engine {args.engine} "
+                  "(Ctrl-C ends it with the report so far)", flush=True)
             rep = run_scenario(sc, controller=controller, engine=args.engine, firmware=args.firmware,
                                out_dir=args.out, duration_s=args.duration, progress=not args.no_progress,
                                record_name=f"run-{controller}.mcap" if args.compare else "run.mcap", **kw)
@@ -131,6 +137,10 @@ def merge_main(argv: list[str]) -> int:
         reports.append(rep)
         for f in rep.get("faults", []):
             print(f"fault {f['spec']}: " + ", ".join(f"{k}={v}" for k, v in f.items() if k != "spec"))
+        if interrupt.signum is not None:
+            print(f"udssc sim merge ({controller}): {rep.get('aborted') or 'interrupted'} by signal "
+                  f"{interrupt.signum}; the report so far in {args.out / name}", file=sys.stderr)
+            return 128 + interrupt.signum
         if rep.get("aborted"):
             print(f"udssc sim merge ({controller}): run ended early: {rep['aborted']}; report in {args.out / name}",
                   file=sys.stderr)
@@ -146,6 +156,28 @@ def merge_main(argv: list[str]) -> int:
     for line in failures:
         print(f"udssc sim merge: {line}", file=sys.stderr)
     return 3 if failures else 0
+
+
+class Interrupt:
+    """SIGINT (Ctrl-C) and SIGTERM end a simulation cleanly: the first sets :attr:`stop` (the engine
+    ends the run at its next step, writes the report of what ran and closes its recording and its
+    processes; the command exits 128 + the signal); a second one interrupts at once."""
+
+    def __init__(self) -> None:
+        self.stop = threading.Event()
+        self.signum: int | None = None
+
+    def install(self) -> Interrupt:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum: int, _frame: object) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt  # the second: at once
+        self.signum = signum
+        self.stop.set()
 
 
 def run_failures(report: dict, city: CityMap) -> list[str]:

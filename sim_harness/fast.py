@@ -18,6 +18,7 @@ so a seed fixes the run, and the full stack stays the reference it is compared w
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -206,12 +207,14 @@ class FastCar:
 
 def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float | None = None,
              progress: bool = False, record: bool = False, record_name: str | None = None,
-             firmware: str = "emulator", cpu: dict[str, float] | None = None) -> dict:
+             firmware: str = "emulator", cpu: dict[str, float] | None = None,
+             stop: threading.Event | None = None) -> dict:
     """Run one controller on the scenario in this process; returns the report (same schema as
     :func:`sim_harness.merge.run_merge`). Nothing is recorded (no MCAP): the traces are the output.
     ``cpu``: filled with the CPU seconds of this thread in the loop (``loop_s``) and in the cars'
     controller ticks (``controller_s``), for the benchmark's split (kept out of the report, which
-    must not depend on the machine)."""
+    must not depend on the machine). ``stop`` set ends the run at the next step (``aborted``: the
+    report of what ran)."""
     if firmware != "emulator":
         raise ValueError("the fast engine runs the firmware's C core only (use --engine full for simavr)")
     del record, record_name
@@ -242,7 +245,7 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
             core.on_liveliness(c.car_id, True, 0.0)
             c.link.send(RequestHello())
         result = _loop(sc, city, cars, core, mocap, dt=dt, substeps=substeps, duration=duration,
-                       track_m=model.track_m, progress=progress, cpu=cpu)
+                       track_m=model.track_m, progress=progress, cpu=cpu, stop=stop)
     finally:
         for c in cars:
             c.firmware.stop()
@@ -255,7 +258,7 @@ def run_fast(sc: Scenario, *, controller: str, out_dir: Path, duration_s: float 
         traces=[c.trace for c in cars], city=city,
         realtime_factor=result["t_end"] / max(result["loop_wall_s"], 1e-9), wall_s=time.perf_counter() - t_wall0,
         extra={"engine": "fast", "sim_time_s": round(result["t_end"], 6), "steps": result["steps"],
-               "supervisor_events": result["supervisor_events"],
+               "supervisor_events": result["supervisor_events"], "aborted": result["aborted"],
                "counters": {"info_rejected": 0, "ready_rejected": 0}, "recording": {"samples": 0}},
     )
 
@@ -309,9 +312,10 @@ def tick_cars(cars: list[FastCar], city: CityMap, t: float, infos: list[z.InfoSe
 
 def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore, mocap: VirtualMocap, *,
           dt: float, substeps: int, duration: float, track_m: float, progress: bool,
-          cpu: dict[str, float] | None = None) -> dict:
+          cpu: dict[str, float] | None = None, stop: threading.Event | None = None) -> dict:
     goals = RunGoals(city, cars)
     supervisor: list[dict] = []  # the mainframe supervisor's verdicts (untrusted / trusted cars)
+    aborted = ""
     bodies = [c.body for c in cars]
     by_id = {c.car_id: c for c in cars}
     car_ids = [c.car_id for c in cars]
@@ -391,8 +395,12 @@ def _loop(sc: Scenario, city: CityMap, cars: list[FastCar], core: MainframeCore,
         bar.update(step, t)
         if run_over(step, t, dt, duration, all_done_step):
             break
+        if stop is not None and stop.is_set():
+            aborted = f"interrupted at t = {t:.2f} s"
+            break
     bar.close()
     if cpu is not None:
         cpu["loop_s"] = time.thread_time() - cpu0
         cpu.setdefault("controller_s", 0.0)
-    return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0, "supervisor_events": supervisor}
+    return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0, "supervisor_events": supervisor,
+            "aborted": aborted}

@@ -369,14 +369,16 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
               progress: bool = True, record: bool = True, record_name: str | None = None,
               faults: tuple[Fault, ...] = (), participant_timeout_s: float = READY_TIMEOUT_S,
               secure: bool = False, foxglove: tuple[str, int] | None = None,
-              web: tuple[str, int] | None = None) -> dict:
+              web: tuple[str, int] | None = None, stop: threading.Event | None = None) -> dict:
     """Run one controller on the scenario; returns the report dict (also written by the caller).
 
     ``faults`` are injected as the run goes (sim_harness/faults.py). A participant that does not
     answer a step for ``participant_timeout_s`` (or exits unasked) ends the run: the report says
     who and when (``aborted``), it never hangs. ``secure``: every session over mTLS with the
     router's access control (a fresh fleet PKI in the work folder). ``foxglove`` / ``web``: the
-    live view and the operator page on this process's session, for the length of the run."""
+    live view and the operator page on this process's session, for the length of the run.
+    ``stop`` set ends the run at the next step (``aborted``), the processes stopped and the
+    recording closed as at the end of any run."""
     from mainframe.recorder import Recorder
 
     city: CityMap = sc.city()
@@ -473,7 +475,7 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
                 start_s=max(1, round(sc.settle_s / dt)) * dt)
             result = _loop(sc, city, cars, mocap, mocap_pub, clock_mf, clock_cars, fleet, lockstep, processes,
                            dt=dt, substeps=substeps, duration=duration, realtime=realtime, progress=progress,
-                           faults=ctx, participant_timeout_s=participant_timeout_s)
+                           faults=ctx, participant_timeout_s=participant_timeout_s, stop=stop)
             if recorder:
                 recorder.stop()
             for view in reversed(views):
@@ -877,7 +879,7 @@ def _step_car_by_car(cars: list[SimCar], bodies: list[Body], faults: _FaultConte
 def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, mocap_pub: Any, clock_mf: Any,
           clock_cars: Any, fleet: Any, lockstep: Lockstep, processes: dict, *, dt: float, substeps: int,
           duration: float, realtime: bool, progress: bool, faults: _FaultContext | None = None,
-          participant_timeout_s: float = READY_TIMEOUT_S) -> dict:
+          participant_timeout_s: float = READY_TIMEOUT_S, stop: threading.Event | None = None) -> dict:
     names = {c.car_id for c in cars}
     by_id = {c.car_id: c for c in cars}
     aborted = ""
@@ -947,6 +949,9 @@ def _loop(sc: Scenario, city: CityMap, cars: list[SimCar], mocap: VirtualMocap, 
             if lag > 0:
                 time.sleep(lag)
         if run_over(step, t, dt, duration, all_done_step):
+            break
+        if stop is not None and stop.is_set():
+            aborted = f"interrupted at t = {t:.2f} s"
             break
     bar.close()
     return {"t_end": t, "steps": step, "loop_wall_s": time.perf_counter() - wall0, "aborted": aborted,

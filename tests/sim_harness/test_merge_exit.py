@@ -26,3 +26,26 @@ def test_that_every_broken_rule_is_named(tmp_path: Path) -> None:
     # among human drivers: only what touches, nearly touches or never gets through
     human = {**broken, "params": {**report["params"], "human_driven": ["m1"]}}
     assert run_failures(human, city) == ["1 near miss(es)"]
+
+
+def test_that_ctrl_c_ends_a_run_with_the_report_so_far_and_exit_130(tmp_path: Path) -> None:
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "udssc.cli", "sim", "merge", "--engine", "fast", "--duration", "600",
+                             "--out", str(out), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None
+        assert "Ctrl-C ends it" in proc.stdout.readline()  # running, its handler in place
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and "interrupted at t = " in err
+    report = json.loads((out / "report.json").read_text())
+    assert report["aborted"].startswith("interrupted at t = ") and 0 < report["sim_time_s"] < 600
