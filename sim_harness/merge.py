@@ -38,6 +38,7 @@ from mainframe.supervisor import event_record
 from pi_runtime.path import LEAVE_M, LEAVE_SPEED_MPS
 from protocol import zenoh_v1 as z
 from protocol.citymap import CityMap
+from sim_harness.children import die_with_parent
 from sim_harness.faults import Fault, FaultOutcome, NoisyLine, check_faults
 from sim_harness.proxy import LinkProxy
 from sim_harness.report import (
@@ -63,14 +64,6 @@ READY_TIMEOUT_S = 20.0
 
 class SimError(RuntimeError):
     """The simulation could not run (a process died, a participant stopped answering)."""
-
-
-def _die_with_parent() -> None:
-    """preexec_fn: the kernel SIGTERMs the child when this process dies (Linux PR_SET_PDEATHSIG),
-    so an interrupted run never leaves cars holding pseudo-terminals that a later run reuses."""
-    import ctypes
-
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
 
 
 def free_port() -> int:
@@ -418,7 +411,7 @@ def run_merge(sc: Scenario, *, controller: str, firmware: str = "emulator", out_
         log = (work / f"{name}.log").open("a")
         logs.append(log)
         proc = subprocess.Popen([sys.executable, "-m", "udssc.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
-                                env=env, start_new_session=True, preexec_fn=_die_with_parent)
+                                env=env, start_new_session=True, preexec_fn=die_with_parent)
         processes[name] = proc
         return proc
 

@@ -56,6 +56,7 @@ import math
 import multiprocessing
 import os
 import random
+import signal
 import sys
 import tempfile
 import time
@@ -69,6 +70,7 @@ from typing import Any
 
 from pi_runtime.controllers import UnknownController, controller_names, load_controller
 from protocol.citymap import EXIT_LENGTH_M, CityMap, ZonePass
+from sim_harness.children import die_with_parent
 from sim_harness.scenario import (
     MAX_CARS,
     RoadGroup,
@@ -650,14 +652,20 @@ def run_local(tasks: Sequence[Task], jobs: int, on_result: Progress, fn: Callabl
 
     todo = list(range(len(tasks)))[::-1]
     while todo:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with_parent) as pool:
             flight: dict[Future, int] = {}
             broken = False
             while (todo or flight) and not broken:
                 while todo and len(flight) < jobs:
                     i = todo.pop()
                     flight[pool.submit(fn, tasks[i])] = i
-                done, _ = wait(flight, return_when=FIRST_COMPLETED)
+                try:
+                    done, _ = wait(flight, return_when=FIRST_COMPLETED)
+                except KeyboardInterrupt:  # the runs in flight end with the sweep, not after it
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for worker in multiprocessing.active_children():
+                        worker.terminate()
+                    raise
                 for fut in done:
                     i = flight.pop(fut)
                     try:
@@ -670,7 +678,7 @@ def run_local(tasks: Sequence[Task], jobs: int, on_result: Progress, fn: Callabl
             if broken:
                 suspects.extend(flight.values())
     for i in suspects:
-        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=die_with_parent) as pool:
             try:
                 deliver(i, pool.submit(fn, tasks[i]).result())
             except BrokenProcessPool:
@@ -1079,6 +1087,15 @@ def sweep_main(argv: list[str]) -> int:
             bar.set_postfix(errors=failed, refresh=False)
 
         t0 = time.perf_counter()
+        # SIGTERM as Ctrl-C: the outputs of what finished are written (the workers die with the sweep)
+        signum = signal.SIGINT
+
+        def on_sigterm(sig: int, _frame: object) -> None:
+            nonlocal signum
+            signum = signal.Signals(sig)
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, on_sigterm)
         try:
             if args.backend == "dask":
                 results = run_dask(tasks, args.scheduler, args.jobs, on_result)
@@ -1098,12 +1115,12 @@ def sweep_main(argv: list[str]) -> int:
         print(f"udssc sim sweep: interrupted after {len(finished)} of {len(tasks)} runs: the outputs hold the "
               f"{len(draws)} scenario(s) every controller finished", file=sys.stderr)
         if not draws:
-            return 130
+            return 128 + signum
     rows, failures = write_outputs(args.out, draws, results, engine=args.engine)
     print(summary(rows, wall, jobs=args.jobs, engine=args.engine, backend=args.backend))
     if (args.out / "density.txt").exists():
         print((args.out / "density.txt").read_text().rstrip())
     print(f"outputs in {args.out}/: sweep.csv, saving.png, energy.png, throughput.png, density.txt, ranges.toml"
           + (f", {len(failures)} failure(s) in failures/" if failures else ", no failures"))
-    return 130 if interrupted else 3 if failures else 0
+    return 128 + signum if interrupted else 3 if failures else 0
 
