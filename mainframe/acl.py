@@ -22,12 +22,16 @@ Roles:
   the sim clocks and fleet commands; reads everything (SimReady, InfoSets, its recorder) and
   watches the cars' liveliness. Only
   with a simulator may cars answer ``sim/ready/<id>`` and read the cars' clock.
+
+A revoked name (``udssc pki revoke``, ``revoked.json``) is in no subject, whatever role lists it:
+default deny then gives a certificate of that name no rights at all, not even learning what
+others subscribe to, so its session sends nothing past its own process.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from typing import Any
 
 from protocol import zenoh_v1 as z
@@ -83,11 +87,14 @@ class _Builder:
 
 
 def acl_config(car_ids: Iterable[str], *, mainframe_cn: str = "mainframe",
-               operator_cns: Sequence[str] = ("operator",), sim_cns: Sequence[str] = ()) -> dict[str, Any]:
+               operator_cns: Sequence[str] = ("operator",), sim_cns: Sequence[str] = (),
+               revoked: Collection[str] = ()) -> dict[str, Any]:
     """The router's ``access_control`` section (a JSON-able dict) for these cars and roles.
 
     ``sim_cns`` is empty in the lab: nothing may then put virtual motion capture or sim clocks.
-    Raises ValueError for an invalid or duplicated name, so a typo cannot open a hole.
+    ``revoked`` names are left out of every subject (a revoked ``mainframe_cn`` is a ValueError:
+    the router's own certificate cannot be refused by name). Raises ValueError for an invalid or
+    duplicated name, so a typo cannot open a hole.
     """
     cars = list(car_ids)
     names = [*cars, mainframe_cn, *operator_cns, *sim_cns]
@@ -96,6 +103,12 @@ def acl_config(car_ids: Iterable[str], *, mainframe_cn: str = "mainframe",
             raise ValueError(f"car id {c!r}: {z.CAR_ID_PATTERN}")
     if len(set(names)) != len(names):
         raise ValueError(f"a certificate name has two roles: {names}")
+    refused = set(revoked)
+    if mainframe_cn in refused:
+        raise ValueError(f"the router's own certificate name {mainframe_cn!r} is revoked: make a new fleet CA")
+    cars = [c for c in cars if c not in refused]
+    operator_cns = [n for n in operator_cns if n not in refused]
+    sim_cns = [n for n in sim_cns if n not in refused]
     sim = bool(sim_cns)
     b = _Builder()
     fleet_cmds = z.key_fleet_cmd("*")
@@ -126,6 +139,8 @@ def acl_config(car_ids: Iterable[str], *, mainframe_cn: str = "mainframe",
                   reads=[z.KEY_ALL],
                   # faults: after a mainframe restart the world waits until every car's token is back
                   watches=[z.KEY_ALL_LIVELINESS])
+    if any(refused.intersection(sub["cert_common_names"]) for sub in b.subjects):
+        raise AssertionError("a revoked name is in an access-control subject")  # the filter above is the guard
     return {"enabled": True, "default_permission": "deny", "rules": b.rules, "subjects": b.subjects,
             "policies": b.policies}
 

@@ -80,8 +80,12 @@ class Mainframe:
 
     def __init__(self, config: MainframeConfig, *, session: Any = None, city: CityMap | None = None,
                  mocap_connect: Callable[[str, dict[str, str]], Any] | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time,
+                 on_revoked: Callable[[list[Any]], None] | None = None) -> None:
+        """``on_revoked``: called with the names revoked in the fleet PKI after the router opened
+        (:func:`mainframe.router.open_router`; by default it logs that a restart refuses them)."""
         self.config = config
+        self._on_revoked = on_revoked
         self.city = city or load_map(config.map)
         self.core = MainframeCore(config, self.city)
         self.decode_stats = DecodeStats()
@@ -112,7 +116,8 @@ class Mainframe:
 
     def start(self) -> Mainframe:
         if self._session is None:
-            self._session = open_router(self.config.router, self.config.security, cars=self.config.acl_cars())
+            self._session = open_router(self.config.router, self.config.security, cars=self.config.acl_cars(),
+                                        on_revoked=self._on_revoked)
         s = self._session
         # the publishers of the fixed keys, before any callback runs: a publisher declared later on the
         # loop thread while a subscriber's callback waits for the state lock raised "Already mutably

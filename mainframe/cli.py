@@ -25,6 +25,8 @@ from typing import Any
 from mainframe.config import DEV_ENDPOINT, ConfigError, MainframeConfig, load_config
 from udssc.stopping import MAINFRAME_STOP_GRACE_S, StopSignals
 
+log = logging.getLogger("udssc.mainframe")
+
 FLEET_SUBCOMMANDS = ("start", "stop", "estop", "status")
 
 
@@ -57,33 +59,52 @@ def mainframe_run(config: MainframeConfig, *, stop: threading.Event | None = Non
     stop = stop or threading.Event()
     token = web_token or new_token()
     cert, key = web_tls if web_tls is not None else (None, None)
-    try:
-        mf = Mainframe(config).start()
-    except zenoh.ZError as exc:
-        raise RouterOpenError(f"cannot open the router on {', '.join(config.router.listen)}: "
-                              f"{zenoh_error_text(exc)}") from exc
+    # a name revoked while the router runs: Zenoh 1.10 builds its access control once, so the
+    # router (and the views on its session) re-open without the name; every car's link drops and
+    # comes back within about a second
+    revoked = threading.Event()
     views: list[Any] = []
 
     def announce(what: str, url: str) -> None:
         where = f"{url.split('?')[0].split('#')[0]} (token in {web_token_file})" if web_token_file else url
         print(f"{what} on {where}", flush=True)
 
-    try:
+    def open_all(first: bool) -> Any:
+        try:
+            mf = Mainframe(config, on_revoked=lambda _names: revoked.set()).start()
+        except zenoh.ZError as exc:
+            raise RouterOpenError(f"cannot open the router on {', '.join(config.router.listen)}: "
+                                  f"{zenoh_error_text(exc)}") from exc
+        except ConfigError as exc:  # a certificate or revocation list that cannot serve
+            raise RouterOpenError(str(exc)) from exc
         try:
             if foxglove is not None:
                 from mainframe.live import FOXGLOVE_APP_ORIGINS, LiveView
 
                 views.append(LiveView(mf.session, mf.city, *foxglove, token=token, tls_cert=cert, tls_key=key,
                                       origins=(*FOXGLOVE_APP_ORIGINS, *foxglove_origins)).start())
-                announce("Foxglove live view", views[-1].url)
+                if first:
+                    announce("Foxglove live view", views[-1].url)
             if web is not None:
                 from mainframe.web.server import OperatorPage
 
                 views.append(OperatorPage(mf.session, mf.city, *web, token=token, tls_cert=cert,
                                           tls_key=key).start())
-                announce("operator page", views[-1].url)
+                if first:
+                    announce("operator page", views[-1].url)
         except Exception as exc:  # LiveViewError / PageError: a port in use, a LAN address without TLS
+            close_all(mf)
             raise RouterOpenError(str(exc)) from exc
+        return mf
+
+    def close_all(mf: Any) -> None:
+        for view in reversed(views):
+            view.stop()
+        views.clear()
+        mf.stop()
+
+    mf = open_all(first=True)
+    try:
         install_stop_handlers(stop)
         print(f"mainframe listening on {', '.join(config.router.listen)} (poses: {config.poses.source}, "
               f"clock: {config.clock})", flush=True)
@@ -92,10 +113,13 @@ def mainframe_run(config: MainframeConfig, *, stop: threading.Event | None = Non
                 print("udssc mainframe: the mainframe loop crashed (see the log above); stopping",
                       file=sys.stderr)
                 return 1
+            if revoked.is_set():
+                revoked.clear()
+                log.warning("a certificate was revoked: re-opening the router without it")
+                close_all(mf)
+                mf = open_all(first=False)
     finally:
-        for view in reversed(views):
-            view.stop()
-        mf.stop()
+        close_all(mf)
     return 0
 
 

@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "estop": ("mainframe.cli:estop_main", "emergency-stop every car (or one with --car)"),
     "record": ("mainframe.cli:record_main", "record every udssc/v1/** sample to an MCAP file"),
     "replay": ("mainframe.cli:replay_main", "play the poses of a recording back into a running system"),
-    "pki": ("mainframe.pki:main", "the fleet CA and certificates for mTLS and access control (init, issue)"),
+    "pki": ("mainframe.pki:main", "the fleet CA and mTLS certificates: init, issue, csr, sign, revoke, list"),
     "fleet": ("mainframe.fleetcheck:main", "`udssc fleet check`: is every car alive, on its firmware, seen and ready"),
     "calibrate": ("pi_runtime.calibrate:main", "drive this car on the mat and measure its wheels, track and marker"),
     "sim": ("sim_harness.cli:main", "simulation: `udssc sim merge` runs the seed's merging experiment"),

@@ -1,18 +1,29 @@
 """``udssc pki``: the fleet CA and its leaf certificates, made with ``cryptography``; keys 0600;
-refusals are one line on stderr and a non-zero exit, never a traceback."""
+a key made on the car (``csr``) and signed on the CA machine (``sign``); refusals are one line
+on stderr and a non-zero exit, never a traceback."""
 
 from __future__ import annotations
 
+import base64
 import os
+import shutil
 import stat
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+import zenoh
 from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec, rsa
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from sec_helpers import Inbox, free_port, wait_matching
 
+from mainframe.config import RouterConfig
 from mainframe.pki import files_for, role_of
+from mainframe.router import client_config, open_router, security_from_pki
+from protocol import zenoh_v1 as z
 from udssc.cli import main as udssc
 
 
@@ -136,3 +147,127 @@ def test_that_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         udssc(["pki", "issue"])
     assert exc.value.code == 2
+
+
+# ---------------------------------------------------------------------------- a key made on the Pi: csr, sign
+
+
+def csr_file(directory: Path, cn: str, key: Any = None, *, file_name: str | None = None) -> Path:
+    """A signing request for ``cn`` made with ``cryptography`` (what a hand-made or foreign one looks like)."""
+    key = key or ec.generate_private_key(ec.SECP256R1())
+    csr = (x509.CertificateSigningRequestBuilder()
+           .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])).sign(key, hashes.SHA256()))
+    p = directory / (file_name or f"{cn}.csr")
+    p.write_bytes(csr.public_bytes(serialization.Encoding.PEM))
+    return p
+
+
+def test_that_csr_makes_the_key_on_the_car_and_sign_issues_what_issue_would(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], open_umask: None) -> None:
+    ca_dir, car = tmp_path / "ca", tmp_path / "car"
+    run(capsys, "init", "--dir", str(ca_dir))
+    code, out, err = run(capsys, "csr", "c7", "--out", str(car))
+    assert (code, err) == (0, ""), err
+    assert "stays here" in out and "udssc pki sign c7.csr" in out
+    assert mode(car) == 0o700 and mode(car / "c7.key") == 0o600
+    code, out, err = run(capsys, "sign", str(car / "c7.csr"), "--dir", str(ca_dir), "--days", "30")
+    assert (code, err) == (0, ""), err
+    assert "c7: car certificate" in out
+    assert not (ca_dir / "c7.key").exists()  # the key never left the car
+    cert = load(ca_dir / "c7.pem")
+    cert.verify_directly_issued_by(load(files_for(ca_dir, "ca").ca))
+    car_key = serialization.load_pem_private_key((car / "c7.key").read_bytes(), password=None)
+    assert cert.public_key() == car_key.public_key()
+    assert [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)] == ["c7"]
+    assert (cert.not_valid_after_utc - cert.not_valid_before_utc).days == 31  # --days 30, valid from a day back
+    run(capsys, "issue", "--dir", str(ca_dir), "c8")
+    issued = load(ca_dir / "c8.pem")
+
+    def extensions(c: x509.Certificate) -> dict:
+        return {e.oid: (e.critical, e.value) for e in c.extensions if e.oid != x509.SubjectKeyIdentifier.oid}
+
+    assert extensions(cert) == extensions(issued)
+
+
+def test_that_a_certificate_from_a_csr_connects_and_passes_the_access_control_as_its_car(
+        pki: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], sessions: list) -> None:
+    ca_dir, car = tmp_path / "ca", tmp_path / "car"
+    shutil.copytree(pki, ca_dir)
+    assert run(capsys, "csr", "c7", "--out", str(car))[0] == 0
+    assert run(capsys, "sign", str(car / "c7.csr"), "--dir", str(ca_dir))[0] == 0
+    shutil.copy(ca_dir / "c7.pem", car)
+    shutil.copy(files_for(ca_dir, "ca").ca, car)
+    port = free_port()
+    router = open_router(RouterConfig(listen=(f"tls/localhost:{port}",)),
+                         security_from_pki(ca_dir, cars=("m1", "s1", "c7")))
+    sessions.append(router)
+    inbox = Inbox()
+    sub = router.declare_subscriber(z.KEY_ALL_INFO, z.ordered(inbox))
+    c7 = zenoh.open(client_config([f"tls/localhost:{port}"], connect_timeout_ms=1000, tls=files_for(car, "c7")))
+    sessions.append(c7)
+    pub = c7.declare_publisher(z.key_info("c7"))
+    assert wait_matching(pub), "c7 learned no subscriber: the access control did not take it for car c7"
+    pub.put(b"{}")
+    assert inbox.wait_for_key(z.key_info("c7"))
+    sub.undeclare()
+
+
+def tampered(directory: Path) -> Path:
+    """A request for c7 whose name was changed to c8 afterwards (the signature no longer matches)."""
+    good = csr_file(directory, "c7")
+    der = x509.load_pem_x509_csr(good.read_bytes()).public_bytes(serialization.Encoding.DER)
+    cn = b"\x0c\x02c7"  # the common name as encoded: UTF8String, 2 bytes
+    assert der.count(cn) == 1
+    bad = directory / "c8.csr"
+    bad.write_bytes(b"-----BEGIN CERTIFICATE REQUEST-----\n" + base64.encodebytes(der.replace(cn, b"\x0c\x02c8"))
+                    + b"-----END CERTIFICATE REQUEST-----\n")
+    return bad
+
+
+@pytest.mark.parametrize(("make", "extra", "needle"), [
+    (tampered, [], "signature does not verify"),
+    (lambda d: csr_file(d, "bad name"), [], "certificate name 'bad name'"),
+    (lambda d: csr_file(d, "ca"), [], "reserved"),
+    (lambda d: csr_file(d, "c7", file_name="c9.csr"), [], "asks for the name 'c7'"),
+    (lambda d: csr_file(d, "c7", rsa.generate_private_key(public_exponent=65537, key_size=2048)), [], "ECDSA P-256"),
+    (lambda d: (d / "c7.csr").write_bytes(b"not a request") and d / "c7.csr", [], "is not a certificate signing"),
+    (lambda d: csr_file(d, "c7"), ["--days", "900"], "--days"),
+    (lambda d: csr_file(d, "m1"), [], "exists (pass --force"),
+    (lambda d: csr_file(d, "s1"), [], "s1 was revoked"),
+    (lambda d: d / "missing.csr", [], "missing.csr"),
+])
+def test_that_a_refused_signing_is_one_clear_line_and_writes_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], make: Any, extra: list[str], needle: str) -> None:
+    ca_dir, requests = tmp_path / "ca", tmp_path / "requests"
+    requests.mkdir()
+    run(capsys, "init", "--dir", str(ca_dir))
+    run(capsys, "issue", "--dir", str(ca_dir), "m1", "s1")
+    run(capsys, "revoke", "s1", "--dir", str(ca_dir))
+    before = sorted(p.name for p in ca_dir.iterdir())
+    code, _, err = run(capsys, "sign", str(make(requests)), "--dir", str(ca_dir), *extra)
+    assert code == 1 and needle in err, err
+    assert "Traceback" not in err and err.count("\n") == 1
+    assert sorted(p.name for p in ca_dir.iterdir()) == before
+
+
+def test_that_csr_refuses_a_bad_name_and_an_existing_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run(capsys, "csr", "car 01", "--out", str(tmp_path / "car"))
+    assert code == 1 and "certificate name 'car 01'" in err and err.count("\n") == 1
+    assert not (tmp_path / "car").exists()
+    assert run(capsys, "csr", "c7", "--out", str(tmp_path / "car"))[0] == 0
+    key = (tmp_path / "car" / "c7.key").read_bytes()
+    code, _, err = run(capsys, "csr", "c7", "--out", str(tmp_path / "car"))
+    assert code == 1 and "c7.key exists" in err and err.count("\n") == 1
+    assert (tmp_path / "car" / "c7.key").read_bytes() == key
+
+
+def test_that_signing_over_an_issued_name_removes_its_stale_key(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """``files_for(DIR, name)`` must never pair the new certificate with the key ``issue`` left."""
+    ca_dir, car = tmp_path / "ca", tmp_path / "car"
+    run(capsys, "init", "--dir", str(ca_dir))
+    run(capsys, "issue", "--dir", str(ca_dir), "c7")
+    run(capsys, "csr", "c7", "--out", str(car))
+    code, _, err = run(capsys, "sign", str(car / "c7.csr"), "--dir", str(ca_dir), "--force")
+    assert code == 0 and "removed" in err and "c7.key" in err
+    assert not (ca_dir / "c7.key").exists()
