@@ -337,6 +337,16 @@ def _refuse_revoked(d: Path, names: Iterable[str]) -> None:
                                "give the replacement a new name")
 
 
+def _ready_to_sign(d: Path, ca_cert: x509.Certificate, days: int) -> dt.datetime:
+    """Now, once the CA outlives a certificate of ``days`` and ``d`` is 0700 (tightened, and said so)."""
+    now = dt.datetime.now(dt.UTC)
+    _check_outlives(ca_cert, days, now)
+    loosened = secure_dir(d)
+    if loosened is not None:
+        print(f"udssc pki: {d} was mode {loosened:04o}: tightened to 0700", file=sys.stderr)
+    return now
+
+
 def _leaf(ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey, name: str, role: Role,
           public_key: ec.EllipticCurvePublicKey, extra: Sequence[x509.GeneralName], days: int,
           now: dt.datetime) -> x509.Certificate:
@@ -384,11 +394,7 @@ def issue(directory: str | Path, names: Iterable[str], *, sans: Sequence[str] = 
             for p in (d / f"{n}.pem", d / f"{n}.key"):
                 if os.path.lexists(p):
                     raise AlreadyExistsError(f"{p} exists (pass --force to replace it)")
-    now = dt.datetime.now(dt.UTC)
-    _check_outlives(ca_cert, days, now)
-    loosened = secure_dir(d)
-    if loosened is not None:
-        print(f"udssc pki: {d} was mode {loosened:04o}: tightened to 0700", file=sys.stderr)
+    now = _ready_to_sign(d, ca_cert, days)
     out = []
     for n in names:
         key = ec.generate_private_key(ec.SECP256R1())
@@ -478,11 +484,7 @@ def sign_csr(directory: str | Path, csr_file: str | Path, *, days: int = LEAF_DA
     cert_path, key_path = d / f"{name}.pem", d / f"{name}.key"
     if os.path.lexists(cert_path) and not force:
         raise AlreadyExistsError(f"{cert_path} exists (pass --force to replace it)")
-    now = dt.datetime.now(dt.UTC)
-    _check_outlives(ca_cert, days, now)
-    loosened = secure_dir(d)
-    if loosened is not None:
-        print(f"udssc pki: {d} was mode {loosened:04o}: tightened to 0700", file=sys.stderr)
+    now = _ready_to_sign(d, ca_cert, days)
     cert = _leaf(ca_cert, ca_key, name, role, public_key, extra, days, now)
     removed = None
     if os.path.lexists(key_path) and not _key_matches(key_path, public_key):
