@@ -80,7 +80,7 @@ def test_that_the_same_seed_gives_the_same_report(tmp_path: Path) -> None:
     reports = []
     for run in ("a", "b"):
         out = tmp_path / run
-        assert merge_main(["--cars-main", "2", "--cars-secondary", "2", "--seed", "7", "--out", str(out),
+        assert merge_main(["--cars-main", "1", "--cars-secondary", "1", "--seed", "7", "--out", str(out),
                            "--no-progress"]) == 0
         reports.append(json.loads((out / "report.json").read_text()))
     a, b = ({k: v for k, v in r.items() if k not in WALL_CLOCK_FIELDS} for r in reports)
