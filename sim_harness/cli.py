@@ -183,12 +183,15 @@ class Interrupt:
 def run_failures(report: dict, city: CityMap) -> list[str]:
     """What a run broke (empty: nothing), by the sweep's rules (:func:`sim_harness.sweep.failure_reasons`):
     collisions, near misses, a delta breach, lateral conflicts, stalls, a car that never got
-    through, and bound violations of a controller that promises the bounds."""
+    through, and bound violations of a controller that promises the bounds (not in a run with
+    injected faults)."""
     from sim_harness.sweep import failure_reasons, promises_bounds, report_metrics
 
+    # an injected fault stops cars on purpose (a stale pose, a lost link): the bounds it breaks are
+    # the fault's, not the controller's
     row = {**report_metrics(report, city), "controller": report["controller"], "error": "",
            "human_driven": len(report.get("params", {}).get("human_driven", ())),
-           "promises_bounds": promises_bounds(report["controller"])}
+           "promises_bounds": promises_bounds(report["controller"]) and not report.get("faults")}
     stuck = [v["id"] for v in report["vehicles"] if v["tf"] is None]
     said = {
         "collisions": f"{row['collisions']} collision(s)",

@@ -23,6 +23,9 @@ def test_that_every_broken_rule_is_named(tmp_path: Path) -> None:
     # the baseline promises no bounds: standing at its line and leaving v_min are its strategy
     assert run_failures({**broken, "controller": "baseline"}, city) == [
         "1 near miss(es)", "1 lateral conflict(s) in a merging zone"]
+    # an injected fault stops cars on purpose: the bounds it breaks are not the controller's
+    assert run_failures({**broken, "faults": [{"spec": "mocap-loss,car=m1,at=1,for=1"}]}, city) == [
+        "1 near miss(es)", "1 lateral conflict(s) in a merging zone"]
     # among human drivers: only what touches, nearly touches or never gets through
     human = {**broken, "params": {**report["params"], "human_driven": ["m1"]}}
     assert run_failures(human, city) == ["1 near miss(es)"]
