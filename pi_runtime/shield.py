@@ -91,9 +91,13 @@ class Shield:
         for o, along in lanes:
             if along is None:
                 continue
-            gap_m, v_l = along
+            gap_m, v_l, heading_err = along
             tau = prm.latency_s + max(now_s - o.t_capture_s, 0.0)
-            room = gap_m + v_l * v_l / (2.0 * prm.lead_brake_mps2) - self.car_length_m - prm.margin_m
+            # how far back toward this car the footprint ahead reaches from its centre: half a length
+            # when it drives along the lane, more when it is at an angle to it (a car merging in)
+            half = self.car_length_m / 2
+            back_m = max(half * abs(math.cos(heading_err)) + (self.car_width_m / 2) * abs(math.sin(heading_err)), half)
+            room = gap_m + v_l * v_l / (2.0 * prm.lead_brake_mps2) - half - back_m - prm.margin_m
             limits.append((room, f"car {o.car_id} {gap_m:.3f} m ahead at {v_l:.2f} m/s", tau))
         zone = self._zone_limit(now_s, v, pos, [o for o, along in lanes if along is None], coordinated, gives_way)
         if zone is not None:
@@ -115,16 +119,16 @@ class Shield:
         for o in observed:
             along = self._along(d_m, o)
             if along is not None and (best is None or along[0] < best[1]):
-                best = (o, *along)
+                best = (o, along[0], along[1])
         return best
 
     # ------------------------------------------------------------------ pieces
 
-    def _along(self, d_m: float, o: ObservedCar) -> tuple[float, float] | None:
-        """(centre distance ahead along the route, speed along it) of a measured car in this car's
-        way ahead within reach: on its lane (footprints overlapping sideways), or, stalled, close
-        enough to its path that its footprint reaches into this car's (a car stopped at an angle in
-        a zone); None if it is not (behind, farther, off the lane)."""
+    def _along(self, d_m: float, o: ObservedCar) -> tuple[float, float, float] | None:
+        """(centre distance ahead along the route, speed along it, its heading relative to the lane)
+        of a measured car in this car's way ahead within reach: on its lane (footprints overlapping
+        sideways), or, stalled, close enough to its path that its footprint reaches into this car's
+        (a car stopped at an angle in a zone); None if it is not (behind, farther, off the lane)."""
         prm = self.params
         x, y, heading, _ = self.lane.point(d_m)
         dx, dy = o.x_m - x, o.y_m - y
@@ -145,7 +149,7 @@ class Shield:
             gap = (gap + n / 2) % n - n / 2
         if not 0.0 < gap <= prm.reach_m:
             return None
-        return gap, max(o.v_mps * math.cos(heading_err), 0.0)
+        return gap, max(o.v_mps * math.cos(heading_err), 0.0), heading_err
 
     def _zone_limit(self, now_s: float, v: float, pos: ZonePos | None, off_lane: Sequence[ObservedCar],
                     coordinated: Collection[str], gives_way: bool) -> tuple[float, str, float] | None:

@@ -174,3 +174,15 @@ def test_that_the_shield_keeps_out_of_what_it_does_not_see() -> None:
     stopped_close = observed("close", "main", 1.2, 0.0, 10.0)
     assert off.limit(10.0, 1.0, 0.3, 0.3, None, [stopped_close]).u_mps2 == 0.3
     assert shield.limit(10.0, 1.0, 0.3, 0.3, None, [stopped_close]).u_mps2 == BOUNDS.u_min_mps2
+
+
+def test_that_a_car_ahead_at_an_angle_reaches_back_farther_than_half_its_length() -> None:
+    """A car merging in ahead, turned to the lane, has a corner nearer than half its length: the
+    room left behind it is smaller, so the shield brakes where it would not for a car driving along."""
+    shield = shield_on("main")
+    s, v = 3.0, 0.3
+    lead = observed("a", "main", s + 0.35, 0.1, 10.0)
+    turned = ObservedCar("a", lead.t_capture_s, lead.x_m, lead.y_m, lead.yaw_rad + math.radians(40), 0.1)
+    along = shield.limit(10.0, s, v, BOUNDS.u_max_mps2, None, [lead])
+    angled = shield.limit(10.0, s, v, BOUNDS.u_max_mps2, None, [turned])
+    assert angled.u_mps2 < along.u_mps2 and angled.why
