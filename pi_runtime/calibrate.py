@@ -54,6 +54,7 @@ from pi_runtime.service import FirmwareLinkLike, Service
 from protocol import serial as ps
 from protocol import zenoh_v1 as z
 from protocol.serial_messages import SetWheelSpeeds, Telemetry
+from udssc.stopping import CAR_STOP_GRACE_S, StopSignals
 
 # the wheel the firmware assumes (firmware_zumo/core/vel_avg.h: 2*pi*16 mm per 909.7 counts)
 FIRMWARE_WHEEL_RADIUS_M = 0.016
@@ -657,7 +658,6 @@ def _floats(text: str) -> tuple[float, ...]:
 def main(argv: list[str] | None = None) -> int:
     """``udssc calibrate --car ID [--config FILE] [--dry-run] ...``; returns the exit code."""
     import logging
-    import signal
 
     p = argparse.ArgumentParser(prog="udssc calibrate", description=__doc__.splitlines()[0])
     p.add_argument("--car", required=True, help="the id of the car this Pi drives (must be the config's id)")
@@ -697,8 +697,7 @@ def main(argv: list[str] | None = None) -> int:
         print("udssc calibrate: service.clock must be 'wall' (a car on the mat)", file=sys.stderr)
         return EXIT_USAGE
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    StopSignals(stop, CAR_STOP_GRACE_S).install()
     try:
         calibrate_run(cfg, None if a.dry_run else a.config, plan=plan, safety=Safety(radius_m=a.radius), stop=stop)
     except CalibrationError as exc:

@@ -37,9 +37,11 @@ class StopSignals:
     """SIGTERM and SIGINT end the process within ``grace_s``.
 
     The first signal sets ``stop`` (the command's loop ends and it cleans up) and calls the
-    :meth:`on_stop` callbacks. A Python signal handler only runs once the main thread is back in
-    Python, so the signal is also heard by a watcher thread through the interpreter's wakeup
-    descriptor: if the process has not ended ``grace_s`` after the first signal it exits then with
+    :meth:`on_stop` callbacks, on a watcher thread that hears the signals through the interpreter's
+    wakeup descriptor (the Python-level handler does nothing: it runs on the main thread, which
+    may be inside ``stop.wait()``, and a handler that sets ``stop`` there deadlocks on the event's
+    lock; it would also wait until the main thread is back in Python): if the process has not
+    ended ``grace_s`` after the first signal it exits then with
     128 + the signal's number, naming where the main thread was and writing every thread's
     traceback, and at once on a second signal. Behind that, faulthandler's native thread ends it
     ``STOP_BACKSTOP_S`` later, writing every thread's traceback.
@@ -69,7 +71,10 @@ class StopSignals:
         return self
 
     def _handler(self, signum: int, _frame: object) -> None:
-        self.begin(signum)  # (the watcher counts the signals: it hears each one once)
+        """Nothing: the watcher thread hears the signal (the wakeup descriptor) and starts the stop.
+        A handler runs on the main thread between two bytecodes, which may be inside
+        ``stop.wait()`` holding the event's lock: setting the event from here would wait for that
+        lock for good."""
 
     def begin(self, signum: int) -> bool:
         """Start the stop for ``signum``; False if it had started already."""
